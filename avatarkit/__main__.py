@@ -1,0 +1,3 @@
+from avatarkit.cli import main
+
+main()
