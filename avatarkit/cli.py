@@ -1,0 +1,59 @@
+"""The ``avatarkit`` command: ``avatarkit <command> [key=value ...]``.
+
+Each command that takes a config is a Hydra app of its own (overrides, config groups,
+``--cfg job``, ``--help``, ``-m``); this entry point only picks it. Errors that come from
+the user's input are printed as one line with a non-zero exit; ``--debug`` (or
+``HYDRA_FULL_ERROR=1``) shows the full traceback instead.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+
+COMMANDS = {
+    "train": ("avatarkit.commands.train", "train an avatar (method=..., data=..., any override)"),
+    "eval": ("avatarkit.commands.eval", "render the val/test splits of a run and print PSNR/SSIM"),
+    "export": ("avatarkit.commands.export", "write a posed frame of a run as an INRIA 3DGS PLY"),
+    "synth": ("avatarkit.commands.synth", "write a synthetic subject (kind=head|body) to disk"),
+    "list": ("avatarkit.commands.list", "print every registry and its entries"),
+}
+
+
+def usage() -> str:
+    rows = "\n".join(f"  {name:<8} {help_}" for name, (_, help_) in COMMANDS.items())
+    return f"usage: avatarkit <command> [key=value ...] [--debug]\n\ncommands:\n{rows}\n"
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line, without Hydra's search-path listing."""
+    text = str(exc).split("\nConfig search path")[0]
+    text = " ".join(part.strip() for part in text.replace("\t", " ").splitlines() if part.strip())
+    return text or type(exc).__name__
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get("HYDRA_FULL_ERROR") == "1"
+    argv = [a for a in argv if a != "--debug"]
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        sys.stdout.write(usage())
+        return
+    name = argv[0]
+    if name not in COMMANDS:
+        sys.stderr.write(f"avatarkit: error: unknown command '{name}'; commands: {', '.join(COMMANDS)}\n")
+        sys.exit(2)
+    # Hydra re-raises instead of printing its own report, so every error ends up here.
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    sys.argv = [f"avatarkit-{name}", *argv[1:]]
+    try:
+        importlib.import_module(COMMANDS[name][0]).main()
+    except KeyboardInterrupt:
+        sys.stderr.write(f"avatarkit {name}: interrupted\n")
+        sys.exit(130)
+    except Exception as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"avatarkit {name}: error: {one_line(exc)}\n")
+        sys.exit(2)

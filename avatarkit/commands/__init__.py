@@ -1,0 +1,1 @@
+"""One module per ``avatarkit`` command; each that takes a config is a Hydra app."""

@@ -1,0 +1,2 @@
+name: smpl
+model_path: null

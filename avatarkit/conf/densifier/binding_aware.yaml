@@ -1,0 +1,10 @@
+name: binding_aware
+grad_threshold: 2.0e-4
+percent_dense: 0.01
+prune_opacity: 0.005
+max_screen_size: 20.0
+max_world_size: 0.1
+reset_opacity: 0.01
+split_children: 2
+split_shrink: 1.6
+max_gaussians: 0

@@ -1,0 +1,33 @@
+# @package _global_
+# GaussianAvatars (Qian et al., CVPR 2024): Gaussians bound to FLAME triangles.
+# Numbers as the official code states them; see docs/methods.md.
+defaults:
+  - override /data: synth_head
+  - override /body_model: flame
+  - override /deformer: triangle_binding
+  - override /densifier: binding_aware
+
+schedule:
+  paper_iterations: 600000
+  densify_from: 10000
+  densify_until: 600000
+  densify_every: 2000
+  opacity_reset_every: 60000
+  prune_big_after: 60000
+  sh_up_every: 1000
+  floors: {densify_every: 100, opacity_reset_every: 1000, sh_up_every: 100}
+
+lr:
+  means: 5.0e-3
+  means_final: 5.0e-5
+  quats: 1.0e-3
+  scales: 1.7e-2
+  opacities: 0.05
+  sh_dc: 2.5e-3
+  sh_rest: 1.25e-4
+
+loss:
+  l1: 0.8
+  ssim: 0.2
+  xyz_local: 0.01
+  scale_local: 1.0

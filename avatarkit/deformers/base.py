@@ -1,0 +1,60 @@
+"""Deformers: move a method's canonical Gaussians into the pose of one frame."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+from torch import Tensor, nn
+
+from avatarkit.gaussians import Gaussians, GaussianSet
+from avatarkit.registry import Registry
+
+
+class Deformer(nn.Module, ABC):
+    """Places and poses Gaussians on a body model.
+
+    A deformer owns how Gaussians are attached (its :meth:`initial` placement and the
+    per-Gaussian attributes it needs, such as a parent face) and how a posed body moves
+    them (:meth:`forward`). It may hold trainable networks of its own (``nn.Module``).
+
+    Args:
+        cfg: the entry's ``Config``.
+        body: the body model whose output drives the Gaussians.
+    """
+
+    Config: Any
+
+    def __init__(self, cfg: Any, body: nn.Module):
+        super().__init__()
+        self.cfg = cfg
+        self.body = body
+
+    @abstractmethod
+    def initial(self, rest: Any, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Initial Gaussians for a body at rest.
+
+        Args:
+            rest: the body model's output at the rest pose (batch 1).
+            sh_degree: largest SH degree the method trains.
+
+        Returns:
+            (params, attrs) for :class:`GaussianSet`: ``means`` [N, 3], ``quats`` [N, 4],
+            ``scales`` [N, 3] (log), ``opacities`` [N, 1] (logit), ``sh_dc`` [N, 1, 3],
+            ``sh_rest`` [N, (d+1)²-1, 3]; attrs are the deformer's own (may be empty).
+        """
+
+    @abstractmethod
+    def forward(self, gaussians: GaussianSet, posed: Any) -> Gaussians:
+        """World-space Gaussians of one frame.
+
+        Args:
+            gaussians: the trainable set; keeps N and order.
+            posed: the body model's output for the frame (batch 1).
+
+        Returns:
+            Activated world-space Gaussians. [N, ·]
+        """
+
+
+DEFORMERS: Registry[Deformer] = Registry("deformer", Deformer)

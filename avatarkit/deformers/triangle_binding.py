@@ -1,0 +1,79 @@
+"""GaussianAvatars' binding: every Gaussian lives in the local frame of a parent triangle."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from avatarkit.deformers.base import DEFORMERS, Deformer
+from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.rotations import quat_multiply, rotmat_to_quat
+
+
+def face_frames(verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Centroid, orthonormal frame and scale of every triangle, as GaussianAvatars builds them.
+
+    The frame's first axis runs along edge v0→v1, the second is the normal, the third
+    completes it in the plane; the scale k is the mean of edge |v1-v0| and the height
+    of v2 over that edge.
+
+    Args:
+        verts: mesh vertices. [..., V, 3]
+        faces: vertex indices. [F, 3]
+
+    Returns:
+        centroids [..., F, 3], rotations (columns = axes) [..., F, 3, 3], scales k [..., F, 1].
+    """
+    v0, v1, v2 = verts[..., faces[:, 0], :], verts[..., faces[:, 1], :], verts[..., faces[:, 2], :]
+    e1, e2 = v1 - v0, v2 - v0  # [..., F, 3]
+    a0 = torch.nn.functional.normalize(e1, dim=-1)
+    a1 = torch.nn.functional.normalize(torch.cross(a0, e2, dim=-1), dim=-1)
+    a2 = -torch.nn.functional.normalize(torch.cross(a1, a0, dim=-1), dim=-1)
+    R = torch.stack([a0, a1, a2], dim=-1)  # [..., F, 3, 3]
+    k = 0.5 * (e1.norm(dim=-1, keepdim=True) + (a2 * e2).sum(-1, keepdim=True).abs())  # [..., F, 1]
+    return (v0 + v1 + v2) / 3, R, k
+
+
+@DEFORMERS.register("triangle_binding")
+class TriangleBinding(Deformer):
+    """μ_w = k·R·μ + T, r_w = q(R) ⊗ r, s_w = k·exp(s), with μ, r, s local to face ``binding``."""
+
+    @dataclass(frozen=True)
+    class Config:
+        gaussians_per_face: int = 1
+        init_opacity: float = 0.1
+        init_scale: float = 1.0  # in units of the face scale k
+
+    def initial(self, rest, sh_degree: int):
+        F = self.body.faces.shape[0]
+        n = F * self.cfg.gaussians_per_face
+        g = torch.Generator().manual_seed(0)
+        dtype = rest.vertices.dtype
+        params = {
+            "means": torch.zeros(n, 3, dtype=dtype),
+            "quats": torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(n, 1),
+            "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype),
+            "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype)),
+            # Random DC colour, as the official initialisation.
+            "sh_dc": (torch.rand(n, 1, 3, generator=g, dtype=dtype) - 0.5) / 0.28209479177387814,
+            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
+        }
+        binding = torch.arange(F).repeat_interleave(self.cfg.gaussians_per_face)  # [N]
+        return params, {"binding": binding}
+
+    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+        T, R, k = face_frames(posed.vertices[0], self.body.faces)  # [F, 3], [F, 3, 3], [F, 1]
+        b = gaussians["binding"]
+        Rb, kb = R[b], k[b]  # [N, 3, 3], [N, 1]
+        means = kb * (Rb @ gaussians["means"][..., None]).squeeze(-1) + T[b]  # [N, 3]
+        quats = quat_multiply(rotmat_to_quat(Rb), gaussians["quats"])  # [N, 4]
+        return Gaussians(
+            means=means,
+            quats=quats,
+            scales=kb * gaussians["scales"].exp(),  # [N, 3]
+            opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1),  # [N]
+            sh=torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1),  # [N, K, 3]
+        )

@@ -1,0 +1,72 @@
+"""Densifiers: grow, split and prune the Gaussian set during training."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor
+
+from avatarkit.gaussians import GaussianSet
+from avatarkit.registry import Registry
+
+
+@dataclass
+class Schedule:
+    """When densification acts, in training steps (already scaled to the run's length)."""
+
+    densify_from: int
+    densify_until: int
+    densify_every: int
+    opacity_reset_every: int  # 0: never
+    prune_big_after: int  # screen/world-size pruning starts here
+
+
+@dataclass
+class StepContext:
+    """What a densifier sees after each backward pass.
+
+    Args:
+        step: the step just taken (1-based).
+        gaussians: the trainable set, whose optimiser the densifier edits through it.
+        means2d: screen-space means of the render, with ``.grad`` filled. [C, N, 2]
+        radii: screen radii in pixels, 0 where culled. [C, N, 2]
+        world_scales: activated world-space scales of the rendered Gaussians. [N, 3]
+        width, height: image size of the render.
+        extent: scene radius (3DGS's camera extent) that size thresholds are relative to.
+        schedule: when to act.
+    """
+
+    step: int
+    gaussians: GaussianSet
+    means2d: Tensor
+    radii: Tensor
+    world_scales: Tensor
+    width: int
+    height: int
+    extent: float
+    schedule: Schedule
+
+
+class Densifier(ABC):
+    """Adaptive density control. One fixed hook, so no caller branches on the type."""
+
+    Config: Any
+
+    def __init__(self, cfg: Any):
+        self.cfg = cfg
+
+    @abstractmethod
+    def step_post_backward(self, ctx: StepContext) -> None:
+        """Accumulates statistics and, on schedule, edits ``ctx.gaussians`` in place."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Statistics needed to resume exactly."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        del state
+
+
+DENSIFIERS: Registry[Densifier] = Registry("densifier", Densifier)

@@ -1,0 +1,22 @@
+"""GaussianAvatars' densifier: 3DGS ADC whose children inherit their parent's face, and
+which never removes the last Gaussian of a face."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from avatarkit.densifiers.adc import ADC
+from avatarkit.densifiers.base import DENSIFIERS
+
+
+@DENSIFIERS.register("binding_aware")
+class BindingAware(ADC):
+    # Children copy every attribute of their parent, the binding included (see ADC).
+
+    def protect(self, gaussians, drop: Tensor) -> Tensor:
+        binding = gaussians["binding"]  # [N]
+        faces = int(binding.max()) + 1
+        left = torch.bincount(binding[~drop], minlength=faces)  # [F]
+        orphaned = left[binding] == 0  # [N]: its face would lose every Gaussian
+        return drop & ~orphaned

@@ -1,0 +1,1 @@
+"""Training machinery: composes components, runs the loop, saves checkpoints."""

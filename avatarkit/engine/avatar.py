@@ -1,0 +1,148 @@
+"""An avatar: a body model, a deformer and the Gaussians it moves, rendered per frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from avatarkit.data.base import DATASETS, DatasetFormat, Frame
+from avatarkit.body_models import BODY_MODELS
+from avatarkit.deformers import DEFORMERS, Deformer
+from avatarkit.errors import AvatarkitError
+from avatarkit.gaussians import Gaussians, GaussianSet
+
+
+@dataclass
+class Render:
+    rgb: Tensor  # [H, W, 3]
+    alpha: Tensor  # [H, W, 1]
+    meta: dict[str, Any]
+    gaussians: Gaussians
+
+
+def body_args(params: dict[str, np.ndarray], dtype: torch.dtype) -> dict[str, Tensor]:
+    """Unbatched per-timestep body parameters to batch-1 tensors."""
+    return {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(1, -1) for k, v in params.items()}
+
+
+class Avatar(nn.Module):
+    """Everything needed to render the subject in any pose from any camera.
+
+    Args:
+        body: the body model.
+        deformer: attaches and poses the Gaussians.
+        gaussians: the trainable Gaussian set.
+        sh_degree: the largest SH degree the set stores.
+    """
+
+    def __init__(self, body: nn.Module, deformer: Deformer, gaussians: GaussianSet, sh_degree: int):
+        super().__init__()
+        self.body, self.deformer, self.gaussians = body, deformer, gaussians
+        self.sh_degree = sh_degree
+
+    def pose(self, params: dict[str, Tensor]) -> Gaussians:
+        """World-space Gaussians for batch-1 body parameters."""
+        return self.deformer(self.gaussians, self.body(**params))
+
+    def render(
+        self,
+        rasterizer,
+        gs: Gaussians,
+        frame: Frame,
+        background: Tensor,
+        sh_degree: int,
+        render_cfg: dict[str, Any],
+        image_scale: float = 1.0,
+    ) -> Render:
+        """Renders ``gs`` through the camera of ``frame``."""
+        K, w2c, W, H = scaled_camera(frame, image_scale)
+        colors, alphas, meta = rasterizer(
+            means=gs.means,
+            quats=gs.quats,
+            scales=gs.scales,
+            opacities=gs.opacities,
+            colors=gs.sh if gs.colors is None else gs.colors,
+            covars=gs.covars,
+            viewmats=torch.as_tensor(w2c)[None].to(gs.means),
+            Ks=torch.as_tensor(K)[None].to(gs.means),
+            width=W,
+            height=H,
+            sh_degree=sh_degree if gs.colors is None else None,
+            backgrounds=background[None].to(gs.means),
+            **render_cfg,
+        )
+        return Render(colors[0], alphas[0], meta, gs)
+
+
+def scaled_camera(frame: Frame, scale: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The frame's camera for images resized by ``scale`` (pixel-corner convention)."""
+    W, H = max(1, round(frame.width * scale)), max(1, round(frame.height * scale))
+    K = frame.K.astype(np.float32).copy()
+    K[0] *= W / frame.width
+    K[1] *= H / frame.height
+    return K, frame.w2c.astype(np.float32), W, H
+
+
+def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Deformer]:
+    """Dataset, body model and deformer of a run config (plain dicts)."""
+    data = DATASETS.build(cfg["data"])
+    data.validate()
+    body_cfg = dict(cfg["body_model"])
+    if not body_cfg.get("model_path"):
+        if data.body_model_path is None:
+            raise AvatarkitError(
+                f"body_model '{body_cfg['name']}' needs body_model.model_path: the dataset ships no model file"
+            )
+        body_cfg["model_path"] = str(data.body_model_path)
+    body = BODY_MODELS.build(body_cfg)
+    deformer = DEFORMERS.build(cfg["deformer"], body=body)
+    return data, body, deformer
+
+
+def camera_extent(frames: list[Frame]) -> float:
+    """3DGS's scene radius: 1.1 × the largest camera-centre distance from their mean."""
+    centres = np.stack([-f.w2c[:3, :3].T @ f.w2c[:3, 3] for f in frames])  # [C, 3]
+    return float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+
+
+@dataclass
+class LoadedRun:
+    cfg: dict[str, Any]
+    data: DatasetFormat
+    avatar: Avatar
+    rasterizer: Any
+    step: int
+
+
+def find_run(run: str, outputs: str = "outputs") -> Path:
+    """A run folder by path, or ``last``: the newest run under ``outputs``."""
+    if run == "last":
+        runs = sorted(Path(outputs).glob("**/config.yaml"), key=lambda p: p.stat().st_mtime)
+        if not runs:
+            raise AvatarkitError(f"run=last: no run under {Path(outputs).resolve()} (no config.yaml found)")
+        return runs[-1].parent
+    path = Path(run)
+    if not (path / "config.yaml").is_file():
+        raise AvatarkitError(f"{path}: not a run folder (expected {path / 'config.yaml'})")
+    return path
+
+
+def load_run(run_dir: Path) -> LoadedRun:
+    """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
+    import yaml
+
+    from avatarkit.engine import checkpoint
+    from avatarkit.rasterizers import RASTERIZERS
+
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    data, body, deformer = build_components(cfg)
+    state = checkpoint.load(checkpoint.latest(run_dir))
+    gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
+    deformer.load_state_dict(state["deformer"])
+    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
+    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"])

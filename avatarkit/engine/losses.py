@@ -1,0 +1,80 @@
+"""Photometric losses and the per-method regularisers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of every term; a zero weight skips the term."""
+
+    l1: float = 0.8
+    ssim: float = 0.2
+    xyz_local: float = 0.0  # GaussianAvatars: mean relu(|μ_local| - threshold)
+    xyz_local_threshold: float = 1.0
+    scale_local: float = 0.0  # GaussianAvatars: mean relu(exp(s_local) - threshold), visible only
+    scale_local_threshold: float = 0.6
+
+
+def _gaussian_window(size: int, sigma: float, dtype: torch.dtype) -> Tensor:
+    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]  # [1, 1, size, size]
+
+
+def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM with a Gaussian window (the 3DGS training loss's variant, zero padding).
+
+    Args:
+        a, b: images in 0..1. [H, W, C]
+
+    Returns:
+        Scalar mean SSIM.
+    """
+    x, y = a.permute(2, 0, 1)[:, None], b.permute(2, 0, 1)[:, None]  # [C, 1, H, W]
+    w = _gaussian_window(size, sigma, a.dtype).to(a.device)
+    mu_x, mu_y = F.conv2d(x, w, padding=size // 2), F.conv2d(y, w, padding=size // 2)
+    sxx = F.conv2d(x * x, w, padding=size // 2) - mu_x**2
+    syy = F.conv2d(y * y, w, padding=size // 2) - mu_y**2
+    sxy = F.conv2d(x * y, w, padding=size // 2) - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def psnr(a: Tensor, b: Tensor) -> Tensor:
+    mse = ((a - b) ** 2).mean()
+    return -10 * torch.log10(mse.clamp_min(1e-12))
+
+
+def photometric(cfg: LossConfig, pred: Tensor, gt: Tensor) -> dict[str, Tensor]:
+    """Weighted L1 and D-SSIM terms. pred, gt: [H, W, 3]"""
+    terms = {}
+    if cfg.l1:
+        terms["l1"] = cfg.l1 * (pred - gt).abs().mean()
+    if cfg.ssim:
+        terms["ssim"] = cfg.ssim * (1 - ssim(pred, gt))
+    return terms
+
+
+def local_regularisers(cfg: LossConfig, means: Tensor, log_scales: Tensor, visible: Tensor) -> dict[str, Tensor]:
+    """GaussianAvatars' position and scale terms on face-local parameters.
+
+    Args:
+        means: local offsets in units of the face scale. [N, 3]
+        log_scales: local log-scales. [N, 3]
+        visible: Gaussians seen in this render. [N] bool
+    """
+    terms = {}
+    if cfg.xyz_local:
+        terms["xyz_local"] = cfg.xyz_local * F.relu(means.norm(dim=-1) - cfg.xyz_local_threshold).mean()
+    if cfg.scale_local and visible.any():
+        s = F.relu(log_scales[visible].exp() - cfg.scale_local_threshold)  # [M, 3]
+        terms["scale_local"] = cfg.scale_local * s.norm(dim=-1).mean()
+    return terms

@@ -1,0 +1,216 @@
+"""The training loop shared by every method: sample a frame, pose, render, step, densify."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from avatarkit.data.images import write_rgba
+from avatarkit.densifiers import DENSIFIERS, StepContext
+from avatarkit.engine import checkpoint
+from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent
+from avatarkit.engine.losses import LossConfig, local_regularisers, photometric, psnr
+from avatarkit.engine.schedule import PaperSchedule, exponential_lr
+from avatarkit.gaussians import GaussianSet
+from avatarkit.rasterizers import RASTERIZERS
+from avatarkit.errors import AvatarkitError
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    iterations: int | None = None  # None: the paper's schedule length
+    sh_degree: int = 3
+    image_scale: float = 1.0
+    log_every: int = 50
+    preview_every: int = 500
+    checkpoint_every: int = 1000
+    random_background: bool = False  # GART draws one per step; others use the dataset's
+
+
+@dataclass(frozen=True)
+class LearningRates:
+    means: float = 1.6e-4
+    means_final: float = 1.6e-6
+    means_scale_by_extent: bool = True  # 3DGS multiplies position lrs by the scene radius
+    quats: float = 1e-3
+    scales: float = 5e-3
+    opacities: float = 0.05
+    sh_dc: float = 2.5e-3
+    sh_rest: float = 1.25e-4
+    eps: float = 1e-15
+    extra: dict[str, float] = field(default_factory=dict)  # deformer networks, by parameter prefix
+
+
+def config_hash(cfg: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Trainer:
+    """Trains one avatar from a resolved run config (plain dicts, as the CLI hands it over).
+
+    Args:
+        cfg: the run config: ``data``, ``body_model``, ``deformer``, ``densifier``,
+            ``rasterizer``, ``train``, ``schedule``, ``lr``, ``loss``, ``render``, ``seed``.
+        run_dir: where checkpoints, the metrics log and previews go.
+    """
+
+    def __init__(self, cfg: dict[str, Any], run_dir: Path):
+        self.cfg, self.run_dir = cfg, run_dir
+        self.settings = TrainSettings(**cfg["train"])
+        self.lrs = LearningRates(**cfg["lr"])
+        self.loss_cfg = LossConfig(**cfg["loss"])
+        self.schedule = PaperSchedule(**cfg["schedule"]).scaled(self.settings.iterations)
+        torch.manual_seed(cfg["seed"])
+        self.rng = torch.Generator().manual_seed(cfg["seed"])
+
+        self.data, body, deformer = build_components(cfg)
+        self.frames = self.data.frames("train")
+        if not self.frames:
+            raise AvatarkitError("the dataset's train split is empty")
+        self.extent = camera_extent(self.frames)
+        self.densifier = DENSIFIERS.build(cfg["densifier"])
+        self.rasterizer = RASTERIZERS.build(cfg["rasterizer"])
+        self.render_cfg = dict(cfg["render"])
+        self.background = torch.tensor(self.data.background, dtype=torch.float32)
+
+        rest = body(**body_args(self.data.body_params(self.frames[0].timestep), torch.float32))
+        params, attrs = deformer.initial(rest, self.settings.sh_degree)
+        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
+        self.optimizer = self._make_optimizer()
+        self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
+        self.step = 0
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        lr = self.lrs
+        scale = self.extent if lr.means_scale_by_extent else 1.0
+        rates = {"means": lr.means * scale, "quats": lr.quats, "scales": lr.scales, "opacities": lr.opacities,
+                 "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest}  # fmt: skip
+        opt = self.avatar.gaussians.make_optimizer(rates, eps=lr.eps)
+        for name, p in self.avatar.deformer.named_parameters():
+            prefix = next((k for k in lr.extra if name.startswith(k)), None)
+            if prefix is None:
+                raise AvatarkitError(f"no learning rate for deformer parameter '{name}' (set lr.extra.<prefix>)")
+            opt.add_param_group({"params": [p], "lr": lr.extra[prefix], "name": f"deformer.{name}"})
+        return opt
+
+    def _update_lr(self) -> None:
+        lr = self.lrs
+        scale = self.extent if lr.means_scale_by_extent else 1.0
+        rate = exponential_lr(self.step, self.schedule.iterations, lr.means * scale, lr.means_final * scale)
+        self.avatar.gaussians.set_lr("means", rate)
+
+    def train_step(self) -> dict[str, float]:
+        frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
+        rgb, _ = self.data.load(frame)
+        gt = torch.from_numpy(np.ascontiguousarray(rgb))
+        if self.settings.image_scale != 1.0:
+            gt = _resize(gt, self.settings.image_scale)
+        self._update_lr()
+        sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
+        gs = self.avatar.pose(self.body_params[frame.timestep])
+        out = self.avatar.render(self.rasterizer, gs, frame, self.background, sh_degree, self.render_cfg,
+                                 self.settings.image_scale)  # fmt: skip
+        out.meta["means2d"].retain_grad()
+        terms = photometric(self.loss_cfg, out.rgb, gt)
+        g = self.avatar.gaussians
+        visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
+        terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
+        loss = sum(terms.values())
+        loss.backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        self.densifier.step_post_backward(
+            StepContext(step=self.step, gaussians=g, means2d=out.meta["means2d"], radii=out.meta["radii"],
+                        world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
+                        width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
+                        schedule=self.schedule.densify)  # fmt: skip
+        )
+        with torch.no_grad():
+            stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
+        stats |= {k: float(v) for k, v in terms.items()}
+        return stats
+
+    def fit(self) -> dict[str, float]:
+        """Runs to the end of the schedule; returns the last logged stats (train PSNR, ...)."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        log = (self.run_dir / "metrics.jsonl").open("a")
+        total = self.schedule.iterations
+        start = time.perf_counter()
+        last: dict[str, float] = {}
+        window: list[dict[str, float]] = []
+        with tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar:
+            while self.step < total:
+                stats = self.train_step()
+                window.append(stats)
+                bar.update(1)
+                if self.step % self.settings.log_every == 0 or self.step == total:
+                    last = {k: float(np.mean([w[k] for w in window])) for k in stats}
+                    last |= {"step": self.step, "n": len(self.avatar.gaussians),
+                             "elapsed_s": time.perf_counter() - start}  # fmt: skip
+                    window.clear()
+                    log.write(json.dumps(last) + "\n")
+                    log.flush()
+                    bar.set_postfix(loss=f"{last['loss']:.4f}", psnr=f"{last['psnr']:.2f}", n=len(self.avatar.gaussians))
+                if self.settings.preview_every and self.step % self.settings.preview_every == 0:
+                    self.preview()
+                if self.step % self.settings.checkpoint_every == 0 or self.step == total:
+                    self.save()
+        log.close()
+        return last
+
+    def preview(self) -> Path:
+        """Writes ground truth beside the render of a fixed train frame."""
+        frame = self.frames[0]
+        with torch.no_grad():
+            gs = self.avatar.pose(self.body_params[frame.timestep])
+            out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
+                                     self.render_cfg, self.settings.image_scale)  # fmt: skip
+        gt = torch.from_numpy(np.ascontiguousarray(self.data.load(frame)[0]))
+        if self.settings.image_scale != 1.0:
+            gt = _resize(gt, self.settings.image_scale)
+        path = self.run_dir / "previews" / f"step-{self.step:07d}.png"
+        side = torch.cat([gt, out.rgb.clamp(0, 1)], dim=1)  # [H, 2W, 3]
+        write_rgba(path, torch.cat([side, torch.ones_like(side[..., :1])], -1).numpy())
+        return path
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": "avatarkit-checkpoint-1",
+            "step": self.step,
+            "config_hash": config_hash(self.cfg),
+            "gaussians": {
+                "params": {k: v.detach() for k, v in self.avatar.gaussians.params.items()},
+                "attrs": self.avatar.gaussians.attrs,
+            },
+            "deformer": self.avatar.deformer.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "densifier": self.densifier.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()},
+            "sh_degree": self.settings.sh_degree,
+        }
+
+    def save(self) -> Path:
+        path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
+        checkpoint.save(path, self.state())
+        return path
+
+
+def _resize(img: torch.Tensor, scale: float) -> torch.Tensor:
+    """Area-resizes an [H, W, 3] image."""
+    H, W = img.shape[:2]
+    size = (max(1, round(H * scale)), max(1, round(W * scale)))
+    return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
+
+
+def _covar_scales(covars: torch.Tensor) -> torch.Tensor:
+    """Square roots of the eigenvalues of 3D covariances, as world scales. [N, 3]"""
+    return torch.linalg.eigvalsh(covars.detach()).clamp_min(0).sqrt()

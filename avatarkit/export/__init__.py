@@ -1,0 +1,1 @@
+"""Writers of trained avatars in the formats that viewers read."""

@@ -1,0 +1,122 @@
+"""Gaussians: the trainable set (parameters + per-Gaussian attributes + optimiser state) and
+the world-space batch that a rasterizer renders."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import torch
+from torch import Tensor, nn
+
+#: Degree-0 real spherical harmonic, Y_0^0; rgb = 0.5 + SH_C0 · f_dc.
+SH_C0 = 0.28209479177387814
+
+
+def rgb_to_sh(rgb: Tensor) -> Tensor:
+    return (rgb - 0.5) / SH_C0
+
+
+def inverse_sigmoid(x: Tensor) -> Tensor:
+    return torch.log(x / (1 - x))
+
+
+@dataclass
+class Gaussians:
+    """World-space Gaussians of one frame, activated, as a rasterizer takes them.
+
+    Either ``quats`` + ``scales`` or ``covars`` describe the shape; either ``sh`` (with
+    ``sh_degree``) or ``colors`` the appearance.
+    """
+
+    means: Tensor  # [N, 3]
+    opacities: Tensor  # [N]
+    quats: Tensor | None = None  # [N, 4] wxyz
+    scales: Tensor | None = None  # [N, 3] linear
+    covars: Tensor | None = None  # [N, 3, 3]
+    sh: Tensor | None = None  # [N, K, 3]
+    colors: Tensor | None = None  # [N, 3]
+
+
+class GaussianSet(nn.Module):
+    """The per-Gaussian state a method trains: named parameters and non-trainable attributes.
+
+    Every tensor's first dimension is the Gaussian index. Densifiers grow and shrink the set
+    through :meth:`append`, :meth:`keep` and :meth:`replace`, which edit the parameters, the
+    attributes and the Adam moments together so they stay aligned.
+
+    Args:
+        params: trainable tensors by name, e.g. ``means`` [N, 3], ``quats`` [N, 4],
+            ``scales`` [N, 3] (log), ``opacities`` [N, 1] (logit), ``sh_dc`` [N, 1, 3],
+            ``sh_rest`` [N, K-1, 3].
+        attrs: per-Gaussian non-trainable tensors, e.g. ``binding`` [N] (parent face).
+    """
+
+    def __init__(self, params: dict[str, Tensor], attrs: dict[str, Tensor] | None = None):
+        super().__init__()
+        self.params = nn.ParameterDict({k: nn.Parameter(v.detach().clone()) for k, v in params.items()})
+        self.attrs: dict[str, Tensor] = {k: v.detach().clone() for k, v in (attrs or {}).items()}
+        sizes = {k: v.shape[0] for k, v in [*self.params.items(), *self.attrs.items()]}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"per-Gaussian tensors disagree on N: {sizes}")
+        self.optimizer: torch.optim.Adam | None = None
+
+    def __len__(self) -> int:
+        return next(iter(self.params.values())).shape[0]
+
+    def __getitem__(self, name: str) -> Tensor:
+        return self.params[name] if name in self.params else self.attrs[name]
+
+    def make_optimizer(self, lrs: dict[str, float], eps: float = 1e-15) -> torch.optim.Adam:
+        """One Adam parameter group per tensor, named, so its lr and state can be found."""
+        missing = sorted(set(self.params) - set(lrs))
+        if missing:
+            raise ValueError(f"no learning rate for Gaussian parameter(s) {missing}")
+        groups = [{"params": [p], "lr": lrs[k], "name": k} for k, p in self.params.items()]
+        self.optimizer = torch.optim.Adam(groups, lr=0.0, eps=eps)
+        return self.optimizer
+
+    def _swap(self, name: str, value: Tensor, moments) -> None:
+        """Replaces parameter ``name`` by ``value``; ``moments(old) -> new`` maps its Adam moments."""
+        old = self.params[name]
+        new = nn.Parameter(value)
+        if self.optimizer is not None:
+            group = next(g for g in self.optimizer.param_groups if g["name"] == name)
+            state = self.optimizer.state.pop(old, None)
+            group["params"][0] = new
+            if state:
+                for key in ("exp_avg", "exp_avg_sq"):
+                    state[key] = moments(state[key])
+                self.optimizer.state[new] = state
+        self.params[name] = new
+
+    def extend(self, new: dict[str, Tensor]) -> None:
+        """Adds Gaussians; ``new`` holds every parameter and attribute. Their Adam moments start at 0.
+
+        Args:
+            new: per-Gaussian tensors of M newcomers, by name. [M, ...]
+        """
+        expected = set(self.params) | set(self.attrs)
+        if set(new) != expected:
+            raise ValueError(f"extend needs {sorted(expected)}, got {sorted(new)}")
+        for name, old in list(self.params.items()):
+            extra = new[name].to(old)
+            pad = lambda m, e=extra: torch.cat([m, torch.zeros_like(e)], 0)  # noqa: E731
+            self._swap(name, torch.cat([old.detach(), extra], 0), pad)
+        self.attrs = {k: torch.cat([v, new[k].to(v)], 0) for k, v in self.attrs.items()}
+
+    def keep(self, mask: Tensor) -> None:
+        """Keeps the Gaussians where ``mask`` is true, in order. [N] bool"""
+        for name, old in list(self.params.items()):
+            self._swap(name, old.detach()[mask], lambda m: m[mask])
+        self.attrs = {k: v[mask] for k, v in self.attrs.items()}
+
+    def reset(self, name: str, value: Tensor) -> None:
+        """Overwrites parameter ``name`` (e.g. the opacity reset) and zeroes its moments."""
+        self._swap(name, value.detach().clone(), torch.zeros_like)
+
+    def tensors(self) -> dict[str, Tensor]:
+        """Every per-Gaussian tensor, detached, by name (parameters and attributes)."""
+        return {**{k: v.detach() for k, v in self.params.items()}, **self.attrs}
+
+    def set_lr(self, name: str, lr: float) -> None:
+        assert self.optimizer is not None
+        next(g for g in self.optimizer.param_groups if g["name"] == name)["lr"] = lr
