@@ -1,0 +1,144 @@
+"""Writes model files in the official SMPL and FLAME layouts, for tests and synthetic subjects.
+
+Layout (keys, dtypes, shapes) as in the official files:
+
+========================  ==================  ==================================================
+key                       dtype               shape / content
+========================  ==================  ==================================================
+``v_template``            float64             [V, 3]
+``f``                     uint32              [F, 3]
+``shapedirs``             float64 (chumpy)    [V, 3, C]; FLAME: 300 shape then 100 expression
+``posedirs``              float64             [V, 3, 9·(J-1)]
+``J_regressor``           float64 (csc)       [J, V] (scipy sparse in pickles, dense in npz)
+``J``                     float64             [J, 3] rest joints
+``weights``               float64             [V, J]
+``kintree_table``         int64               [2, J]; row 0 parents (root 4294967295), row 1 ids
+``bs_style``/``bs_type``  str                 ``lbs`` / ``lrotmin``
+========================  ==================  ==================================================
+
+Pickles are protocol 2 with the class names of the Python-2 originals (``chumpy.ch.Ch``
+holding ``shapedirs``, ``scipy.sparse.csc.csc_matrix``, ``numpy.core.multiarray``) and
+byte strings as Python-2 ``str``, so they exercise the same loading path; no chumpy is
+needed to write or read them. ``.npz`` files hold the same keys as plain arrays.
+
+Extra keys: ``avatarkit_regions`` (int32 per vertex, labels in ``regions.REGIONS``) and,
+for FLAME, ``avatarkit_num_betas`` (how many ``shapedirs`` components are shape).
+
+Variants: ``procedural`` (seeded synthetic meshes, built in about a second) and ``anny``
+(derived from the Anny body model, see ``anny_files.py``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+
+from avatarkit.body_models.flame import SHAPE_SPLIT_KEY
+from avatarkit.body_models.pickles import Ch, dump_pickle
+from avatarkit.body_models.regions import REGIONS_KEY
+from avatarkit.errors import AvatarkitError
+from avatarkit.paths import cache_dir
+
+#: Bumped whenever generated geometry changes, so cached files are rebuilt.
+GENERATOR_VERSION = 1
+FLAME_PARENTS = [-1, 0, 1, 1, 1]
+SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+_ROOT_PARENT = 4294967295  # how the official files mark the root's parent (uint32 max)
+
+
+def pack(arrays: dict[str, np.ndarray], parents: list[int], fmt: str) -> dict[str, Any]:
+    """Puts generated arrays into the official key layout.
+
+    Args:
+        arrays: ``v_template``, ``f``, ``shapedirs``, ``posedirs``, ``J_regressor``
+            (dense), ``weights`` and any extra ``avatarkit_*`` keys.
+        parents: parent of each joint, -1 for the root.
+        fmt: ``pkl`` (chumpy ``shapedirs``, sparse regressor) or ``npz`` (plain arrays).
+    """
+    kintree = np.array([[_ROOT_PARENT] + parents[1:], list(range(len(parents)))], dtype=np.int64)
+    regressor = np.asarray(arrays["J_regressor"], dtype=np.float64)
+    v_template = np.asarray(arrays["v_template"], dtype=np.float64)
+    shapedirs = np.ascontiguousarray(arrays["shapedirs"], dtype=np.float64)
+    out: dict[str, Any] = {
+        "v_template": v_template,
+        "f": np.asarray(arrays["f"], dtype=np.uint32),
+        "shapedirs": Ch(shapedirs) if fmt == "pkl" else shapedirs,
+        "posedirs": np.ascontiguousarray(arrays["posedirs"], dtype=np.float64),
+        "J_regressor": scipy.sparse.csc_matrix(regressor) if fmt == "pkl" else regressor,
+        "J": regressor @ v_template,
+        "weights": np.asarray(arrays["weights"], dtype=np.float64),
+        "kintree_table": kintree,
+        "bs_style": "lbs" if fmt == "pkl" else np.array("lbs"),
+        "bs_type": "lrotmin" if fmt == "pkl" else np.array("lrotmin"),
+    }
+    for key, value in arrays.items():
+        if key.startswith("avatarkit_"):
+            out[key] = np.asarray(value)
+    return out
+
+
+def save(data: dict[str, Any], path: Path, fmt: str) -> Path:
+    """Writes packed arrays atomically (readers never see a half-written file)."""
+    if fmt not in ("pkl", "npz"):
+        raise AvatarkitError(f"model file format must be 'pkl' or 'npz', got {fmt!r}")
+    if path.suffix != f".{fmt}":
+        raise AvatarkitError(f"{path}: a {fmt} model file must end in .{fmt}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=f".{fmt}")
+    os.close(fd)
+    try:
+        if fmt == "pkl":
+            dump_pickle(data, Path(tmp))
+        else:
+            np.savez(tmp, **data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def _target(path: str | os.PathLike, default_name: str, fmt: str) -> Path:
+    path = Path(path)
+    return path / f"{default_name}.{fmt}" if path.is_dir() else path
+
+
+def write_flame(
+    path: str | os.PathLike,
+    variant: str = "procedural",
+    fmt: str = "pkl",
+    num_betas: int = 300,
+    num_expression: int = 100,
+    seed: int = 0,
+) -> Path:
+    """Writes a FLAME-layout model file.
+
+    Args:
+        path: the file (``.pkl``/``.npz``) or an existing folder (``generic_model.<fmt>`` in it).
+        variant: ``procedural`` or ``anny``.
+        fmt: ``pkl`` or ``npz``.
+        num_betas: shape components; 300 with expressions keeps smplx's FLAME layout.
+        num_expression: expression components.
+        seed: random seed of the synthetic blendshapes.
+
+    Returns:
+        The written file.
+    """
+    if variant == "procedural":
+        from avatarkit.body_models.procedural import flame_arrays
+
+        arrays = flame_arrays(num_betas, num_expression, seed)
+    elif variant == "anny":
+        from avatarkit.body_models.anny_files import flame_arrays_from_anny
+
+        arrays = flame_arrays_from_anny(num_betas, num_expression, seed)
+    else:
+        raise AvatarkitError(f"unknown model file variant {variant!r}; use 'procedural' or 'anny'")
+    arrays[SHAPE_SPLIT_KEY] = np.array(num_betas, dtype=np.int64)
+    arrays[REGIONS_KEY] = np.asarray(arrays[REGIONS_KEY], dtype=np.int32)
+    return save(pack(arrays, FLAME_PARENTS, fmt), _target(path, "generic_model", fmt), fmt)

@@ -1,0 +1,91 @@
+"""Finding, loading and checking SMPL/FLAME model files (``.pkl`` or ``.npz``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.sparse
+
+from avatarkit.body_models.pickles import load_pickle
+from avatarkit.errors import AvatarkitError
+
+#: Keys every SMPL-layout file holds, with their shapes. Letters are sizes that the file
+#: chooses (V vertices, F faces, C blendshapes) or that the model fixes (J joints,
+#: P = 9·(J-1) pose-corrective features).
+REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
+    "v_template": ("V", "3"),
+    "f": ("F", "3"),
+    "shapedirs": ("V", "3", "C"),
+    "posedirs": ("V", "3", "P"),
+    "J_regressor": ("J", "V"),
+    "weights": ("V", "J"),
+    "kintree_table": ("2", "J"),
+}
+
+
+def resolve(model_path: str, kind: str, candidates: Sequence[str]) -> Path:
+    """The model file that ``model_path`` names: the file itself or one inside a folder.
+
+    Args:
+        model_path: a ``.pkl``/``.npz`` file or a folder holding one of ``candidates``.
+        kind: model name, for messages.
+        candidates: file names to try inside a folder, best first.
+    """
+    if not model_path:
+        raise AvatarkitError(f"{kind}: no model_path given (a .pkl/.npz model file or a folder holding one)")
+    path = Path(model_path).expanduser()
+    if path.is_dir():
+        for name in candidates:
+            if (path / name).is_file():
+                return path / name
+        raise AvatarkitError(f"{path}: no {kind} model file in this folder; looked for {', '.join(candidates)}")
+    if not path.is_file():
+        raise AvatarkitError(f"{path}: {kind} model file not found")
+    return path
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                return {key: npz[key] for key in npz.files}
+        except ValueError as exc:  # object arrays need pickle, which is refused
+            raise AvatarkitError(f"{path}: unreadable npz model file ({exc})") from exc
+    if path.suffix == ".pkl":
+        return load_pickle(path)
+    raise AvatarkitError(f"{path}: model files must end in .pkl or .npz")
+
+
+def load_model_file(path: Path, num_joints: int) -> dict[str, Any]:
+    """Loads an SMPL-layout model file as plain arrays and checks every key's shape.
+
+    Args:
+        path: the ``.pkl`` or ``.npz`` file.
+        num_joints: joints the model has (24 for SMPL, 5 for FLAME).
+
+    Returns:
+        The file's arrays; ``J_regressor`` dense, float arrays float64.
+    """
+    data = _read(path)
+    missing = [key for key in REQUIRED_KEYS if key not in data]
+    if missing:
+        raise AvatarkitError(f"{path}: missing key(s) {missing}; found {sorted(data)}")
+    for key, value in list(data.items()):
+        if scipy.sparse.issparse(value):
+            data[key] = value.toarray()
+    sizes = {"J": num_joints, "P": 9 * (num_joints - 1), "3": 3, "2": 2}
+    for key, dims in REQUIRED_KEYS.items():
+        value = np.asarray(data[key])
+        found = tuple(value.shape)
+        expected = []
+        for dim, size in zip(dims, found + (None,) * len(dims)):
+            if dim not in sizes and size is not None:
+                sizes[dim] = size  # the first key that has this dimension fixes it
+            expected.append(sizes.get(dim, dim))
+        if len(found) != len(dims) or any(e != f for e, f in zip(expected, found)):
+            shown = "[" + ", ".join(str(e) for e in expected) + "]"
+            raise AvatarkitError(f"{path}: key '{key}' must have shape {shown}, found {list(found)}")
+        data[key] = value.astype(np.float64) if value.dtype.kind == "f" else value
+    return data

@@ -1,0 +1,167 @@
+"""Reading and writing SMPL/FLAME pickles without chumpy and without running code.
+
+Official model pickles are Python-2 pickles of dicts holding numpy arrays, a scipy sparse
+``J_regressor`` and chumpy ``Ch`` objects (the array sits in their state under ``x``).
+Unpickling resolves every class through ``find_class``; here that admits only the numpy,
+scipy and chumpy names such files contain, maps chumpy to data-only stand-ins, and
+refuses everything else before it can be called, so a crafted file cannot run code.
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+
+from avatarkit.errors import AvatarkitError
+
+try:  # numpy >= 2 moved the module; files name the old one
+    from numpy._core import multiarray as _multiarray
+except ImportError:  # pragma: no cover - numpy 1.x
+    from numpy.core import multiarray as _multiarray  # type: ignore[no-redef]
+
+
+class ChumpyData:
+    """Data-only stand-in for every chumpy class: keeps the pickled state, runs nothing."""
+
+    def __setstate__(self, state: Any) -> None:
+        self.state = state
+
+    def value(self) -> Any:
+        """The array a leaf chumpy object holds, or None for a computed expression."""
+        state = self.state if isinstance(getattr(self, "state", None), dict) else {}
+        return state.get("x")
+
+
+class Ch(ChumpyData):
+    """What the writer pickles in place of ``chumpy.ch.Ch``: an array under ``x``."""
+
+    def __init__(self, x: np.ndarray):
+        self.x = x
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"x": self.x}
+
+
+_NUMPY_NAMES = {
+    ("numpy.core.multiarray", "_reconstruct"): _multiarray._reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): _multiarray._reconstruct,
+    ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
+    ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+}
+_SPARSE_MODULES = ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse.csr", "scipy.sparse._csr",
+                   "scipy.sparse.coo", "scipy.sparse._coo", "scipy.sparse._arrays")  # fmt: skip
+_SPARSE_NAMES = {"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"}
+# Python 2 pickles name builtins and copyreg by their old module names.
+_PLAIN_NAMES = {
+    ("copy_reg", "_reconstructor"), ("copyreg", "_reconstructor"),
+    ("__builtin__", "object"), ("builtins", "object"),
+}  # fmt: skip
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only the classes SMPL/FLAME model files need.
+
+    Args:
+        file: the open binary file.
+        path: the file's path, for messages.
+    """
+
+    def __init__(self, file: Any, path: Path):
+        super().__init__(file, encoding="latin1")
+        self.path = path
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _NUMPY_NAMES:
+            return _NUMPY_NAMES[(module, name)]
+        if module in _SPARSE_MODULES and name in _SPARSE_NAMES:
+            return getattr(scipy.sparse, name)
+        if (module, name) in _PLAIN_NAMES:
+            return super().find_class(module, name)
+        if module == "chumpy" or module.startswith("chumpy."):
+            return ChumpyData
+        raise AvatarkitError(
+            f"{self.path}: refused to load class {module}.{name}: model pickles may only hold "
+            "numpy arrays, scipy sparse matrices and chumpy arrays"
+        )
+
+
+def load_pickle(path: Path) -> dict[str, Any]:
+    """Safely loads a model pickle into plain numpy arrays and scipy sparse matrices.
+
+    Args:
+        path: the ``.pkl`` file.
+
+    Returns:
+        The file's dict, chumpy objects replaced by the arrays they hold.
+    """
+    with open(path, "rb") as f:
+        try:
+            data = SafeUnpickler(f, path).load()
+        except AvatarkitError:
+            raise
+        except Exception as exc:
+            raise AvatarkitError(f"{path}: not a readable model pickle ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(data, dict):
+        raise AvatarkitError(f"{path}: expected a pickled dict of arrays, found {type(data).__name__}")
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, ChumpyData):
+            value = value.value()
+            if value is None:
+                raise AvatarkitError(f"{path}: key '{key}' is a chumpy expression without a stored array")
+        out[key] = value
+    return out
+
+
+class _LegacyPickler(pickle._Pickler):  # type: ignore[name-defined]
+    """Pickles like Python 2 did: old module names, byte and text strings as ``str``."""
+
+    _LEGACY = {
+        Ch: ("chumpy.ch", "Ch"),
+        _multiarray._reconstruct: ("numpy.core.multiarray", "_reconstruct"),
+        scipy.sparse.csc_matrix: ("scipy.sparse.csc", "csc_matrix"),
+    }
+    dispatch = dict(pickle._Pickler.dispatch)  # type: ignore[attr-defined]
+
+    def save_global(self, obj: Any, name: Any = None) -> None:
+        legacy = self._LEGACY.get(obj)
+        if legacy is None:
+            super().save_global(obj, name)
+            return
+        module, qualname = legacy
+        self.write(pickle.GLOBAL + f"{module}\n{qualname}\n".encode("ascii"))
+        self.memoize(obj)
+
+    def save_py2_str(self, obj: bytes | str) -> None:
+        if isinstance(obj, str) and not obj.isascii():
+            super().save_str(obj)
+            return
+        data = obj if isinstance(obj, bytes) else obj.encode("ascii")
+        if len(data) < 256:
+            self.write(pickle.SHORT_BINSTRING + bytes([len(data)]) + data)
+        else:
+            self.write(pickle.BINSTRING + struct.pack("<i", len(data)) + data)
+        self.memoize(obj)
+
+    dispatch[bytes] = save_py2_str
+    dispatch[str] = save_py2_str
+
+
+def dump_pickle(data: dict[str, Any], path: Path) -> None:
+    """Writes ``data`` as a protocol-2 pickle with official-file class names.
+
+    Args:
+        data: arrays, sparse matrices and ``Ch`` objects by key.
+        path: destination.
+    """
+    buffer = io.BytesIO()
+    _LegacyPickler(buffer, protocol=2).dump(data)
+    Path(path).write_bytes(buffer.getvalue())
