@@ -21,6 +21,10 @@ holding ``shapedirs``, ``scipy.sparse.csc.csc_matrix``, ``numpy.core.multiarray`
 byte strings as Python-2 ``str``, so they exercise the same loading path; no chumpy is
 needed to write or read them. ``.npz`` files hold the same keys as plain arrays.
 
+Float arrays are float64 holding float32-representable values: smplx rounds every array
+through float32 when it loads a file, so only such values let a float64 comparison with
+smplx reach 1e-10 (official files do not have this property).
+
 Extra keys: ``avatarkit_regions`` (int32 per vertex, labels in ``regions.REGIONS``) and,
 for FLAME, ``avatarkit_num_betas`` (how many ``shapedirs`` components are shape).
 
@@ -51,6 +55,10 @@ SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17
 _ROOT_PARENT = 4294967295  # how the official files mark the root's parent (uint32 max)
 
 
+def _f64(array: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=np.float32).astype(np.float64)
+
+
 def pack(arrays: dict[str, np.ndarray], parents: list[int], fmt: str) -> dict[str, Any]:
     """Puts generated arrays into the official key layout.
 
@@ -61,17 +69,17 @@ def pack(arrays: dict[str, np.ndarray], parents: list[int], fmt: str) -> dict[st
         fmt: ``pkl`` (chumpy ``shapedirs``, sparse regressor) or ``npz`` (plain arrays).
     """
     kintree = np.array([[_ROOT_PARENT] + parents[1:], list(range(len(parents)))], dtype=np.int64)
-    regressor = np.asarray(arrays["J_regressor"], dtype=np.float64)
-    v_template = np.asarray(arrays["v_template"], dtype=np.float64)
-    shapedirs = np.ascontiguousarray(arrays["shapedirs"], dtype=np.float64)
+    regressor = _f64(arrays["J_regressor"])
+    v_template = _f64(arrays["v_template"])
+    shapedirs = _f64(arrays["shapedirs"])
     out: dict[str, Any] = {
         "v_template": v_template,
         "f": np.asarray(arrays["f"], dtype=np.uint32),
         "shapedirs": Ch(shapedirs) if fmt == "pkl" else shapedirs,
-        "posedirs": np.ascontiguousarray(arrays["posedirs"], dtype=np.float64),
+        "posedirs": _f64(arrays["posedirs"]),
         "J_regressor": scipy.sparse.csc_matrix(regressor) if fmt == "pkl" else regressor,
         "J": regressor @ v_template,
-        "weights": np.asarray(arrays["weights"], dtype=np.float64),
+        "weights": _f64(arrays["weights"]),
         "kintree_table": kintree,
         "bs_style": "lbs" if fmt == "pkl" else np.array("lbs"),
         "bs_type": "lrotmin" if fmt == "pkl" else np.array("lrotmin"),
