@@ -1,0 +1,10 @@
+"""Differentiable Gaussian rasterizers behind one gsplat-compatible ``rasterize`` call.
+
+Backends: ``torch`` (readable PyTorch reference), ``cpu`` (numba, the default without
+CUDA) and ``gsplat`` (CUDA, optional extra ``avatarkit[cuda]``).
+"""
+
+from avatarkit.rasterizers import torch_backend  # noqa: F401  (registers "torch")
+from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, default_backend, rasterize
+
+__all__ = ["RASTERIZERS", "Rasterizer", "default_backend", "rasterize"]
