@@ -6,7 +6,7 @@ defaults:
   - body_model: flame
   - deformer: triangle_binding
   - densifier: adc
-  - rasterizer: cpu
+  - rasterizer: torch
   - method: gaussianavatars
   - debug: null
 

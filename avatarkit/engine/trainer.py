@@ -110,7 +110,7 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
         rgb, _ = self.data.load(frame)
-        gt = torch.from_numpy(np.ascontiguousarray(rgb))
+        gt = torch.from_numpy(np.array(rgb))  # the cached array is read-only
         if self.settings.image_scale != 1.0:
             gt = _resize(gt, self.settings.image_scale)
         self._update_lr()
@@ -136,7 +136,7 @@ class Trainer:
         )
         with torch.no_grad():
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
-        stats |= {k: float(v) for k, v in terms.items()}
+        stats |= {k: float(v.detach()) for k, v in terms.items()}
         return stats
 
     def fit(self) -> dict[str, float]:
@@ -174,7 +174,7 @@ class Trainer:
             gs = self.avatar.pose(self.body_params[frame.timestep])
             out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
                                      self.render_cfg, self.settings.image_scale)  # fmt: skip
-        gt = torch.from_numpy(np.ascontiguousarray(self.data.load(frame)[0]))
+        gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
         if self.settings.image_scale != 1.0:
             gt = _resize(gt, self.settings.image_scale)
         path = self.run_dir / "previews" / f"step-{self.step:07d}.png"

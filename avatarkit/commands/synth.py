@@ -1,0 +1,13 @@
+"""``avatarkit synth kind=head|body out=DIR``: write a synthetic subject to disk."""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+from avatarkit.data.synth import synth_main
+
+
+@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="synth")
+def main(cfg: DictConfig) -> None:
+    synth_main(cfg.kind, cfg.out, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant)

@@ -1,0 +1,15 @@
+# avatarkit synth kind=head|body out=DIR: writes a synthetic subject (nersemble layout).
+kind: head
+out: null              # null: into the cache folder the `synth` data format reads
+seed: 0
+resolution: 128
+n_cameras: null
+n_frames: null
+variant: default       # default (Anny-derived model where installed) | procedural
+defaults:
+  - _self_
+  - override hydra/job_logging: disabled
+hydra:
+  run:
+    dir: .
+  output_subdir: null
