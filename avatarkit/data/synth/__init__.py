@@ -1,0 +1,48 @@
+"""Synthetic subjects: body models posed, textured and rendered by a mesh rasterizer.
+
+``make_subject`` writes one in the nersemble layout; the ``synth`` dataset format
+makes one into the cache on first use. ``synth_main`` backs ``avatarkit synth``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from avatarkit.data.synth.format import SynthFormat, SynthSpec, cached_subject
+from avatarkit.data.synth.subject import make_subject
+
+
+def synth_main(
+    kind: str = "head",
+    out: str | Path | None = None,
+    seed: int = 0,
+    resolution: int = 128,
+    n_cameras: int | None = None,
+    n_frames: int | None = None,
+    variant: str = "default",
+) -> Path:
+    """Generates a subject into ``out`` (or into the cache when None) and says where.
+
+    Args:
+        kind: "head" or "body".
+        out: target folder; None uses the cache folder the ``synth`` format reads.
+        seed: makes shape, motion and appearance.
+        resolution: image width and height.
+        n_cameras: cameras in the ring (None: per-kind default).
+        n_frames: timesteps (None: 32).
+        variant: "default" or "procedural" body model.
+
+    Returns:
+        The subject folder.
+    """
+    start = time.perf_counter()
+    if out is None:
+        path = cached_subject(SynthSpec(kind, seed, resolution, n_cameras, n_frames, variant))
+    else:
+        path = make_subject(out, kind, seed, resolution, n_cameras, n_frames, variant)
+    print(f"synthetic {kind} subject in {path} ({time.perf_counter() - start:.1f} s)")
+    return path
+
+
+__all__ = ["SynthFormat", "SynthSpec", "cached_subject", "make_subject", "synth_main"]

@@ -1,0 +1,118 @@
+"""The ``synth`` dataset format: a synthetic subject made on first use, then cached."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from avatarkit.data.base import DATASETS
+from avatarkit.data.nersemble import NersembleFormat
+from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, make_subject
+from avatarkit.errors import AvatarkitError
+from avatarkit.paths import cache_dir
+
+# Written last into a finished subject; a folder without it is not used.
+DONE_MARKER = "synth.json"
+
+
+@dataclass
+class SynthSpec:
+    """What determines a synthetic subject's files (and so its cache key)."""
+
+    kind: str = "head"
+    seed: int = 0
+    resolution: int = 128
+    n_cameras: int | None = None
+    n_frames: int | None = None
+    variant: str = "default"
+
+    def key(self) -> str:
+        """``<kind>-<hash>`` of the spec, the generator version and the model file used."""
+        data = {**asdict(self), "generator": GENERATOR_VERSION, "model": _model_fingerprint(self)}
+        digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:12]
+        return f"{self.kind}-{digest}"
+
+
+def _model_fingerprint(spec: SynthSpec) -> str:
+    """Identifies the model file a "default" subject copies, so a new one regenerates it."""
+    if spec.variant != "default":
+        from avatarkit.body_models import files
+
+        return f"{spec.variant}-{files.GENERATOR_VERSION}"
+    from avatarkit.body_models import files
+
+    path = Path(files.default_model_file(KINDS[spec.kind]))
+    digest = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cached_subject(spec: SynthSpec) -> Path:
+    """The cached subject folder of ``spec``, generated first when missing.
+
+    Generation writes into a temporary sibling folder that is renamed into place, so a
+    crashed or concurrent run never leaves a half-written subject under the final name.
+    """
+    if spec.kind not in KINDS:
+        raise AvatarkitError(f"data.kind '{spec.kind}': expected one of {sorted(KINDS)}")
+    root = cache_dir("subjects")
+    final = root / spec.key()
+    if (final / DONE_MARKER).is_file():
+        return final
+    tmp = root / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        make_subject(tmp, spec.kind, spec.seed, spec.resolution, spec.n_cameras, spec.n_frames, spec.variant)
+        (tmp / DONE_MARKER).write_text(json.dumps({**asdict(spec), "generator": GENERATOR_VERSION}, indent=1))
+        if final.exists() and not (final / DONE_MARKER).is_file():
+            shutil.rmtree(final)  # leftover of an older, interrupted layout
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / DONE_MARKER).is_file():  # not another run that finished first
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+@DATASETS.register("synth")
+class SynthFormat(NersembleFormat):
+    """A synthetic head (FLAME) or body (SMPL), generated into the cache and read as nersemble."""
+
+    @dataclass
+    class Config:
+        """Settings of the ``synth`` format.
+
+        Attributes:
+            kind: "head" or "body".
+            seed: makes shape, motion and appearance.
+            resolution: image width and height.
+            n_cameras: cameras in the ring (None: 10 for heads, 12 for bodies).
+            n_frames: timesteps (None: 32); the last quarter is the test split.
+            variant: "default" model file or the small "procedural" one.
+            background: RGB in 0..1 behind the subject.
+            cache_mb: bound of the decoded-image cache, in MiB.
+        """
+
+        kind: str = "head"
+        seed: int = 0
+        resolution: int = 128
+        n_cameras: int | None = None
+        n_frames: int | None = None
+        variant: str = "default"
+        background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+        cache_mb: float = 512.0
+
+    def __init__(self, cfg: Config):
+        spec = SynthSpec(cfg.kind, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant)
+        root = cached_subject(spec)
+        super().__init__(NersembleFormat.Config(root=str(root), background=cfg.background, cache_mb=cfg.cache_mb))
+        self.cfg = cfg
