@@ -237,8 +237,9 @@ def _write_params(out: Path, kind: str, posed: Posed) -> list[str]:
 def write_subject(out: Path, kind: str, posed: Posed, regions: np.ndarray, seed: int, resolution: int, n_cameras: int) -> Path:
     """Renders and writes every split of a posed subject into ``out``.
 
-    The last quarter of the timesteps is the test split (novel poses, all cameras);
-    about one camera in five is the val split (novel views, training timesteps).
+    The last quarter of the timesteps (at least one, given two) is the test split
+    (novel poses, all cameras); about one camera in five is the val split (novel views,
+    training timesteps).
 
     Args:
         out: subject folder (created).
@@ -250,7 +251,7 @@ def write_subject(out: Path, kind: str, posed: Posed, regions: np.ndarray, seed:
         n_cameras: number of cameras.
     """
     T = len(posed.vertices)
-    n_test = T // 4 if T >= 2 else 0
+    n_test = max(1, T // 4) if T >= 2 else 0
     centre = 0.5 * (posed.vertices.reshape(-1, 3).min(0) + posed.vertices.reshape(-1, 3).max(0))
     radius = float(np.linalg.norm(posed.vertices - centre, axis=-1).max())
     rig = make_rig(kind, centre, radius, n_cameras, resolution)
