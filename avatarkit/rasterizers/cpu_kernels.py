@@ -1,0 +1,511 @@
+"""numba kernels of the ``cpu`` backend: tile binning, forward and backward compositing.
+
+Every kernel is generic over float32 and float64 (the latter for gradient checks).
+Per-tile pixel state lives in one flat array of fields × tile pixels; the pixel loops
+are written branch-free over whole tile rows so that LLVM vectorises them, and the
+exponential is a polynomial (``exp_neg``) because libm's ``exp`` does not vectorise.
+Tiles are shared among threads by a longest-first greedy schedule (``schedule``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+from avatarkit.paths import cache_dir
+
+# The JIT cache must outlive fresh clones and wheel installs, so it goes to the user
+# cache unless the user chose a folder; set before numba reads its configuration.
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from llvmlite import ir  # noqa: E402
+from numba import prange, types  # noqa: E402
+from numba.extending import intrinsic, overload  # noqa: E402
+
+if not numba.config.CACHE_DIR:  # numba was imported by someone else before the line above
+    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+# No nnan/ninf: the compositing rules compare against thresholds and must see NaN as NaN.
+FASTMATH = {"contract", "nsz", "arcp", "reassoc"}
+JIT = dict(cache=True, error_model="numpy", fastmath=FASTMATH, nogil=True)
+
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1e-4
+
+# Field indices of the per-tile forward state, each field one tile of pixels long.
+F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC = range(7)
+# Fields of the backward state.
+B_PX, B_PY, B_T, B_LAST, B_K, B_ALPHA, B_TB, B_W, B_DOT, B_VIS, B_GC = range(11)
+
+
+def like(x, value):
+    """``value`` cast to the float type of ``x`` (a scalar or an array), inside kernels."""
+    return value
+
+
+@overload(like, inline="always")
+def _like(x, value):
+    ty = x.dtype if isinstance(x, types.Array) else x
+
+    def impl(x, value):
+        return ty(value)
+
+    return impl
+
+
+@intrinsic
+def _f32_from_bits(typingctx, bits):
+    """Reinterprets int32 bits as a float32 (vectorisable, unlike a memory view)."""
+    if bits != types.int32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.int32), codegen
+
+
+def exp_neg(s):
+    """exp(-s) for s ≥ 0."""
+    return math.exp(-s)
+
+
+@overload(exp_neg, inline="always", jit_options={"fastmath": FASTMATH, "error_model": "numpy"})
+def _exp_neg(s):
+    if s != types.float32:
+        return lambda s: math.exp(-s)
+
+    def impl(s):
+        # exp(-s) = 2^n · e^r with n = round(-s / ln 2) and |r| ≤ ln 2 / 2; ln 2 is split in
+        # two (Cody-Waite) so r is exact, and a degree-7 Taylor polynomial gives e^r to
+        # ~1 ulp. s is capped so 2^n stays a normal float.
+        s = min(s, np.float32(80.0))
+        n = np.float32(math.floor(s * np.float32(-1.4426950408889634) + np.float32(0.5)))
+        r = n * np.float32(-0.693145751953125) - s
+        r = n * np.float32(-1.428606765330187e-06) + r
+        p = np.float32(1.0 / 5040.0)
+        p = p * r + np.float32(1.0 / 720.0)
+        p = p * r + np.float32(1.0 / 120.0)
+        p = p * r + np.float32(1.0 / 24.0)
+        p = p * r + np.float32(1.0 / 6.0)
+        p = p * r + np.float32(0.5)
+        p = p * r + np.float32(1.0)
+        p = p * r + np.float32(1.0)
+        return p * _f32_from_bits(np.int32((np.int32(n) + np.int32(127)) << np.int32(23)))
+
+    return impl
+
+
+# ---------------------------------------------------------------------------- binning
+
+
+@numba.njit(parallel=True, **JIT)
+def tile_rects(means2d, radii, tile_size, tile_width, tile_height, rects):
+    """Tile rectangle [x0, y0, x1, y1) each screen box covers (gsplat's rule).
+
+    Args:
+        means2d: pixel-space centres. [G, 2]
+        radii: box half extents, 0 where culled. [G, 2] int32
+        tile_size: tile side in pixels.
+        tile_width: tiles across.
+        tile_height: tiles down.
+        rects: output rectangles. [G, 4] int64
+
+    Returns:
+        Tiles per Gaussian. [G] int64
+    """
+    counts = np.zeros(means2d.shape[0], np.int64)
+    ts = like(means2d, tile_size)
+    for g in prange(means2d.shape[0]):
+        if radii[g, 0] <= 0 and radii[g, 1] <= 0:
+            rects[g, :] = 0
+            continue
+        rx, ry = like(means2d, radii[g, 0]), like(means2d, radii[g, 1])
+        mx, my = means2d[g, 0], means2d[g, 1]
+        rects[g, 0] = min(max(math.floor((mx - rx) / ts), 0), tile_width)
+        rects[g, 1] = min(max(math.floor((my - ry) / ts), 0), tile_height)
+        rects[g, 2] = min(max(math.ceil((mx + rx) / ts), 0), tile_width)
+        rects[g, 3] = min(max(math.ceil((my + ry) / ts), 0), tile_height)
+        counts[g] = (rects[g, 2] - rects[g, 0]) * (rects[g, 3] - rects[g, 1])
+    return counts
+
+
+@numba.njit(**JIT)
+def fill_bins(rects, order, depth_bits, n_gauss, tile_width, tile_height, n_images):
+    """Counting sort of (tile, Gaussian) pairs by tile; ``order`` makes each tile front to back.
+
+    Args:
+        rects: tile rectangles. [G, 4] int64
+        order: listed Gaussians (flat index), ascending depth. [V] int64
+        depth_bits: float32 depth bits, the low half of the sort keys. [G] int64
+        n_gauss: Gaussians per image, N.
+        tile_width: tiles across.
+        tile_height: tiles down.
+        n_images: cameras, C.
+
+    Returns:
+        Tile run starts with the total appended [C*TH*TW + 1], flatten_ids [M] int32 and
+        isect_ids [M] int64.
+    """
+    per_image = tile_width * tile_height
+    offsets = np.zeros(n_images * per_image + 1, np.int64)
+    for g in order:
+        base = (g // n_gauss) * per_image + 1
+        for ty in range(rects[g, 1], rects[g, 3]):
+            for tx in range(rects[g, 0], rects[g, 2]):
+                offsets[base + ty * tile_width + tx] += 1
+    offsets = np.cumsum(offsets)
+    cursor = offsets[:-1].copy()
+    flat_ids = np.empty(offsets[-1], np.int32)
+    isect_ids = np.empty(offsets[-1], np.int64)
+    for g in order:
+        base = (g // n_gauss) * per_image
+        for ty in range(rects[g, 1], rects[g, 3]):
+            for tx in range(rects[g, 0], rects[g, 2]):
+                t = base + ty * tile_width + tx
+                flat_ids[cursor[t]] = g
+                isect_ids[cursor[t]] = (t << 32) | depth_bits[g]
+                cursor[t] += 1
+    return offsets, flat_ids, isect_ids
+
+
+@numba.njit(**JIT)
+def schedule(costs, n_workers):
+    """Longest-first greedy split of tiles among workers (LPT), so no core idles at the end.
+
+    Args:
+        costs: estimated work per tile. [T] int64
+        n_workers: threads to feed.
+
+    Returns:
+        Tiles grouped by worker, heaviest first within each [T], and group starts [n_workers + 1].
+    """
+    order = np.argsort(-costs)
+    loads = np.zeros(n_workers, np.int64)
+    owner = np.empty(costs.size, np.int64)
+    sizes = np.zeros(n_workers + 1, np.int64)
+    for t in order:
+        w = np.argmin(loads)
+        owner[t] = w
+        loads[w] += costs[t] + 1  # +1: even an empty tile is written out
+        sizes[w + 1] += 1
+    starts = np.cumsum(sizes)
+    cursor = starts[:-1].copy()
+    work = np.empty(costs.size, np.int64)
+    for t in order:
+        work[cursor[owner[t]]] = t
+        cursor[owner[t]] += 1
+    return work, starts
+
+
+@numba.njit(inline="always", **JIT)
+def row_span(my, ry, y0, tile_size, height):
+    """Rows of a tile whose pixel centres lie inside a Gaussian's screen box: [r0, r1)."""
+    top = my - like(my, ry) - like(my, y0) - like(my, 0.5)
+    bottom = my + like(my, ry) - like(my, y0) - like(my, 0.5)
+    r0 = max(math.ceil(top), 0)
+    r1 = min(math.floor(bottom) + 1, tile_size, height - y0)
+    return r0, r1
+
+
+# ---------------------------------------------------------------------------- forward
+
+
+@numba.njit(**JIT)
+def init_forward_state(st, x0, y0, tile_size, width, height, n_channels):
+    """Pixel centres, T = 1, nothing accumulated; pixels past the image edge start done.
+
+    Returns:
+        How many pixels start done.
+    """
+    P = tile_size * tile_size
+    n_done = 0
+    for p in range(P):
+        x, y = x0 + p % tile_size, y0 + p // tile_size
+        st[F_PX * P + p] = like(st, x) + like(st, 0.5)
+        st[F_PY * P + p] = like(st, y) + like(st, 0.5)
+        st[F_T * P + p] = like(st, 1.0)
+        outside = x >= width or y >= height
+        st[F_DONE * P + p] = like(st, 1.0) if outside else like(st, 0.0)
+        n_done += 1 if outside else 0
+        st[F_LAST * P + p] = like(st, 0.0)
+    st[F_ACC * P : (F_ACC + n_channels) * P] = 0
+    return n_done
+
+
+@numba.njit(inline="always", **JIT)
+def blend_rows(st, p0, p1, P, mx, my, a, b, c, o, rank):
+    """One Gaussian over pixels [p0, p1) of a tile: weights into F_W, T and done updated.
+
+    Returns:
+        Pixels that stopped blending at this Gaussian.
+    """
+    ha, hc = like(a, 0.5) * a, like(c, 0.5) * c
+    zero, one = like(a, 0.0), like(a, 1.0)
+    alpha_min, alpha_max, t_min = like(a, ALPHA_MIN), like(a, ALPHA_MAX), like(a, T_MIN)
+    stopped = 0
+    for p in range(p0, p1):
+        dx = st[F_PX * P + p] - mx
+        dy = st[F_PY * P + p] - my
+        sigma = dx * (ha * dx + b * dy) + hc * dy * dy
+        alpha = min(alpha_max, o * exp_neg(max(sigma, zero)))
+        T = st[F_T * P + p]
+        T_next = T * (one - alpha)
+        use = (sigma >= zero) & (alpha >= alpha_min) & (st[F_DONE * P + p] == zero)
+        stop = use & (T_next < t_min)
+        keep = use & (T_next >= t_min)
+        st[F_W * P + p] = alpha * T if keep else zero
+        st[F_T * P + p] = T_next if keep else T
+        st[F_DONE * P + p] = one if stop else st[F_DONE * P + p]
+        st[F_LAST * P + p] = rank if keep else st[F_LAST * P + p]
+        stopped += 1 if stop else 0
+    return stopped
+
+
+@numba.njit(**JIT)
+def forward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
+                 tile_size, tile_width, tile_height, out_color, out_T, out_last):  # fmt: skip
+    """Composites one tile front to back and writes its pixels; returns its deepest blended rank."""
+    P, D = tile_size * tile_size, colors.shape[1]
+    per_image = tile_width * tile_height
+    cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
+    x0, y0 = tx * tile_size, ty * tile_size
+    n_done = init_forward_state(st, x0, y0, tile_size, width, height, D)
+    start = offsets[t]
+    for j in range(start, offsets[t + 1]):
+        if n_done == P:
+            break
+        g = flat_ids[j]
+        r0, r1 = row_span(means2d[g, 1], radii[g, 1], y0, tile_size, height)
+        if r0 >= r1:
+            continue
+        p0, p1 = r0 * tile_size, r1 * tile_size
+        n_done += blend_rows(st, p0, p1, P, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
+                             conics[g, 2], opac[g], like(st, j - start + 1))  # fmt: skip
+        for d in range(D):
+            col, acc = colors[g, d], (F_ACC + d) * P
+            for p in range(p0, p1):
+                st[acc + p] += st[F_W * P + p] * col
+    deepest = 0
+    for p in range(P):
+        x, y = x0 + p % tile_size, y0 + p // tile_size
+        if x < width and y < height:
+            T, last = st[F_T * P + p], np.int32(st[F_LAST * P + p])
+            out_T[cam, y, x] = T
+            out_last[cam, y, x] = last
+            deepest = max(deepest, last)
+            for d in range(D):
+                out_color[cam, y, x, d] = st[(F_ACC + d) * P + p] + T * bg[cam, d]
+    return deepest
+
+
+@numba.njit(parallel=True, **JIT)
+def rasterize_forward(means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
+                      tile_size, tile_width, tile_height, work, work_starts, out_color, out_T, out_last):  # fmt: skip
+    """Forward pass over all tiles, one prange iteration per worker of ``schedule``.
+
+    Args:
+        means2d: pixel-space centres. [G, 2]
+        conics: conics (a, b, c). [G, 3]
+        colors: features. [G, D]
+        opac: effective opacities. [G]
+        radii: box half extents. [G, 2] int32
+        offsets: tile run starts, total appended. [T + 1] int64
+        flat_ids: sorted Gaussian ids per tile. [M] int32
+        bg: backgrounds. [C, D]
+        width: image width.
+        height: image height.
+        tile_size: tile side.
+        tile_width: tiles across.
+        tile_height: tiles down.
+        work: tiles grouped by worker. [T] int64
+        work_starts: group starts. [n_workers + 1] int64
+        out_color: composited features, background included. [C, H, W, D]
+        out_T: final transmittance. [C, H, W]
+        out_last: per pixel, 1 + the tile-list rank of the last blended Gaussian (0: none). [C, H, W] int32
+
+    Returns:
+        Per tile, the deepest rank any of its pixels blended: the backward pass's work. [T] int64
+    """
+    n_fields = F_ACC + colors.shape[1]
+    deepest = np.zeros(work.size, np.int64)
+    for w in prange(work_starts.size - 1):
+        st = np.empty(n_fields * tile_size * tile_size, means2d.dtype)
+        for i in range(work_starts[w], work_starts[w + 1]):
+            deepest[work[i]] = forward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width,
+                         height, tile_size, tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
+    return deepest
+
+
+# ---------------------------------------------------------------------------- backward
+
+
+@numba.njit(**JIT)
+def init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, g_alpha, out_T, out_last):
+    """Per-pixel state for the back-to-front walk; returns the deepest rank any pixel blended.
+
+    T starts at the final transmittance, the colour behind (S) at zero, and B_K holds
+    the pixel's d loss / d T_final, i.e. ``∂L/∂alpha - ∂L/∂C · bg``, times T_final.
+    """
+    P, D = tile_size * tile_size, bg.shape[1]
+    gc, s = B_GC * P, (B_GC + D) * P
+    deepest = 0
+    for p in range(P):
+        x, y = x0 + p % tile_size, y0 + p // tile_size
+        st[B_PX * P + p] = like(st, x) + like(st, 0.5)
+        st[B_PY * P + p] = like(st, y) + like(st, 0.5)
+        inside = x < width and y < height
+        T = out_T[cam, y, x] if inside else like(st, 1.0)
+        last = out_last[cam, y, x] if inside else 0
+        deepest = max(deepest, last)
+        k = g_alpha[cam, y, x] if inside else like(st, 0.0)
+        for d in range(D):
+            gcd = g_color[cam, y, x, d] if inside else like(st, 0.0)
+            st[gc + d * P + p] = gcd
+            st[s + d * P + p] = 0
+            k -= gcd * bg[cam, d]
+        st[B_T * P + p] = T
+        st[B_LAST * P + p] = like(st, last)
+        st[B_K * P + p] = k * T
+    return deepest
+
+
+@numba.njit(inline="always", **JIT)
+def unblend_rows(st, p0, p1, P, mx, my, a, b, c, o, rank):
+    """Pass A of one Gaussian: recompute alpha, recover T in front of it, its weights."""
+    ha, hc = like(a, 0.5) * a, like(c, 0.5) * c
+    zero, one = like(a, 0.0), like(a, 1.0)
+    alpha_min, alpha_max = like(a, ALPHA_MIN), like(a, ALPHA_MAX)
+    for p in range(p0, p1):
+        dx = st[B_PX * P + p] - mx
+        dy = st[B_PY * P + p] - my
+        sigma = dx * (ha * dx + b * dy) + hc * dy * dy
+        vis = exp_neg(max(sigma, zero))
+        alpha = min(alpha_max, o * vis)
+        used = (rank < st[B_LAST * P + p]) & (sigma >= zero) & (alpha >= alpha_min)
+        T = st[B_T * P + p]
+        T_front = T / (one - alpha)
+        st[B_ALPHA * P + p] = alpha if used else zero
+        st[B_TB * P + p] = T_front if used else T
+        st[B_W * P + p] = alpha * T_front if used else zero
+        st[B_DOT * P + p] = zero
+        st[B_VIS * P + p] = vis
+
+
+@numba.njit(inline="always", **JIT)
+def channel_grads(st, p0, p1, P, d, D, col):
+    """Pass B, one channel: d L / d colour, the alpha gradient's colour term, S moved forward."""
+    gc, s = (B_GC + d) * P, (B_GC + D + d) * P
+    g_col = like(col, 0.0)
+    one = like(col, 1.0)
+    for p in range(p0, p1):
+        alpha, gcd, behind = st[B_ALPHA * P + p], st[gc + p], st[s + p]
+        g_col += st[B_W * P + p] * gcd
+        st[B_DOT * P + p] += gcd * (col - behind)
+        st[s + p] = alpha * col + (one - alpha) * behind
+    return g_col
+
+
+@numba.njit(inline="always", **JIT)
+def geometry_grads(st, p0, p1, P, mx, my, a, b, c, o):
+    """Pass C: alpha gradient on to σ and opacity, σ on to centre and conic; T steps forward.
+
+    Returns:
+        d L / d (mean x, mean y, conic a, b, c, opacity) summed over the pixels.
+    """
+    zero, one, half, alpha_max = like(a, 0.0), like(a, 1.0), like(a, 0.5), like(a, ALPHA_MAX)
+    g_mx, g_my, g_a, g_b, g_c, g_o = zero, zero, zero, zero, zero, zero
+    for p in range(p0, p1):
+        alpha, T_front, vis = st[B_ALPHA * P + p], st[B_TB * P + p], st[B_VIS * P + p]
+        g_alpha = T_front * st[B_DOT * P + p] + st[B_K * P + p] / (one - alpha)
+        # No gradient where the pixel skipped this Gaussian or alpha sat at its clamp.
+        g_alpha = g_alpha if (alpha > zero) & (o * vis <= alpha_max) else zero
+        g_o += g_alpha * vis
+        g_sigma = -g_alpha * o * vis
+        dx = st[B_PX * P + p] - mx
+        dy = st[B_PY * P + p] - my
+        g_mx -= g_sigma * (a * dx + b * dy)
+        g_my -= g_sigma * (b * dx + c * dy)
+        g_a += g_sigma * half * dx * dx
+        g_b += g_sigma * dx * dy
+        g_c += g_sigma * half * dy * dy
+        st[B_T * P + p] = T_front
+    return g_mx, g_my, g_a, g_b, g_c, g_o
+
+
+@numba.njit(**JIT)
+def backward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height, tile_size,
+                  tile_width, tile_height, g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
+    """Walks one tile back to front, writing each intersection's gradient row into ``buf``."""
+    P, D = tile_size * tile_size, colors.shape[1]
+    per_image = tile_width * tile_height
+    cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
+    x0, y0 = tx * tile_size, ty * tile_size
+    deepest = init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, g_alpha, out_T, out_last)
+    start = offsets[t]
+    buf[start + deepest : offsets[t + 1], :] = 0
+    for j in range(start + deepest - 1, start - 1, -1):
+        g = flat_ids[j]
+        r0, r1 = row_span(means2d[g, 1], radii[g, 1], y0, tile_size, height)
+        if r0 >= r1:
+            buf[j, :] = 0
+            continue
+        p0, p1 = r0 * tile_size, r1 * tile_size
+        mx, my, a, b, c, o = means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g]
+        unblend_rows(st, p0, p1, P, mx, my, a, b, c, o, like(st, j - start))
+        for d in range(D):
+            buf[j, 6 + d] = channel_grads(st, p0, p1, P, d, D, colors[g, d])
+        buf[j, 0], buf[j, 1], buf[j, 2], buf[j, 3], buf[j, 4], buf[j, 5] = geometry_grads(
+            st, p0, p1, P, mx, my, a, b, c, o
+        )
+
+
+@numba.njit(parallel=True, **JIT)
+def rasterize_backward(means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height, tile_size,
+                       tile_width, tile_height, work, work_starts, g_color, g_alpha, out_T, out_last):  # fmt: skip
+    """Backward pass over all tiles; arguments as ``rasterize_forward`` plus the upstream gradients.
+
+    Args:
+        g_color: d L / d rendered features. [C, H, W, D]
+        g_alpha: d L / d rendered alpha. [C, H, W]
+
+    Returns:
+        One gradient row per intersection, d L / d (mean x, mean y, a, b, c, opacity, features). [M, 6 + D]
+    """
+    D = colors.shape[1]
+    buf = np.empty((flat_ids.size, 6 + D), means2d.dtype)
+    for w in prange(work_starts.size - 1):
+        st = np.empty((B_GC + 2 * D) * tile_size * tile_size, means2d.dtype)
+        for i in range(work_starts[w], work_starts[w + 1]):
+            backward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
+                          tile_size, tile_width, tile_height, g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
+    return buf
+
+
+@numba.njit(parallel=True, **JIT)
+def gather_grads(buf, flat_ids, n_gauss, n_parts):
+    """Sums intersection rows per Gaussian; each part owns a Gaussian range (no races, fixed order).
+
+    Args:
+        buf: per-intersection gradients. [M, K]
+        flat_ids: Gaussian of each intersection. [M] int32
+        n_gauss: Gaussians in all, C * N.
+        n_parts: parallel parts.
+
+    Returns:
+        Per-Gaussian gradients. [C * N, K]
+    """
+    out = np.zeros((n_gauss, buf.shape[1]), buf.dtype)
+    chunk = (n_gauss + n_parts - 1) // n_parts
+    for part in prange(n_parts):
+        lo, hi = part * chunk, min((part + 1) * chunk, n_gauss)
+        for j in range(flat_ids.size):
+            g = flat_ids[j]
+            if lo <= g < hi:
+                for k in range(buf.shape[1]):
+                    out[g, k] += buf[j, k]
+    return out
