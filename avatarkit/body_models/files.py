@@ -150,3 +150,57 @@ def write_flame(
     arrays[SHAPE_SPLIT_KEY] = np.array(num_betas, dtype=np.int64)
     arrays[REGIONS_KEY] = np.asarray(arrays[REGIONS_KEY], dtype=np.int32)
     return save(pack(arrays, FLAME_PARENTS, fmt), _target(path, "generic_model", fmt), fmt)
+
+
+def write_smpl(
+    path: str | os.PathLike,
+    variant: str = "procedural",
+    fmt: str = "pkl",
+    gender: str = "neutral",
+    num_betas: int = 10,
+    seed: int = 0,
+) -> Path:
+    """Writes an SMPL-layout model file.
+
+    Args:
+        path: the file (``.pkl``/``.npz``) or an existing folder (``SMPL_<GENDER>.<fmt>`` in it).
+        variant: ``procedural`` or ``anny``.
+        fmt: ``pkl`` or ``npz``.
+        gender: ``neutral``, ``female`` or ``male`` (the procedural body ignores it).
+        num_betas: shape components.
+        seed: random seed of the synthetic blendshapes.
+
+    Returns:
+        The written file.
+    """
+    if variant == "procedural":
+        from avatarkit.body_models.procedural_body import smpl_arrays
+
+        arrays = smpl_arrays(num_betas, seed)
+    elif variant == "anny":
+        from avatarkit.body_models.anny_files import smpl_arrays_from_anny
+
+        arrays = smpl_arrays_from_anny(num_betas, gender, seed)
+    else:
+        raise AvatarkitError(f"unknown model file variant {variant!r}; use 'procedural' or 'anny'")
+    arrays[REGIONS_KEY] = np.asarray(arrays[REGIONS_KEY], dtype=np.int32)
+    return save(pack(arrays, SMPL_PARENTS, fmt), _target(path, f"SMPL_{gender.upper()}", fmt), fmt)
+
+
+def default_model_file(kind: str) -> Path:
+    """The cached generated model file for ``kind`` (``flame`` or ``smpl``), built on first use.
+
+    Anny-derived when the optional ``anny`` package is installed (the subject looks like a
+    person), procedural otherwise. Files live under ``cache_dir("models")``, named by
+    variant, counts, seed and ``GENERATOR_VERSION``.
+    """
+    from avatarkit.body_models.anny_files import anny_available
+
+    variant = "anny" if anny_available() else "procedural"
+    if kind == "flame":
+        path = cache_dir("models") / f"flame_{variant}_s300_e100_seed0_v{GENERATOR_VERSION}.pkl"
+        return path if path.is_file() else write_flame(path, variant=variant)
+    if kind == "smpl":
+        path = cache_dir("models") / f"smpl_{variant}_neutral_b10_seed0_v{GENERATOR_VERSION}.pkl"
+        return path if path.is_file() else write_smpl(path, variant=variant)
+    raise AvatarkitError(f"no default model file for {kind!r}; use 'flame' or 'smpl'")

@@ -161,7 +161,9 @@ def regions(mesh: Mesh) -> np.ndarray:
     return labels
 
 
-def smooth_fields(points: np.ndarray, n: int, rng: np.random.Generator, amplitude: float) -> np.ndarray:
+def smooth_fields(
+    points: np.ndarray, n: int, rng: np.random.Generator, amplitude: float, length: float = 0.1
+) -> np.ndarray:
     """Random smooth displacement fields with decaying amplitude and rising frequency.
 
     Args:
@@ -169,17 +171,18 @@ def smooth_fields(points: np.ndarray, n: int, rng: np.random.Generator, amplitud
         n: number of fields.
         rng: random source.
         amplitude: displacement of the first field, metres.
+        length: distance over which the first fields vary by about one cycle, metres.
 
     Returns:
         Displacements. [V, 3, n]
     """
     k = np.arange(n)
-    freq = 1.0 + 2.0 * np.sqrt(k / max(n, 1))  # cycles per 10 cm
+    freq = 1.0 + 2.0 * np.sqrt(k / max(n, 1))  # cycles per ``length``
     omega = rng.normal(size=(n, 3, 3)) * freq[:, None, None]  # [n, waves, 3]
     phase = rng.uniform(0, 2 * np.pi, size=(n, 3))
     direction = rng.normal(size=(n, 3, 3))
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
-    q = (points - CENTER) / 0.1  # [V, 3]
+    q = points / length  # [V, 3]
     waves = np.sin(np.einsum("vi,nwi->vnw", q, omega) + phase)  # [V, n, waves]
     fields = np.einsum("vnw,nwi->vin", waves, direction) / 3  # [V, 3, n]
     return fields * (amplitude / (1 + k / 8))

@@ -13,6 +13,7 @@ REGIONS: dict[str, int] = {
     "clothing": 4,  # clothing or the cut torso/neck base
     "teeth": 5,
     "eyebrows": 6,
+    "mouth": 7,  # mouth interior: tongue, gums
 }
 
 #: The extra key under which generated files store the labels.
