@@ -112,15 +112,24 @@ class Texture:
 
 
 def eye_geometry(canonical: np.ndarray, regions: np.ndarray) -> tuple[np.ndarray | None, float]:
-    """Eyeball centres [2, 3] (left at +x first) and radius, from the eye-region vertices."""
+    """Eyeball centres [2, 3] (left at +x first) and mean radius, from the eye-region vertices.
+
+    Spheres are fitted by least squares, so eyeball meshes that are only the visible
+    cap still give the true centre.
+    """
     eye = canonical[regions == appearance.EYE]
     mid = canonical[:, 0].mean()
     sides = [eye[eye[:, 0] >= mid], eye[eye[:, 0] < mid]]
     if any(len(s) < 4 for s in sides):
         return None, 0.0
-    centres = np.stack([s.mean(0) for s in sides])
-    radius = float(np.mean([np.linalg.norm(s - c, axis=-1).mean() for s, c in zip(sides, centres)]))
-    return centres, radius
+    centres, radii = [], []
+    for points in sides:
+        # |p|^2 = 2 c.p + (r^2 - |c|^2) is linear in c and the constant.
+        A = np.concatenate([2 * points, np.ones((len(points), 1))], -1)  # [N, 4]
+        sol = np.linalg.lstsq(A, (points**2).sum(-1), rcond=None)[0]
+        centres.append(sol[:3])
+        radii.append(np.sqrt(max(sol[3] + sol[:3] @ sol[:3], 0.0)))
+    return np.stack(centres), float(np.mean(radii))
 
 
 def model_regions(model_path: Path, canonical: np.ndarray, kind: str) -> np.ndarray:
