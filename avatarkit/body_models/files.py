@@ -49,7 +49,7 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
 #: Bumped whenever generated geometry changes, so cached files are rebuilt.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 FLAME_PARENTS = [-1, 0, 1, 1, 1]
 SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 _ROOT_PARENT = 4294967295  # how the official files mark the root's parent (uint32 max)

@@ -71,7 +71,7 @@ class Flame(LinearBlendModel):
         if cfg.teeth:
             from avatarkit.body_models.teeth import add_teeth
 
-            data, dirs = add_teeth(data, dirs)
+            data, dirs = add_teeth(data, dirs, split)
         used = np.concatenate([dirs[..., : self.num_betas], dirs[..., split : split + self.num_expression]], -1)
         super().__init__(data, used, JOINT_NAMES)
         self.cfg = cfg

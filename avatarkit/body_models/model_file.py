@@ -58,7 +58,7 @@ def _read(path: Path) -> dict[str, Any]:
     raise AvatarkitError(f"{path}: model files must end in .pkl or .npz")
 
 
-def load_model_file(path: Path, num_joints: int) -> dict[str, Any]:
+def load_model_file(path: str | Path, num_joints: int) -> dict[str, Any]:
     """Loads an SMPL-layout model file as plain arrays and checks every key's shape.
 
     Args:
@@ -68,6 +68,7 @@ def load_model_file(path: Path, num_joints: int) -> dict[str, Any]:
     Returns:
         The file's arrays; ``J_regressor`` dense, float arrays float64.
     """
+    path = Path(path)
     data = _read(path)
     missing = [key for key in REQUIRED_KEYS if key not in data]
     if missing:

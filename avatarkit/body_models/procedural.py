@@ -194,7 +194,8 @@ def flame_weights(mesh: Mesh) -> np.ndarray:
     on_cap = ~np.isnan(mesh.theta)
     mouth = MOUTH_ROW * THETA_MAX / (ROWS - 1)
     lateral = 1 - smoothstep(0.55, 1.25, np.nan_to_num(ph, nan=np.pi))
-    jaw = np.where(on_cap, smoothstep(mouth, mouth + 0.06, th), smoothstep(-0.11, -0.05, y)) * lateral
+    # Full jaw weight from the seam's lower side down, none one row above it.
+    jaw = np.where(on_cap, smoothstep(mouth - 0.03, mouth, th), smoothstep(-0.11, -0.05, y)) * lateral
     jaw[mesh.part == 1] = 0.0  # upper-lip copies stay with the head
     root = smoothstep(-0.11, -0.16, y) * (mesh.part == 0)
     w = np.zeros((len(mesh.v), 5))
