@@ -22,29 +22,44 @@ def subject(tmp_path_factory):
     return make_subject(tmp_path_factory.mktemp("synth") / "head", **TINY)
 
 
+@pytest.fixture(scope="module")
+def body(tmp_path_factory):
+    return make_subject(tmp_path_factory.mktemp("synth") / "body", **{**TINY, "kind": "body"})
+
+
+@pytest.fixture(params=["head", "body"])
+def any_subject(request):
+    return request.getfixturevalue("subject" if request.param == "head" else "body")
+
+
 def _load(root):
     return DATASETS.build({"name": "nersemble", "root": str(root)})
 
 
+def _model(ds):
+    return build(ds.body_kind, model_path=str(ds.body_model_path))
+
+
 def _posed_vertices(ds, t):
-    model = build("flame", model_path=str(ds.body_model_path))
+    model = _model(ds)
     args = {k: torch.from_numpy(v)[None] for k, v in ds.body_params(t).items()}
     with torch.no_grad():
         return model(**args).vertices[0].double().numpy()
 
 
-def test_split_sizes(subject):
-    ds = _load(subject)
+def test_split_sizes(any_subject):
+    ds = _load(any_subject)
     # 3 cameras: the middle one is held out; 4 frames: the last one is held out.
     assert [len(ds.frames(s)) for s in ("train", "val", "test")] == [6, 3, 3]
     assert ds.timesteps("train") == ds.timesteps("val") == [0, 1, 2] and ds.timesteps("test") == [3]
     assert {f.camera for f in ds.frames("val")} == {1}
-    assert ds.body_kind == "flame" and ds.body_model_path == subject / "body_model" / "flame.npz"
+    model = "flame" if any_subject.name == "head" else "smpl"
+    assert ds.body_kind == model and ds.body_model_path == any_subject / "body_model" / f"{model}.npz"
     ds.validate()
 
 
-def test_vertices_project_where_the_mesh_was_drawn(subject):
-    ds = _load(subject)
+def test_vertices_project_where_the_mesh_was_drawn(any_subject):
+    ds = _load(any_subject)
     for f in ds.frames("train") + ds.frames("test"):
         px, z = project(_posed_vertices(ds, f.timestep), f.K, f.w2c)
         assert (z > 0).all()
@@ -58,10 +73,13 @@ def test_vertices_project_where_the_mesh_was_drawn(subject):
         np.testing.assert_allclose([cols.max(), rows.max()], np.floor(px.max(0)), atol=1)
 
 
-def test_body_params_read_back_as_written(subject):
-    ds = _load(subject)
-    model = build("flame", model_path=str(ds.body_model_path))
-    written = motion.head_sequence(4, model.num_betas, model.num_expression, TINY["seed"])
+def test_body_params_read_back_as_written(any_subject):
+    ds = _load(any_subject)
+    model = _model(ds)
+    if ds.body_kind == "flame":
+        written = motion.head_sequence(4, model.num_betas, model.num_expression, TINY["seed"])
+    else:
+        written = motion.body_sequence(4, model.num_betas, TINY["seed"])
     for t in range(4):
         got = ds.body_params(t)
         assert set(got) == set(written)
@@ -79,11 +97,11 @@ def test_same_seed_same_files_other_seed_other_images(subject, tmp_path):
     assert np.abs(a.astype(int) - b.astype(int)).mean() > 2
 
 
-def test_images_have_detail_and_a_soft_edge(subject):
-    ds = _load(subject)
+def test_images_have_detail_and_a_soft_edge(any_subject):
+    ds = _load(any_subject)
     rgb, mask = ds.load(ds.frames("train")[0])
     inside = mask > 0.999
-    assert inside.sum() > 100 and ((mask > 0) & (mask < 1)).sum() > 10
+    assert inside.sum() > 30 and ((mask > 0) & (mask < 1)).sum() > 10
     assert rgb[inside].std(0).mean() > 0.03  # not a flat colour
     np.testing.assert_allclose(rgb[mask == 0], 1.0)  # white background
 

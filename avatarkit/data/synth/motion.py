@@ -67,13 +67,38 @@ def head_sequence(n_frames: int, num_betas: int, num_expression: int, seed: int)
     }
 
 
-def body_sequence(n_frames: int, num_betas: int, seed: int) -> dict[str, np.ndarray]:
+L_WRIST, R_WRIST = 20, 21
+
+
+def _arm_rest(rest_joints: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """How far each rest-pose upper arm already hangs below horizontal (radians) [2], and
+    the axes that bend each forearm forward, in the rest frame [2, 3].
+
+    SMPL files rest in a T-pose, others (Anny-derived) may rest with lowered arms.
+    """
+    if rest_joints is None:
+        return np.zeros(2), np.array([[0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    drops, axes = [], []
+    for shoulder, elbow, wrist in ((L_SHOULDER, L_ELBOW, L_WRIST), (R_SHOULDER, R_ELBOW, R_WRIST)):
+        upper = rest_joints[elbow] - rest_joints[shoulder]
+        drops.append(np.arctan2(-upper[1], abs(upper[0])))
+        fore = rest_joints[wrist] - rest_joints[elbow]
+        fore = fore / np.linalg.norm(fore)
+        # Rotating about d x z moves the forearm direction d towards +z (forwards).
+        axis = np.cross(fore, [0.0, 0.0, 1.0])
+        axes.append(axis / np.linalg.norm(axis))
+    return np.array(drops), np.stack(axes)
+
+
+def body_sequence(n_frames: int, num_betas: int, seed: int, rest_joints: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """SMPL parameters of a walk in place with swinging, raising arms.
 
     Args:
         n_frames: timesteps T.
         num_betas: shape coefficients S of the model.
         seed: makes the subject's shape and motion.
+        rest_joints: the model's rest-pose joints [24, 3], so arm angles are reached from
+            whatever pose the file rests in (None: a T-pose).
 
     Returns:
         smplx-named arrays: ``betas`` [T, S], ``global_orient`` [T, 3], ``body_pose``
@@ -99,16 +124,15 @@ def body_sequence(n_frames: int, num_betas: int, seed: int) -> dict[str, np.ndar
     pose[:, SPINE2, 0] = _wave(rng, t, 5 * deg)
     pose[:, NECK, 1] = _wave(rng, t, 15 * deg)
     pose[:, HEAD, 0] = _wave(rng, t, 10 * deg)
-    # Arms start from the T-pose; lowering is negative z for the left arm, positive for the
-    # right. They swing against the legs and rise slowly between about 70 and 20 degrees down.
-    raise_l = 45 * deg + _wave(rng, t, 25 * deg)
-    raise_r = 45 * deg + _wave(rng, t, 25 * deg)
-    pose[:, L_SHOULDER, 2] = -raise_l
-    pose[:, R_SHOULDER, 2] = raise_r
+    # Lowering an arm is negative z for the left arm, positive for the right. Arms swing
+    # against the legs and rise slowly between about 70 and 20 degrees below horizontal.
+    drop, elbow_axes = _arm_rest(rest_joints)
+    pose[:, L_SHOULDER, 2] = -(45 * deg + _wave(rng, t, 25 * deg) - drop[0])
+    pose[:, R_SHOULDER, 2] = 45 * deg + _wave(rng, t, 25 * deg) - drop[1]
     pose[:, L_SHOULDER, 1] = 20 * deg * stride
     pose[:, R_SHOULDER, 1] = 20 * deg * stride
-    pose[:, L_ELBOW, 1] = -(15 * deg + _wave(rng, t, 15 * deg) + 15 * deg)
-    pose[:, R_ELBOW, 1] = 15 * deg + _wave(rng, t, 15 * deg) + 15 * deg
+    pose[:, L_ELBOW] = (30 * deg + _wave(rng, t, 15 * deg))[:, None] * elbow_axes[0]
+    pose[:, R_ELBOW] = (30 * deg + _wave(rng, t, 15 * deg))[:, None] * elbow_axes[1]
     global_orient = np.stack([np.zeros(T), _wave(rng, t, 20 * deg), np.zeros(T)], -1)
     return {
         "betas": np.repeat(betas[None], T, 0),

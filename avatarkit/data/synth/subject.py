@@ -76,7 +76,9 @@ def pose_sequence(model: torch.nn.Module, kind: str, n_frames: int, seed: int) -
     if kind == "head":
         params = motion.head_sequence(n_frames, model.num_betas, model.num_expression, seed)
     else:
-        params = motion.body_sequence(n_frames, model.num_betas, seed)
+        with torch.no_grad():
+            rest_joints = model().joints[0, :24].double().numpy()  # [24, 3]
+        params = motion.body_sequence(n_frames, model.num_betas, seed, rest_joints)
     params = {k: v.astype(np.float32) for k, v in params.items()}
     with torch.no_grad():
         out = model(**{k: torch.from_numpy(v) for k, v in params.items()})
