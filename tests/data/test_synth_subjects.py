@@ -79,7 +79,9 @@ def test_body_params_read_back_as_written(any_subject):
     if ds.body_kind == "flame":
         written = motion.head_sequence(4, model.num_betas, model.num_expression, TINY["seed"])
     else:
-        written = motion.body_sequence(4, model.num_betas, TINY["seed"])
+        with torch.no_grad():
+            rest_joints = model().joints[0, :24].double().numpy()
+        written = motion.body_sequence(4, model.num_betas, TINY["seed"], rest_joints)
     for t in range(4):
         got = ds.body_params(t)
         assert set(got) == set(written)
