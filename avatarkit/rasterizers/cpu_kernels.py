@@ -35,11 +35,21 @@ JIT = dict(cache=True, error_model="numpy", fastmath=FASTMATH, nogil=True)
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
+#: σ is clamped to [0, SIGMA_MAX] before exp(-σ). Beyond it alpha is far below 1/255 for
+#: any opacity under 10⁶, and the clamp keeps every product a normal float: the
+#: denormals that exp(-σ) of distant pixels would make cost ~100× per operation.
+SIGMA_MAX = 20.0
 
-# Field indices of the per-tile forward state, each field one tile of pixels long.
-F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC = range(7)
-# Fields of the backward state.
-B_PX, B_PY, B_T, B_LAST, B_K, B_ALPHA, B_TB, B_W, B_DOT, B_VIS, B_GC = range(11)
+#: Largest tile side the kernels take.
+MAX_TILE = 16
+#: Pixel-state fields lie S apart in one flat array. A compile-time stride lets LLVM
+#: prove that fields never overlap inside a pixel loop, which it must know to vectorise.
+S = MAX_TILE * MAX_TILE
+# Field offsets, unsigned: numba wraps negative signed indices, and that select hides
+# the affine index from LLVM's dependence analysis, so signed pixel loops stay scalar.
+F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC = (np.uint64(k * S) for k in range(7))
+B_PX, B_PY, B_T, B_LAST, B_K, B_U, B_ALPHA, B_TB, B_W, B_V, B_VIS, B_GC = (np.uint64(k * S) for k in range(12))
+N_FORWARD_FIELDS, N_BACKWARD_FIELDS = 6, 11  # fields before the per-channel ones
 
 
 def like(x, value):
@@ -84,7 +94,8 @@ def _exp_neg(s):
         # two (Cody-Waite) so r is exact, and a degree-7 Taylor polynomial gives e^r to
         # ~1 ulp. s is capped so 2^n stays a normal float.
         s = min(s, np.float32(80.0))
-        n = np.float32(math.floor(s * np.float32(-1.4426950408889634) + np.float32(0.5)))
+        # np.floor keeps float32 (math.floor would go through int64 and halve the SIMD width).
+        n = np.floor(s * np.float32(-1.4426950408889634) + np.float32(0.5))
         r = n * np.float32(-0.693145751953125) - s
         r = n * np.float32(-1.428606765330187e-06) + r
         p = np.float32(1.0 / 5040.0)
@@ -215,6 +226,12 @@ def row_span(my, ry, y0, tile_size, height):
 # ---------------------------------------------------------------------------- forward
 
 
+@numba.njit(inline="always", **JIT)
+def channel(base, d):
+    """Offset of channel ``d`` of a per-channel field group starting at ``base``."""
+    return base + np.uint64(d) * np.uint64(S)
+
+
 @numba.njit(**JIT)
 def init_forward_state(st, x0, y0, tile_size, width, height, n_channels):
     """Pixel centres, T = 1, nothing accumulated; pixels past the image edge start done.
@@ -222,23 +239,23 @@ def init_forward_state(st, x0, y0, tile_size, width, height, n_channels):
     Returns:
         How many pixels start done.
     """
-    P = tile_size * tile_size
     n_done = 0
-    for p in range(P):
-        x, y = x0 + p % tile_size, y0 + p // tile_size
-        st[F_PX * P + p] = like(st, x) + like(st, 0.5)
-        st[F_PY * P + p] = like(st, y) + like(st, 0.5)
-        st[F_T * P + p] = like(st, 1.0)
+    for p in range(tile_size * tile_size):
+        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
+        st[F_PX + q] = like(st, x) + like(st, 0.5)
+        st[F_PY + q] = like(st, y) + like(st, 0.5)
+        st[F_T + q] = like(st, 1.0)
         outside = x >= width or y >= height
-        st[F_DONE * P + p] = like(st, 1.0) if outside else like(st, 0.0)
+        st[F_DONE + q] = like(st, 1.0) if outside else like(st, 0.0)
         n_done += 1 if outside else 0
-        st[F_LAST * P + p] = like(st, 0.0)
-    st[F_ACC * P : (F_ACC + n_channels) * P] = 0
+        st[F_LAST + q] = like(st, 0.0)
+        for d in range(n_channels):
+            st[channel(F_ACC, d) + q] = 0
     return n_done
 
 
 @numba.njit(inline="always", **JIT)
-def blend_rows(st, p0, p1, P, mx, my, a, b, c, o, rank):
+def blend_rows(st, p0, p1, mx, my, a, b, c, o, rank):
     """One Gaussian over pixels [p0, p1) of a tile: weights into F_W, T and done updated.
 
     Returns:
@@ -247,23 +264,32 @@ def blend_rows(st, p0, p1, P, mx, my, a, b, c, o, rank):
     ha, hc = like(a, 0.5) * a, like(c, 0.5) * c
     zero, one = like(a, 0.0), like(a, 1.0)
     alpha_min, alpha_max, t_min = like(a, ALPHA_MIN), like(a, ALPHA_MAX), like(a, T_MIN)
-    stopped = 0
-    for p in range(p0, p1):
-        dx = st[F_PX * P + p] - mx
-        dy = st[F_PY * P + p] - my
+    sigma_max = like(a, SIGMA_MAX)
+    stopped = zero  # a float count: an integer one would be int64 and halve the SIMD width
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        dx = st[F_PX + p] - mx
+        dy = st[F_PY + p] - my
         sigma = dx * (ha * dx + b * dy) + hc * dy * dy
-        alpha = min(alpha_max, o * exp_neg(max(sigma, zero)))
-        T = st[F_T * P + p]
+        alpha = min(alpha_max, o * exp_neg(min(max(sigma, zero), sigma_max)))
+        T = st[F_T + p]
         T_next = T * (one - alpha)
-        use = (sigma >= zero) & (alpha >= alpha_min) & (st[F_DONE * P + p] == zero)
+        use = (sigma >= zero) & (alpha >= alpha_min) & (st[F_DONE + p] == zero)
         stop = use & (T_next < t_min)
         keep = use & (T_next >= t_min)
-        st[F_W * P + p] = alpha * T if keep else zero
-        st[F_T * P + p] = T_next if keep else T
-        st[F_DONE * P + p] = one if stop else st[F_DONE * P + p]
-        st[F_LAST * P + p] = rank if keep else st[F_LAST * P + p]
-        stopped += 1 if stop else 0
-    return stopped
+        st[F_W + p] = alpha * T if keep else zero
+        st[F_T + p] = T_next if keep else T
+        st[F_DONE + p] = one if stop else st[F_DONE + p]
+        st[F_LAST + p] = rank if keep else st[F_LAST + p]
+        stopped += one if stop else zero
+    return int(stopped)
+
+
+@numba.njit(inline="always", **JIT)
+def accumulate_rows(st, p0, p1, d, col):
+    """Adds weight × colour of one channel over pixels [p0, p1)."""
+    acc = channel(F_ACC, d)
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        st[acc + p] += st[F_W + p] * col
 
 
 @numba.njit(**JIT)
@@ -284,22 +310,20 @@ def forward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids,
         if r0 >= r1:
             continue
         p0, p1 = r0 * tile_size, r1 * tile_size
-        n_done += blend_rows(st, p0, p1, P, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
+        n_done += blend_rows(st, p0, p1, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
                              conics[g, 2], opac[g], like(st, j - start + 1))  # fmt: skip
         for d in range(D):
-            col, acc = colors[g, d], (F_ACC + d) * P
-            for p in range(p0, p1):
-                st[acc + p] += st[F_W * P + p] * col
+            accumulate_rows(st, p0, p1, d, colors[g, d])
     deepest = 0
     for p in range(P):
-        x, y = x0 + p % tile_size, y0 + p // tile_size
+        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
         if x < width and y < height:
-            T, last = st[F_T * P + p], np.int32(st[F_LAST * P + p])
+            T, last = st[F_T + q], np.int32(st[F_LAST + q])
             out_T[cam, y, x] = T
             out_last[cam, y, x] = last
             deepest = max(deepest, last)
             for d in range(D):
-                out_color[cam, y, x, d] = st[(F_ACC + d) * P + p] + T * bg[cam, d]
+                out_color[cam, y, x, d] = st[channel(F_ACC, d) + q] + T * bg[cam, d]
     return deepest
 
 
@@ -331,10 +355,10 @@ def rasterize_forward(means2d, conics, colors, opac, radii, offsets, flat_ids, b
     Returns:
         Per tile, the deepest rank any of its pixels blended: the backward pass's work. [T] int64
     """
-    n_fields = F_ACC + colors.shape[1]
+    n_fields = N_FORWARD_FIELDS + colors.shape[1]
     deepest = np.zeros(work.size, np.int64)
     for w in prange(work_starts.size - 1):
-        st = np.empty(n_fields * tile_size * tile_size, means2d.dtype)
+        st = np.empty(n_fields * S, means2d.dtype)
         for i in range(work_starts[w], work_starts[w + 1]):
             deepest[work[i]] = forward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width,
                          height, tile_size, tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
@@ -348,16 +372,15 @@ def rasterize_forward(means2d, conics, colors, opac, radii, offsets, flat_ids, b
 def init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, g_alpha, out_T, out_last):
     """Per-pixel state for the back-to-front walk; returns the deepest rank any pixel blended.
 
-    T starts at the final transmittance, the colour behind (S) at zero, and B_K holds
-    the pixel's d loss / d T_final, i.e. ``∂L/∂alpha - ∂L/∂C · bg``, times T_final.
+    T starts at the final transmittance and U at zero. B_K holds the pixel's
+    d loss / d T_final, i.e. ``∂L/∂alpha - ∂L/∂C · bg``, times T_final.
     """
-    P, D = tile_size * tile_size, bg.shape[1]
-    gc, s = B_GC * P, (B_GC + D) * P
+    D = bg.shape[1]
     deepest = 0
-    for p in range(P):
-        x, y = x0 + p % tile_size, y0 + p // tile_size
-        st[B_PX * P + p] = like(st, x) + like(st, 0.5)
-        st[B_PY * P + p] = like(st, y) + like(st, 0.5)
+    for p in range(tile_size * tile_size):
+        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
+        st[B_PX + q] = like(st, x) + like(st, 0.5)
+        st[B_PY + q] = like(st, y) + like(st, 0.5)
         inside = x < width and y < height
         T = out_T[cam, y, x] if inside else like(st, 1.0)
         last = out_last[cam, y, x] if inside else 0
@@ -365,75 +388,78 @@ def init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, 
         k = g_alpha[cam, y, x] if inside else like(st, 0.0)
         for d in range(D):
             gcd = g_color[cam, y, x, d] if inside else like(st, 0.0)
-            st[gc + d * P + p] = gcd
-            st[s + d * P + p] = 0
+            st[channel(B_GC, d) + q] = gcd
             k -= gcd * bg[cam, d]
-        st[B_T * P + p] = T
-        st[B_LAST * P + p] = like(st, last)
-        st[B_K * P + p] = k * T
+        st[B_T + q] = T
+        st[B_LAST + q] = like(st, last)
+        st[B_K + q] = k * T
+        st[B_U + q] = 0
     return deepest
 
 
 @numba.njit(inline="always", **JIT)
-def unblend_rows(st, p0, p1, P, mx, my, a, b, c, o, rank):
+def unblend_rows(st, p0, p1, mx, my, a, b, c, o, rank):
     """Pass A of one Gaussian: recompute alpha, recover T in front of it, its weights."""
     ha, hc = like(a, 0.5) * a, like(c, 0.5) * c
     zero, one = like(a, 0.0), like(a, 1.0)
-    alpha_min, alpha_max = like(a, ALPHA_MIN), like(a, ALPHA_MAX)
-    for p in range(p0, p1):
-        dx = st[B_PX * P + p] - mx
-        dy = st[B_PY * P + p] - my
+    alpha_min, alpha_max, sigma_max = like(a, ALPHA_MIN), like(a, ALPHA_MAX), like(a, SIGMA_MAX)
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        dx = st[B_PX + p] - mx
+        dy = st[B_PY + p] - my
         sigma = dx * (ha * dx + b * dy) + hc * dy * dy
-        vis = exp_neg(max(sigma, zero))
+        vis = exp_neg(min(max(sigma, zero), sigma_max))
         alpha = min(alpha_max, o * vis)
-        used = (rank < st[B_LAST * P + p]) & (sigma >= zero) & (alpha >= alpha_min)
-        T = st[B_T * P + p]
+        used = (rank < st[B_LAST + p]) & (sigma >= zero) & (alpha >= alpha_min)
+        T = st[B_T + p]
         T_front = T / (one - alpha)
-        st[B_ALPHA * P + p] = alpha if used else zero
-        st[B_TB * P + p] = T_front if used else T
-        st[B_W * P + p] = alpha * T_front if used else zero
-        st[B_DOT * P + p] = zero
-        st[B_VIS * P + p] = vis
+        st[B_ALPHA + p] = alpha if used else zero
+        st[B_TB + p] = T_front if used else T
+        st[B_W + p] = alpha * T_front if used else zero
+        st[B_V + p] = zero
+        st[B_VIS + p] = vis
 
 
 @numba.njit(inline="always", **JIT)
-def channel_grads(st, p0, p1, P, d, D, col):
-    """Pass B, one channel: d L / d colour, the alpha gradient's colour term, S moved forward."""
-    gc, s = (B_GC + d) * P, (B_GC + D + d) * P
+def channel_grads(st, p0, p1, d, col):
+    """Pass B, one channel: d L / d colour, and V += colour · d L / d pixel colour."""
+    gc = channel(B_GC, d)
     g_col = like(col, 0.0)
-    one = like(col, 1.0)
-    for p in range(p0, p1):
-        alpha, gcd, behind = st[B_ALPHA * P + p], st[gc + p], st[s + p]
-        g_col += st[B_W * P + p] * gcd
-        st[B_DOT * P + p] += gcd * (col - behind)
-        st[s + p] = alpha * col + (one - alpha) * behind
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        gcd = st[gc + p]
+        g_col += st[B_W + p] * gcd
+        st[B_V + p] += col * gcd
     return g_col
 
 
 @numba.njit(inline="always", **JIT)
-def geometry_grads(st, p0, p1, P, mx, my, a, b, c, o):
-    """Pass C: alpha gradient on to σ and opacity, σ on to centre and conic; T steps forward.
+def geometry_grads(st, p0, p1, mx, my, a, b, c, o):
+    """Pass C: alpha gradient on to σ and opacity, σ on to centre and conic; T, U step forward.
+
+    With V = ∂L/∂C · colour of this Gaussian and U the same for the colour blended behind
+    it (normalised), ∂L/∂alpha = T_front (V - U) + B_K / (1 - alpha).
 
     Returns:
         d L / d (mean x, mean y, conic a, b, c, opacity) summed over the pixels.
     """
     zero, one, half, alpha_max = like(a, 0.0), like(a, 1.0), like(a, 0.5), like(a, ALPHA_MAX)
     g_mx, g_my, g_a, g_b, g_c, g_o = zero, zero, zero, zero, zero, zero
-    for p in range(p0, p1):
-        alpha, T_front, vis = st[B_ALPHA * P + p], st[B_TB * P + p], st[B_VIS * P + p]
-        g_alpha = T_front * st[B_DOT * P + p] + st[B_K * P + p] / (one - alpha)
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        alpha, T_front, vis = st[B_ALPHA + p], st[B_TB + p], st[B_VIS + p]
+        V, U = st[B_V + p], st[B_U + p]
+        g_alpha = T_front * (V - U) + st[B_K + p] / (one - alpha)
         # No gradient where the pixel skipped this Gaussian or alpha sat at its clamp.
         g_alpha = g_alpha if (alpha > zero) & (o * vis <= alpha_max) else zero
         g_o += g_alpha * vis
         g_sigma = -g_alpha * o * vis
-        dx = st[B_PX * P + p] - mx
-        dy = st[B_PY * P + p] - my
+        dx = st[B_PX + p] - mx
+        dy = st[B_PY + p] - my
         g_mx -= g_sigma * (a * dx + b * dy)
         g_my -= g_sigma * (b * dx + c * dy)
         g_a += g_sigma * half * dx * dx
         g_b += g_sigma * dx * dy
         g_c += g_sigma * half * dy * dy
-        st[B_T * P + p] = T_front
+        st[B_U + p] = alpha * V + (one - alpha) * U
+        st[B_T + p] = T_front
     return g_mx, g_my, g_a, g_b, g_c, g_o
 
 
@@ -456,11 +482,11 @@ def backward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids
             continue
         p0, p1 = r0 * tile_size, r1 * tile_size
         mx, my, a, b, c, o = means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g]
-        unblend_rows(st, p0, p1, P, mx, my, a, b, c, o, like(st, j - start))
+        unblend_rows(st, p0, p1, mx, my, a, b, c, o, like(st, j - start))
         for d in range(D):
-            buf[j, 6 + d] = channel_grads(st, p0, p1, P, d, D, colors[g, d])
+            buf[j, 6 + d] = channel_grads(st, p0, p1, d, colors[g, d])
         buf[j, 0], buf[j, 1], buf[j, 2], buf[j, 3], buf[j, 4], buf[j, 5] = geometry_grads(
-            st, p0, p1, P, mx, my, a, b, c, o
+            st, p0, p1, mx, my, a, b, c, o
         )
 
 
@@ -479,7 +505,7 @@ def rasterize_backward(means2d, conics, colors, opac, radii, offsets, flat_ids, 
     D = colors.shape[1]
     buf = np.empty((flat_ids.size, 6 + D), means2d.dtype)
     for w in prange(work_starts.size - 1):
-        st = np.empty((B_GC + 2 * D) * tile_size * tile_size, means2d.dtype)
+        st = np.empty((N_BACKWARD_FIELDS + D) * S, means2d.dtype)
         for i in range(work_starts[w], work_starts[w + 1]):
             backward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
                           tile_size, tile_width, tile_height, g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
