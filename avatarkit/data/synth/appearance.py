@@ -108,22 +108,20 @@ def _fbm(x, y, z, seed):
 
 @numba.njit(cache=True)
 def _spots(x, y, z, seed, density, radius):
-    """Soft round spots on a unit cell grid: 1 at a spot's centre, 0 away from spots."""
+    """Soft round spots on a unit cell grid: 1 at a spot's centre, 0 away from spots.
+
+    A spot (in a ``density`` share of cells) is centred at least ``radius`` from its
+    cell's faces, so only the point's own cell needs checking.
+    """
     ix, iy, iz = int(math.floor(x)), int(math.floor(y)), int(math.floor(z))
-    best = 0.0
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cx, cy, cz = ix + dx, iy + dy, iz + dz
-                if _hash(cx, cy, cz, seed) > density:
-                    continue
-                px = cx + _hash(cx, cy, cz, seed + 11)
-                py = cy + _hash(cx, cy, cz, seed + 12)
-                pz = cz + _hash(cx, cy, cz, seed + 13)
-                d = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2) / radius
-                if d < 1.0:
-                    best = max(best, 1.0 - d * d * (3 - 2 * d))
-    return best
+    if _hash(ix, iy, iz, seed) > density:
+        return 0.0
+    span = 1.0 - 2.0 * radius
+    px = ix + radius + span * _hash(ix, iy, iz, seed + 11)
+    py = iy + radius + span * _hash(ix, iy, iz, seed + 12)
+    pz = iz + radius + span * _hash(ix, iy, iz, seed + 13)
+    d = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2) / radius
+    return 1.0 - d * d * (3 - 2 * d) if d < 1.0 else 0.0
 
 
 @numba.njit(cache=True)

@@ -23,7 +23,7 @@ from avatarkit.data.synth.mesh_raster import Fragments, render_rgba
 from avatarkit.errors import AvatarkitError
 
 #: Bump whenever generated files change, so cached subjects are made again.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 KINDS = {"head": "flame", "body": "smpl"}
 DEFAULT_CAMERAS = {"head": 10, "body": 12}
