@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame, fov_to_focal
@@ -72,8 +73,6 @@ def _resolve(root: Path, rel: str) -> Path:
 
 def _image_size(path: Path) -> tuple[int, int]:
     """(width, height) read from the image itself, for jsons that do not list them."""
-    import cv2
-
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None:
         raise AvatarkitError(f"{path}: json lists no 'w'/'h' and the image cannot be read")

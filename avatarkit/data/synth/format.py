@@ -40,12 +40,10 @@ class SynthSpec:
 
 def _model_fingerprint(spec: SynthSpec) -> str:
     """Identifies the model file a "default" subject copies, so a new one regenerates it."""
-    if spec.variant != "default":
-        from avatarkit.body_models import files
-
-        return f"{spec.variant}-{files.GENERATOR_VERSION}"
     from avatarkit.body_models import files
 
+    if spec.variant != "default":
+        return f"{spec.variant}-{files.GENERATOR_VERSION}"
     path = Path(files.default_model_file(KINDS[spec.kind]))
     digest = hashlib.sha1()
     with open(path, "rb") as fh:
