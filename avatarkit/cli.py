@@ -8,9 +8,11 @@ the user's input are printed as one line with a non-zero exit; ``--debug`` (or
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import sys
+from typing import Any, Callable
 
 COMMANDS = {
     "train": ("avatarkit.commands.train", "train an avatar (method=..., data=..., any override)"),
@@ -19,6 +21,29 @@ COMMANDS = {
     "synth": ("avatarkit.commands.synth", "write a synthetic subject (kind=head|body) to disk"),
     "list": ("avatarkit.commands.list", "print every registry and its entries"),
 }
+
+
+class CommandFailed(SystemExit):
+    """Carries a task's exception past Hydra, which would print a line of its own for it."""
+
+    def __init__(self, exc: Exception):
+        super().__init__(2)
+        self.exc = exc
+
+
+def reports_errors(task: Callable[..., Any]) -> Callable[..., Any]:
+    """Wraps a Hydra task function so that its errors reach :func:`main` unprinted."""
+
+    @functools.wraps(task)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return task(*args, **kwargs)
+        except Exception as exc:
+            if os.environ.get("AVATARKIT_DEBUG") == "1":
+                raise
+            raise CommandFailed(exc) from exc
+
+    return wrapper
 
 
 def usage() -> str:
@@ -46,9 +71,13 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     # Hydra re-raises instead of printing its own report, so every error ends up here.
     os.environ["HYDRA_FULL_ERROR"] = "1"
+    os.environ["AVATARKIT_DEBUG"] = "1" if debug else "0"
     sys.argv = [f"avatarkit-{name}", *argv[1:]]
     try:
         importlib.import_module(COMMANDS[name][0]).main()
+    except CommandFailed as failed:
+        sys.stderr.write(f"avatarkit {name}: error: {one_line(failed.exc)}\n")
+        sys.exit(2)
     except KeyboardInterrupt:
         sys.stderr.write(f"avatarkit {name}: interrupted\n")
         sys.exit(130)

@@ -7,6 +7,7 @@ from omegaconf import DictConfig
 from rich.console import Console
 from rich.table import Table
 
+from avatarkit.cli import reports_errors
 from avatarkit.engine.avatar import find_run, load_run
 from avatarkit.eval.evaluate import evaluate
 
@@ -14,6 +15,7 @@ SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "train": "train"}
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="eval")
+@reports_errors
 def main(cfg: DictConfig) -> None:
     run_dir = find_run(cfg.run, cfg.outputs)
     results = evaluate(load_run(run_dir), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images)

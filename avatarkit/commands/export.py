@@ -8,12 +8,14 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from avatarkit.cli import reports_errors
 from avatarkit.engine.avatar import body_args, find_run, load_run
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.ply import write_ply
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="export")
+@reports_errors
 def main(cfg: DictConfig) -> None:
     run_dir = find_run(cfg.run, cfg.outputs)
     run = load_run(run_dir)

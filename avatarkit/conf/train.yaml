@@ -6,7 +6,7 @@ defaults:
   - body_model: flame
   - deformer: triangle_binding
   - densifier: adc
-  - rasterizer: torch
+  - rasterizer: cpu
   - method: gaussianavatars
   - debug: null
 

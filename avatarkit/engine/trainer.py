@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 from tqdm import tqdm
 
 from avatarkit.data.images import write_rgba
@@ -87,6 +88,8 @@ class Trainer:
         self.optimizer = self._make_optimizer()
         self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
         self.step = 0
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
     def _make_optimizer(self) -> torch.optim.Adam:
         lr = self.lrs
