@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput
-from avatarkit.body_models import anny, flame, smpl  # noqa: F401  (register the entries)
+from avatarkit.body_models import anny, cage, flame, smpl  # noqa: F401  (register the entries)
 
 
 def build(name: str, **kwargs: Any) -> BodyModel:
