@@ -90,7 +90,7 @@ class PixelStage(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, backgrounds, plan: Plan):
         C, N, D = colors.shape
         dtype = torch.float64 if means2d.dtype == torch.float64 else torch.float32
-        arrays = [as_array(t.reshape(C * N, -1), dtype) for t in (means2d, conics, colors)]
+        arrays = [as_array(t.reshape(C * N, t.shape[-1]), dtype) for t in (means2d, conics, colors)]
         opac = as_array(opacities.reshape(C * N), dtype)
         bg = as_array(backgrounds, dtype)
         out_color = np.empty((C, plan.height, plan.width, D), arrays[0].dtype)
@@ -115,7 +115,7 @@ class PixelStage(torch.autograd.Function):
         plan = ctx.plan
         C, N, D = colors.shape
         dtype = T.dtype
-        arrays = [as_array(t.reshape(C * N, -1), dtype) for t in (means2d, conics, colors)]
+        arrays = [as_array(t.reshape(C * N, t.shape[-1]), dtype) for t in (means2d, conics, colors)]
         work, starts = K.schedule(ctx.deepest, numba.get_num_threads())
         g_color = as_array(g_render, dtype)
         buf = K.rasterize_backward(

@@ -57,34 +57,36 @@ def covariance_from_quat_scale(quats: Tensor, scales: Tensor) -> Tensor:
         Covariances. [N, 3, 3]
     """
     m = quat_to_rotmat(quats) * scales[:, None, :]  # [N, 3, 3]
-    return m @ m.transpose(-1, -2)
+    # Broadcast-and-sum rather than ``@``: batched 3×3 matmuls are slow on CPU.
+    return (m[:, :, None, :] * m[:, None, :, :]).sum(-1)
 
 
-def world_to_camera(means: Tensor, covars: Tensor, viewmats: Tensor) -> tuple[Tensor, Tensor]:
-    """Moves centres and covariances into every camera's frame.
+def camera_means(means: Tensor, viewmats: Tensor) -> Tensor:
+    """Centres in every camera's frame.
 
     Args:
         means: world-space centres. [N, 3]
-        covars: world-space covariances. [N, 3, 3]
         viewmats: world-to-camera transforms. [C, 4, 4]
 
     Returns:
-        Camera-space centres [C, N, 3] and covariances [C, N, 3, 3].
+        Camera-space centres. [C, N, 3]
     """
     rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]  # [C, 3, 3], [C, 3]
-    means_c = torch.einsum("cij,nj->cni", rot, means) + trans[:, None, :]  # [C, N, 3]
-    covars_c = torch.einsum("cij,njk,clk->cnil", rot, covars, rot)  # [C, N, 3, 3]
-    return means_c, covars_c
+    return (rot[:, None, :, :] * means[None, :, None, :]).sum(-1) + trans[:, None, :]
 
 
 def ewa_project(
-    means_c: Tensor, covars_c: Tensor, Ks: Tensor, width: int, height: int, z: Tensor
+    means_c: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int, z: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Pinhole projection of centres and the first-order (EWA) projection of covariances.
 
+    The 2D covariance is ``T Σ Tᵀ`` with ``T = J R``: the Jacobian of the pinhole map at
+    the centre times the camera rotation, so Σ goes to the image in one 2×3 step.
+
     Args:
         means_c: camera-space centres. [C, N, 3]
-        covars_c: camera-space covariances. [C, N, 3, 3]
+        covars: world-space covariances. [N, 3, 3]
+        viewmats: world-to-camera transforms. [C, 4, 4]
         Ks: pinhole intrinsics. [C, 3, 3]
         width: image width in pixels.
         height: image height in pixels.
@@ -101,15 +103,17 @@ def ewa_project(
     lim_y = FOV_MARGIN * 0.5 * height / fy
     tx = z * torch.clamp(x * rz, min=-cx / fx - lim_x, max=(width - cx) / fx + lim_x)  # [C, N]
     ty = z * torch.clamp(y * rz, min=-cy / fy - lim_y, max=(height - cy) / fy + lim_y)  # [C, N]
-    # J = [[ja, 0, jb], [0, jc, jd]]; J Σ Jᵀ written out because half of J is zero.
+    # J = [[ja, 0, jb], [0, jc, jd]]; its zeros make the rows of T = J R two sums each.
     ja, jb = fx * rz, -fx * tx * rz * rz
     jc, jd = fy * rz, -fy * ty * rz * rz
-    s = covars_c
-    xx = ja * ja * s[..., 0, 0] + 2 * ja * jb * s[..., 0, 2] + jb * jb * s[..., 2, 2]
-    xy = ja * jc * s[..., 0, 1] + ja * jd * s[..., 0, 2] + jb * jc * s[..., 1, 2] + jb * jd * s[..., 2, 2]
-    yy = jc * jc * s[..., 1, 1] + 2 * jc * jd * s[..., 1, 2] + jd * jd * s[..., 2, 2]
+    rot = viewmats[:, None, :3, :3]  # [C, 1, 3, 3]
+    t0 = ja[..., None] * rot[..., 0, :] + jb[..., None] * rot[..., 2, :]  # [C, N, 3]
+    t1 = jc[..., None] * rot[..., 1, :] + jd[..., None] * rot[..., 2, :]  # [C, N, 3]
+    s0 = (t0[..., :, None] * covars).sum(-2)  # row 0 of T Σ. [C, N, 3]
+    s1 = (t1[..., :, None] * covars).sum(-2)  # row 1 of T Σ. [C, N, 3]
+    cov2d = torch.stack([(s0 * t0).sum(-1), (s0 * t1).sum(-1), (s1 * t1).sum(-1)], dim=-1)  # [C, N, 3]
     means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)  # [C, N, 2]
-    return means2d, torch.stack([xx, xy, yy], dim=-1)
+    return means2d, cov2d
 
 
 def project_gaussians(
@@ -147,13 +151,13 @@ def project_gaussians(
     Returns:
         The screen-space Gaussians.
     """
-    means_c, covars_c = world_to_camera(means, covars, viewmats)
+    means_c = camera_means(means, viewmats)
     depths = means_c[..., 2]  # [C, N]
     in_depth = (depths >= near_plane) & (depths <= far_plane) & (depths > 0)
     # Culled Gaussians still flow through autograd (with zero upstream gradient), so
     # they must not divide by zero and turn that zero into NaN.
     z = torch.where(in_depth, depths, torch.ones_like(depths))
-    means2d, cov2d = ewa_project(means_c, covars_c, Ks, width, height, z)
+    means2d, cov2d = ewa_project(means_c, covars, viewmats, Ks, width, height, z)
     det_raw = cov2d[..., 0] * cov2d[..., 2] - cov2d[..., 1] ** 2  # [C, N]
     xx, yy = cov2d[..., 0] + eps2d, cov2d[..., 2] + eps2d
     det = xx * yy - cov2d[..., 1] ** 2  # [C, N]
@@ -201,7 +205,8 @@ def screen_radii(
 
 
 def campos_from_viewmats(viewmats: Tensor) -> Tensor:
-    """Camera centres in world space, ``-Rᵀ t``.
+    """Camera centres in world space, from the inverse view matrices (as gsplat does, so
+    that gradients agree with it even when an optimiser leaves R slightly non-orthonormal).
 
     Args:
         viewmats: world-to-camera transforms. [C, 4, 4]
@@ -209,6 +214,4 @@ def campos_from_viewmats(viewmats: Tensor) -> Tensor:
     Returns:
         Camera centres. [C, 3]
     """
-    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]
-    return -(rot.transpose(-1, -2) @ trans[..., None])[..., 0]
-
+    return torch.linalg.inv(viewmats)[:, :3, 3]

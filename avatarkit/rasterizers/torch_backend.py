@@ -129,7 +129,7 @@ def composite_tiles(
     starts = bins.isect_offsets.reshape(-1).long()  # [C*TH*TW]
     ends = torch.cat([starts[1:], starts.new_tensor([ids.numel()])])
     pix = tile_pixels(tw, th, tile_size, means2d).repeat(C, 1, 1)  # [C*TH*TW, P, 2]
-    flat = [t.reshape(C * N, -1) for t in (means2d, conics, colors, opacities)]
+    flat = [means2d.reshape(C * N, 2), conics.reshape(C * N, 3), colors.reshape(C * N, D), opacities.reshape(C * N, 1)]
     T = means2d.new_ones(n_tiles, P)
     done = torch.zeros(n_tiles, P, dtype=torch.bool, device=means2d.device)
     acc = means2d.new_zeros(n_tiles, P, D)

@@ -106,7 +106,7 @@ def render_camera(means, covars, opac, colors, viewmat, K, width, height, near, 
     if render_mode not in ("D", "ED"):
         feats = colors
         if sh_degree is not None:
-            campos = -viewmat[:3, :3].T @ viewmat[:3, 3]
+            campos = torch.linalg.inv(viewmat)[:3, 3]
             d = means - campos
             feats = sh_rgb(sh_degree, d / d.norm(dim=-1, keepdim=True), feats)
     if render_mode != "RGB":
