@@ -47,7 +47,11 @@ class Avatar(nn.Module):
 
     def pose(self, params: dict[str, Tensor]) -> Gaussians:
         """World-space Gaussians for batch-1 body parameters."""
-        return self.deformer(self.gaussians, self.body(**params))
+        return self.deform(self.body(**params))
+
+    def deform(self, body_out: Any) -> Gaussians:
+        """World-space Gaussians for a body model output (batch 1)."""
+        return self.deformer(self.gaussians, body_out)
 
     def render(
         self,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -21,15 +22,23 @@ class LossConfig:
     scale_local_threshold: float = 0.6
 
 
-def _gaussian_window(size: int, sigma: float, dtype: torch.dtype) -> Tensor:
-    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
-    g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]  # [1, 1, size, size]
+@functools.lru_cache(maxsize=8)
+def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """1-D Gaussian filtering of length-``n`` signals with zero padding, as a banded matrix. [n, n]"""
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    taps = torch.exp(-(x**2) / (2 * sigma**2))
+    taps = taps / taps.sum()
+    i = torch.arange(n)
+    offset = i[None, :] - i[:, None] + size // 2  # [n, n] tap index of input j for output i
+    inside = (offset >= 0) & (offset < size)
+    return torch.where(inside, taps[offset.clamp(0, size - 1)], 0.0).to(dtype=dtype, device=device)
 
 
 def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM with a Gaussian window (the 3DGS training loss's variant, zero padding).
+
+    The window is separable, so the five local moments are filtered together by two
+    matrix products with banded blur matrices: far faster on CPU than 2-D convolutions.
 
     Args:
         a, b: images in 0..1. [H, W, C]
@@ -37,12 +46,14 @@ def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     Returns:
         Scalar mean SSIM.
     """
-    x, y = a.permute(2, 0, 1)[:, None], b.permute(2, 0, 1)[:, None]  # [C, 1, H, W]
-    w = _gaussian_window(size, sigma, a.dtype).to(a.device)
-    mu_x, mu_y = F.conv2d(x, w, padding=size // 2), F.conv2d(y, w, padding=size // 2)
-    sxx = F.conv2d(x * x, w, padding=size // 2) - mu_x**2
-    syy = F.conv2d(y * y, w, padding=size // 2) - mu_y**2
-    sxy = F.conv2d(x * y, w, padding=size // 2) - mu_x * mu_y
+    H, W, _ = a.shape
+    x, y = a.permute(2, 0, 1), b.permute(2, 0, 1)  # [C, H, W]
+    stack = torch.cat([x, y, x * x, y * y, x * y])  # [5C, H, W]
+    Gh = _blur_matrix(H, size, sigma, a.dtype, a.device)  # [H, H]
+    Gw = _blur_matrix(W, size, sigma, a.dtype, a.device)  # [W, W]
+    m = Gh @ stack @ Gw.T  # [5C, H, W]
+    mu_x, mu_y, xx, yy, xy = m.chunk(5)  # [C, H, W] each
+    sxx, syy, sxy = xx - mu_x**2, yy - mu_y**2, xy - mu_x * mu_y
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
     return s.mean()

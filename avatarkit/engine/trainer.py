@@ -82,11 +82,15 @@ class Trainer:
         self.render_cfg = dict(cfg["render"])
         self.background = torch.tensor(self.data.background, dtype=torch.float32)
 
-        rest = body(**body_args(self.data.body_params(self.frames[0].timestep), torch.float32))
+        first = body_args(self.data.body_params(self.frames[0].timestep), torch.float32)
+        rest = body(**{k: v for k, v in first.items() if k == "betas"})  # the subject's shape at rest
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
         self.optimizer = self._make_optimizer()
-        self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
+        # Body parameters are inputs, not trained here, so each timestep's mesh is posed once.
+        with torch.no_grad():
+            self.body_out = {t: body(**body_args(self.data.body_params(t), torch.float32))
+                             for t in self.data.timesteps("train")}  # fmt: skip
         self.step = 0
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
@@ -118,7 +122,7 @@ class Trainer:
             gt = _resize(gt, self.settings.image_scale)
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
-        gs = self.avatar.pose(self.body_params[frame.timestep])
+        gs = self.avatar.deform(self.body_out[frame.timestep])
         out = self.avatar.render(self.rasterizer, gs, frame, self.background, sh_degree, self.render_cfg,
                                  self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
@@ -174,7 +178,7 @@ class Trainer:
         """Writes ground truth beside the render of a fixed train frame."""
         frame = self.frames[0]
         with torch.no_grad():
-            gs = self.avatar.pose(self.body_params[frame.timestep])
+            gs = self.avatar.deform(self.body_out[frame.timestep])
             out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
                                      self.render_cfg, self.settings.image_scale)  # fmt: skip
         gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
