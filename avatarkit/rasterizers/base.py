@@ -19,7 +19,6 @@ from avatarkit.rasterizers.binning import TileBins, tile_grid
 from avatarkit.rasterizers.projection import (
     Projection,
     campos_from_viewmats,
-    covariance_from_quat_scale,
     project_gaussians,
 )
 from avatarkit.rasterizers.sh import sh_to_rgb
@@ -76,11 +75,10 @@ class TwoStageRasterizer(Rasterizer):
     ) -> tuple[Tensor, Tensor, dict[str, Any]]:
         """Renders C images; see :func:`rasterize` for the arguments."""
         check_inputs(means, quats, scales, opacities, viewmats, Ks, render_mode, rasterize_mode, covars)
-        if covars is None:
-            covars = covariance_from_quat_scale(quats, scales)
         proj = project_gaussians(
-            means, covars, opacities, viewmats, Ks, width, height,
-            near_plane, far_plane, eps2d, antialiased=rasterize_mode == "antialiased",
+            means, None if covars is not None else quats, None if covars is not None else scales, covars,
+            opacities, viewmats, Ks, width, height, near_plane, far_plane, eps2d,
+            antialiased=rasterize_mode == "antialiased",
         )  # fmt: skip
         feats = per_camera_colors(colors, sh_degree, means, viewmats, render_mode)
         feats, bgs = add_depth_channel(render_mode, feats, proj.depths, backgrounds)

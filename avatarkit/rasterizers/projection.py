@@ -13,8 +13,6 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from avatarkit.rotations import quat_to_rotmat
-
 #: Contributions below this alpha are skipped (8-bit invisible), as in 3DGS.
 ALPHA_MIN = 1.0 / 255.0
 #: Largest screen-space extent considered, in standard deviations (gsplat's value).
@@ -46,6 +44,39 @@ class Projection:
     compensations: Optional[Tensor]
 
 
+# The projection is written on per-component tensors ([N] or [C, N]) rather than on
+# [..., 3, 3] matrices: on CPU, batched 3×3 matmuls and reductions over tiny trailing
+# dimensions cost far more than the arithmetic, while contiguous elementwise ops do not.
+Vec3 = tuple[Tensor, Tensor, Tensor]
+
+
+def dot3(a: Vec3, b: Vec3) -> Tensor:
+    """Componentwise dot product of two 3-vectors of tensors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def rotation_rows(quats: Tensor) -> tuple[Vec3, Vec3, Vec3]:
+    """Rows of the rotation matrices of (not necessarily unit) wxyz quaternions.
+
+    Args:
+        quats: rotations, wxyz. [N, 4]
+
+    Returns:
+        Three rows, each three [N] tensors.
+    """
+    w, x, y, z = (c.contiguous() for c in quats.unbind(-1))
+    # R = I + (2 / |q|²)·(...) normalises without a square root.
+    r = 2.0 / (w * w + x * x + y * y + z * z).clamp_min(1e-24)
+    xx, yy, zz = r * x * x, r * y * y, r * z * z
+    xy, xz, yz = r * x * y, r * x * z, r * y * z
+    wx, wy, wz = r * w * x, r * w * y, r * w * z
+    return (
+        (1 - yy - zz, xy - wz, xz + wy),
+        (xy + wz, 1 - xx - zz, yz - wx),
+        (xz - wy, yz + wx, 1 - xx - yy),
+    )
+
+
 def covariance_from_quat_scale(quats: Tensor, scales: Tensor) -> Tensor:
     """3D covariances Σ = R S Sᵀ Rᵀ.
 
@@ -56,69 +87,64 @@ def covariance_from_quat_scale(quats: Tensor, scales: Tensor) -> Tensor:
     Returns:
         Covariances. [N, 3, 3]
     """
-    m = quat_to_rotmat(quats) * scales[:, None, :]  # [N, 3, 3]
-    # Broadcast-and-sum rather than ``@``: batched 3×3 matmuls are slow on CPU.
-    return (m[:, :, None, :] * m[:, None, :, :]).sum(-1)
+    rows = rotation_rows(quats)
+    s = tuple(c.contiguous() for c in scales.unbind(-1))
+    m = [tuple(row[k] * s[k] for k in range(3)) for row in rows]  # rows of M = R S
+    return torch.stack([torch.stack([dot3(m[i], m[j]) for j in range(3)], -1) for i in range(3)], -2)
 
 
-def camera_means(means: Tensor, viewmats: Tensor) -> Tensor:
-    """Centres in every camera's frame.
+def camera_frame(means: Tensor, viewmats: Tensor) -> tuple[Vec3, tuple[Vec3, Vec3, Vec3]]:
+    """Centres in every camera's frame, and the camera rotations as broadcastable rows.
 
     Args:
         means: world-space centres. [N, 3]
         viewmats: world-to-camera transforms. [C, 4, 4]
 
     Returns:
-        Camera-space centres. [C, N, 3]
+        Camera-space x, y, z, each [C, N], and the rows of each camera's rotation, each
+        component [C, 1].
     """
-    rot, trans = viewmats[:, :3, :3], viewmats[:, :3, 3]  # [C, 3, 3], [C, 3]
-    return (rot[:, None, :, :] * means[None, :, None, :]).sum(-1) + trans[:, None, :]
+    p = tuple(c.contiguous()[None, :] for c in means.unbind(-1))  # [1, N] each
+    rot = tuple(tuple(viewmats[:, i, k, None] for k in range(3)) for i in range(3))  # [C, 1] each
+    xyz = tuple(dot3(rot[i], p) + viewmats[:, i, 3, None] for i in range(3))  # [C, N] each
+    return xyz, rot
 
 
-def ewa_project(
-    means_c: Tensor, covars: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int, z: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Pinhole projection of centres and the first-order (EWA) projection of covariances.
+def ewa_covariance(
+    t0: Vec3, t1: Vec3, quats: Optional[Tensor], scales: Optional[Tensor], covars: Optional[Tensor]
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The 2D covariance T Σ Tᵀ for T with rows ``t0``, ``t1``.
 
-    The 2D covariance is ``T Σ Tᵀ`` with ``T = J R``: the Jacobian of the pinhole map at
-    the centre times the camera rotation, so Σ goes to the image in one 2×3 step.
+    With quats and scales, T Σ Tᵀ = A Aᵀ for A = T R S, which never forms Σ.
 
     Args:
-        means_c: camera-space centres. [C, N, 3]
-        covars: world-space covariances. [N, 3, 3]
-        viewmats: world-to-camera transforms. [C, 4, 4]
-        Ks: pinhole intrinsics. [C, 3, 3]
-        width: image width in pixels.
-        height: image height in pixels.
-        z: depths safe to divide by (culled ones replaced by 1). [C, N]
+        t0: first row of T, components [C, N].
+        t1: second row of T, components [C, N].
+        quats: rotations, or None when ``covars`` is given. [N, 4]
+        scales: scales, or None when ``covars`` is given. [N, 3]
+        covars: precomputed world covariances (assumed symmetric). [N, 3, 3]
 
     Returns:
-        Pixel-space centres [C, N, 2] and 2D covariances as (xx, xy, yy) [C, N, 3].
+        The xx, xy and yy entries, each [C, N].
     """
-    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]  # [C, 1]
-    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]  # [C, 1]
-    x, y = means_c[..., 0], means_c[..., 1]  # [C, N]
-    rz = 1.0 / z
-    lim_x = FOV_MARGIN * 0.5 * width / fx
-    lim_y = FOV_MARGIN * 0.5 * height / fy
-    tx = z * torch.clamp(x * rz, min=-cx / fx - lim_x, max=(width - cx) / fx + lim_x)  # [C, N]
-    ty = z * torch.clamp(y * rz, min=-cy / fy - lim_y, max=(height - cy) / fy + lim_y)  # [C, N]
-    # J = [[ja, 0, jb], [0, jc, jd]]; its zeros make the rows of T = J R two sums each.
-    ja, jb = fx * rz, -fx * tx * rz * rz
-    jc, jd = fy * rz, -fy * ty * rz * rz
-    rot = viewmats[:, None, :3, :3]  # [C, 1, 3, 3]
-    t0 = ja[..., None] * rot[..., 0, :] + jb[..., None] * rot[..., 2, :]  # [C, N, 3]
-    t1 = jc[..., None] * rot[..., 1, :] + jd[..., None] * rot[..., 2, :]  # [C, N, 3]
-    s0 = (t0[..., :, None] * covars).sum(-2)  # row 0 of T Σ. [C, N, 3]
-    s1 = (t1[..., :, None] * covars).sum(-2)  # row 1 of T Σ. [C, N, 3]
-    cov2d = torch.stack([(s0 * t0).sum(-1), (s0 * t1).sum(-1), (s1 * t1).sum(-1)], dim=-1)  # [C, N, 3]
-    means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)  # [C, N, 2]
-    return means2d, cov2d
+    if covars is None:
+        rows = rotation_rows(quats)
+        s = tuple(c.contiguous() for c in scales.unbind(-1))
+        cols = [tuple(rows[j][k] for j in range(3)) for k in range(3)]  # columns of R
+        a0 = tuple(dot3(t0, cols[k]) * s[k] for k in range(3))  # row 0 of A = T R S
+        a1 = tuple(dot3(t1, cols[k]) * s[k] for k in range(3))
+        return dot3(a0, a0), dot3(a0, a1), dot3(a1, a1)
+    sig = [[covars[:, i, j].contiguous() for j in range(3)] for i in range(3)]
+    s0 = tuple(dot3(t0, tuple(sig[j][k] for j in range(3))) for k in range(3))  # row 0 of T Σ
+    s1 = tuple(dot3(t1, tuple(sig[j][k] for j in range(3))) for k in range(3))
+    return dot3(s0, t0), dot3(s0, t1), dot3(s1, t1)
 
 
 def project_gaussians(
     means: Tensor,
-    covars: Tensor,
+    quats: Optional[Tensor],
+    scales: Optional[Tensor],
+    covars: Optional[Tensor],
     opacities: Tensor,
     viewmats: Tensor,
     Ks: Tensor,
@@ -131,13 +157,16 @@ def project_gaussians(
 ) -> Projection:
     """Projects world-space Gaussians into every camera and culls the invisible ones.
 
-    Culled: centre nearer than ``near_plane`` or beyond ``far_plane``, a 2D covariance
-    that is not positive definite, an opacity below 1/255, or a screen box entirely
-    off the image.
+    The 2D covariance is ``T Σ Tᵀ`` with ``T = J R``: the Jacobian of the pinhole map at
+    the centre (frozen at 1.3× the field of view) times the camera rotation. Culled:
+    centre nearer than ``near_plane`` or beyond ``far_plane``, a 2D covariance that is
+    not positive definite, an opacity below 1/255, or a screen box off the image.
 
     Args:
         means: world-space centres. [N, 3]
-        covars: world-space covariances. [N, 3, 3]
+        quats: rotations, wxyz; None when ``covars`` is given. [N, 4]
+        scales: activated scales; None when ``covars`` is given. [N, 3]
+        covars: precomputed world covariances, used instead of quats and scales. [N, 3, 3]
         opacities: activated opacities in [0, 1]. [N]
         viewmats: world-to-camera transforms. [C, 4, 4]
         Ks: pinhole intrinsics. [C, 3, 3]
@@ -151,23 +180,33 @@ def project_gaussians(
     Returns:
         The screen-space Gaussians.
     """
-    means_c = camera_means(means, viewmats)
-    depths = means_c[..., 2]  # [C, N]
+    (x, y, depths), rot = camera_frame(means, viewmats)
     in_depth = (depths >= near_plane) & (depths <= far_plane) & (depths > 0)
     # Culled Gaussians still flow through autograd (with zero upstream gradient), so
     # they must not divide by zero and turn that zero into NaN.
     z = torch.where(in_depth, depths, torch.ones_like(depths))
-    means2d, cov2d = ewa_project(means_c, covars, viewmats, Ks, width, height, z)
-    det_raw = cov2d[..., 0] * cov2d[..., 2] - cov2d[..., 1] ** 2  # [C, N]
-    xx, yy = cov2d[..., 0] + eps2d, cov2d[..., 2] + eps2d
-    det = xx * yy - cov2d[..., 1] ** 2  # [C, N]
-    det_safe = torch.where(det > 0, det, torch.ones_like(det))
-    conics = torch.stack([yy / det_safe, -cov2d[..., 1] / det_safe, xx / det_safe], dim=-1)  # [C, N, 3]
+    rz = 1.0 / z
+    fx, fy, cx, cy = Ks[:, 0, 0, None], Ks[:, 1, 1, None], Ks[:, 0, 2, None], Ks[:, 1, 2, None]  # [C, 1]
+    lim_x, lim_y = FOV_MARGIN * 0.5 * width / fx, FOV_MARGIN * 0.5 * height / fy
+    u = torch.clamp(x * rz, min=-cx / fx - lim_x, max=(width - cx) / fx + lim_x)  # [C, N]
+    v = torch.clamp(y * rz, min=-cy / fy - lim_y, max=(height - cy) / fy + lim_y)  # [C, N]
+    # J = [[fx/z, 0, -fx·u/z], [0, fy/z, -fy·v/z]]; its zeros make each row of T = J R a
+    # sum of two camera rows.
+    ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
+    t0 = tuple(ja * rot[0][k] + jb * rot[2][k] for k in range(3))
+    t1 = tuple(jc * rot[1][k] + jd * rot[2][k] for k in range(3))
+    xx, xy, yy = ewa_covariance(t0, t1, quats, scales, covars)
+    means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)  # [C, N, 2]
+    det_raw = xx * yy - xy * xy  # [C, N]
+    xx, yy = xx + eps2d, yy + eps2d
+    det = xx * yy - xy * xy
+    inv_det = 1.0 / torch.where(det > 0, det, torch.ones_like(det))
+    conics = torch.stack([yy * inv_det, -xy * inv_det, xx * inv_det], dim=-1)  # [C, N, 3]
     opac = opacities[None, :].expand_as(depths)  # [C, N]
     compensations = None
     if antialiased:
         # sqrt(det Σ / det(Σ + εI)); clamped below so the sqrt has a finite slope.
-        compensations = torch.sqrt((det_raw / det_safe).clamp_min(1e-20))
+        compensations = torch.sqrt((det_raw * inv_det).clamp_min(1e-20))
         opac = opac * compensations
     valid = in_depth & (det > 0)
     radii = screen_radii(means2d.detach(), torch.stack([xx, yy], -1).detach(), opac.detach(), valid, width, height)

@@ -105,11 +105,10 @@ def test_cpu_gradients_match_torch_at_realistic_size():
 def test_gradcheck_cpu_pixel_stage_exhaustively():
     """Every input element of the hand-written numba backward, one at a time (no fast mode)."""
     from avatarkit.rasterizers.cpu_backend import PixelStage, bin_tiles
-    from avatarkit.rasterizers.projection import covariance_from_quat_scale, project_gaussians
+    from avatarkit.rasterizers.projection import project_gaussians
 
     s = tiny_scene(seed=5, n=8)
-    covars = covariance_from_quat_scale(s["quats"], s["scales"])
-    proj = project_gaussians(s["means"], covars, s["opacities"], s["viewmats"], s["Ks"], 16, 14)
+    proj = project_gaussians(s["means"], s["quats"], s["scales"], None, s["opacities"], s["viewmats"], s["Ks"], 16, 14)
     plan, _ = bin_tiles(proj, 16, 14, 16)
     colors = torch.rand(2, 8, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     bg = torch.tensor([[0.1, 0.7, 0.4, 0.0], [0.5, 0.5, 0.2, 0.0]], dtype=torch.float64)
