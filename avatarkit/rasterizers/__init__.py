@@ -4,7 +4,7 @@ Backends: ``torch`` (readable PyTorch reference), ``cpu`` (numba, the default wi
 CUDA) and ``gsplat`` (CUDA, optional extra ``avatarkit[cuda]``).
 """
 
-from avatarkit.rasterizers import cpu_backend, torch_backend  # noqa: F401  (they register)
+from avatarkit.rasterizers import cpu_backend, gsplat_backend, torch_backend  # noqa: F401  (they register)
 from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, default_backend, rasterize
 
 __all__ = ["RASTERIZERS", "Rasterizer", "default_backend", "rasterize"]

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from avatarkit.errors import AvatarkitError
 from avatarkit.rasterizers import cpu_kernels as K
 from avatarkit.rasterizers.base import RASTERIZERS, TwoStageRasterizer
 from avatarkit.rasterizers.binning import TileBins, tile_grid
@@ -46,6 +47,8 @@ class CpuRasterizer(TwoStageRasterizer):
     def rasterize_to_pixels(
         self, proj: Projection, colors: Tensor, backgrounds: Optional[Tensor], width: int, height: int, tile_size: int
     ) -> tuple[Tensor, Tensor, TileBins]:
+        if not 1 <= tile_size <= K.MAX_TILE:
+            raise AvatarkitError(f"rasterizer 'cpu' takes tile_size 1..{K.MAX_TILE}, got {tile_size}")
         plan, bins = bin_tiles(proj, width, height, tile_size)
         dtype = torch.float64 if proj.means2d.dtype == torch.float64 else torch.float32
         if backgrounds is None:

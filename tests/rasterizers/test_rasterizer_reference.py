@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from avatarkit.errors import AvatarkitError
 from avatarkit.rasterizers import rasterize
 
 from .dense_reference import render_dense
@@ -17,7 +18,7 @@ MODES = ["RGB", "D", "ED", "RGB+D", "RGB+ED"]
 def check_against_dense(backend, scene, atol=1e-5, **kwargs):
     """Renders ``scene`` with ``backend`` and the dense reference; images and alphas must agree."""
     colors, alphas, meta = rasterize(**scene, **kwargs, backend=backend)
-    ref_colors, ref_alphas = render_dense(**scene, **kwargs)
+    ref_colors, ref_alphas = render_dense(**scene, **{k: v for k, v in kwargs.items() if k != "tile_size"})
     C, H, W = scene["viewmats"].shape[0], scene["height"], scene["width"]
     assert colors.shape == ref_colors.shape and alphas.shape == (C, H, W, 1)
     torch.testing.assert_close(alphas.double(), ref_alphas, atol=atol, rtol=0)
@@ -135,3 +136,14 @@ def test_backends_bin_identically():
     _, _, b = rasterize(**scene, backend="cpu")
     for key in ("tiles_per_gauss", "isect_ids", "flatten_ids", "isect_offsets"):
         assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_other_tile_sizes(backend):
+    check_against_dense(backend, random_scene(seed=12), tile_size=8)
+    check_against_dense(backend, random_scene(seed=13), tile_size=5)
+
+
+def test_cpu_rejects_tiles_larger_than_its_kernels():
+    with pytest.raises(AvatarkitError, match="tile_size"):
+        rasterize(**random_scene(), tile_size=32, backend="cpu")

@@ -1,0 +1,63 @@
+"""Contract of every registered rasterizer."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from avatarkit.errors import AvatarkitError
+from avatarkit.rasterizers import RASTERIZERS, Rasterizer, default_backend, rasterize
+from avatarkit.rasterizers.gsplat_backend import load_gsplat
+
+from .scenes import random_scene
+
+
+def gsplat_available() -> bool:
+    try:
+        load_gsplat()
+    except AvatarkitError:
+        return False
+    return True
+
+
+def test_builtin_backends_are_registered():
+    assert {"torch", "cpu", "gsplat"} <= set(RASTERIZERS.names())
+    assert default_backend() == ("gsplat" if gsplat_available() else "cpu")
+
+
+@pytest.mark.parametrize("name", RASTERIZERS.names())
+def test_contract(name):
+    cls = RASTERIZERS.get(name)
+    assert issubclass(cls, Rasterizer)
+    assert dataclasses.is_dataclass(cls.Config) and cls.Config.__dataclass_params__.frozen
+    if name == "gsplat" and not gsplat_available():
+        with pytest.raises(AvatarkitError, match=r"'cpu'.*'torch'"):
+            RASTERIZERS.build({"name": name})
+        return
+    backend = RASTERIZERS.build({"name": name})
+    device = "cuda" if name == "gsplat" else "cpu"
+    scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in random_scene(seed=0).items()}
+    colors, alphas, meta = backend(**scene, backgrounds=torch.ones(2, 3, device=device), render_mode="RGB+D")
+    assert colors.shape == (2, 30, 40, 4) and alphas.shape == (2, 30, 40, 1)
+    for key in ("means2d", "radii", "depths", "conics", "opacities", "width", "height", "n_cameras", "tile_size",
+                "tile_width", "tile_height", "isect_offsets", "flatten_ids"):  # fmt: skip
+        assert key in meta, key
+    assert meta["radii"].shape == (2, 40, 2) and meta["radii"].dtype == torch.int32
+
+
+def test_unknown_config_key_is_a_clear_error():
+    with pytest.raises(AvatarkitError, match="unknown key"):
+        RASTERIZERS.build({"name": "cpu", "tile": 8})
+    with pytest.raises(AvatarkitError, match="unknown rasterizer"):
+        rasterize(**random_scene(), backend="nope")
+
+
+@pytest.mark.parametrize("bad", [dict(render_mode="RGBD"), dict(rasterize_mode="mip"), dict(sh_degree=4)])
+def test_bad_arguments_are_clear_errors(bad):
+    scene = random_scene()
+    if "sh_degree" in bad:
+        scene["colors"] = torch.zeros(40, 16, 3)
+    with pytest.raises(AvatarkitError):
+        rasterize(**scene, **bad, backend="cpu")
