@@ -11,7 +11,8 @@ import pytest
 
 from avatarkit import registry
 
-FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_frames=4", "data.n_cameras=4"]
+from builders import FAST
+
 
 
 def avatarkit(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -8,11 +8,12 @@ import sys
 import textwrap
 from pathlib import Path
 
-FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_frames=4", "data.n_cameras=4"]
 
 PLUGIN = '''
 from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers.triangle_binding import TriangleBinding
+
+from builders import FAST
 
 
 @DEFORMERS.register("shrunk_binding")

@@ -8,8 +8,9 @@ import sys
 import zipfile
 from pathlib import Path
 
+from builders import FAST
+
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_frames=4", "data.n_cameras=4"]
 
 
 def test_wheel_installs_and_trains_outside_the_repository(tmp_path):
