@@ -22,7 +22,6 @@ train:
   log_every: 50
   preview_every: 500      # 0: no preview images
   checkpoint_every: 1000
-  random_background: false
 
 # Iteration numbers as the paper's code states them; a run of train.iterations steps
 # scales them all by train.iterations / paper_iterations, then applies the floors.

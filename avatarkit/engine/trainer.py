@@ -33,7 +33,6 @@ class TrainSettings:
     log_every: int = 50
     preview_every: int = 500
     checkpoint_every: int = 1000
-    random_background: bool = False  # GART draws one per step; others use the dataset's
 
 
 @dataclass(frozen=True)
