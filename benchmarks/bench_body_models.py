@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avatarkit.body_models import build  # noqa: E402
-from avatarkit.body_models.files import default_model_file  # noqa: E402
+from avatarkit.body_models.files import default_model_file, write_flame, write_smpl  # noqa: E402
 from avatarkit.body_models.model_file import load_model_file  # noqa: E402
 
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -83,38 +83,51 @@ def measure(model, kind: str, batch: int, repeats: int) -> tuple[float, float]:
     return timed(forward, repeats), timed(backward, repeats)
 
 
-def run(repeats: int) -> list[tuple[str, int, int, float, float, float, float]]:
+def model_files(tmp: Path) -> list[tuple[str, str, Path]]:
+    """(kind, file label, path): the default files and procedural ones with pose correctives."""
+    default = "Anny-derived" if "anny" in default_model_file("smpl").name else "procedural"
+    files = [(kind, default, default_model_file(kind)) for kind in ("smpl", "flame")]
+    if default != "procedural":  # Anny files have no pose correctives; these do
+        files += [("smpl", "procedural", write_smpl(tmp / "smpl.npz", fmt="npz")),
+                  ("flame", "procedural", write_flame(tmp / "flame.npz", fmt="npz"))]  # fmt: skip
+    return files
+
+
+def run(repeats: int) -> list[tuple[str, str, int, int, float, float, float, float]]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for kind in ("smpl", "flame"):
-            path = default_model_file(kind)
+        for kind, label, path in model_files(Path(tmp)):
             ours = build(kind, model_path=str(path))
-            ref = smplx_model(kind, path, Path(tmp))
+            folder = Path(tmp) / f"smplx-{kind}-{label}"
+            folder.mkdir()
+            ref = smplx_model(kind, path, folder)
             for batch in (1, 64):
                 f_ours, b_ours = measure(ours, kind, batch, repeats)
                 f_ref, b_ref = measure(ref, kind, batch, repeats)
-                rows.append((kind, ours.num_vertices, batch, f_ours, f_ref, b_ours, b_ref))
-                print(f"{kind} V={ours.num_vertices} B={batch}: forward {f_ours:.2f} ms vs smplx {f_ref:.2f} ms, "
-                      f"fwd+bwd {b_ours:.2f} ms vs {b_ref:.2f} ms", flush=True)  # fmt: skip
+                rows.append((kind, label, ours.num_vertices, batch, f_ours, f_ref, b_ours, b_ref))
+                print(f"{kind} ({label}, V={ours.num_vertices}) B={batch}: forward {f_ours:.2f} ms vs smplx "
+                      f"{f_ref:.2f} ms, fwd+bwd {b_ours:.2f} ms vs {b_ref:.2f} ms", flush=True)  # fmt: skip
     return rows
 
 
-def section(rows, source: str, repeats: int) -> str:
+def section(rows, repeats: int) -> str:
     lines = [
         "## Body models",
         "",
-        f"`{COMMAND}` — avatarkit's `smpl`/`flame` against smplx 0.1.28 on the same model file "
-        f"({source}), float32, {platform.processor() or platform.machine()}, "
+        f"`{COMMAND}` — avatarkit's `smpl`/`flame` against smplx 0.1.28, both loading the same "
+        "generated model file, float32, "
+        f"{platform.processor() or platform.machine()} CPU, "
         f"{torch.get_num_threads()} torch threads, torch {torch.__version__}. Fastest of {repeats} "
         "calls in milliseconds; "
         "ratio = smplx time / avatarkit time (above 1: avatarkit is faster). Backward is "
-        "`autograd.grad` of the vertex sum with respect to every input.",
+        "`autograd.grad` of the vertex sum with respect to every input. Anny-derived files have "
+        "no pose correctives, which avatarkit skips; the procedural files have them.",
         "",
-        "| model | vertices | batch | forward (ms) | smplx (ms) | ratio | fwd+bwd (ms) | smplx (ms) | ratio |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| model | file | vertices | batch | forward (ms) | smplx (ms) | ratio | fwd+bwd (ms) | smplx (ms) | ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for kind, V, B, fo, fr, bo, br in rows:
-        lines.append(f"| {kind} | {V} | {B} | {fo:.2f} | {fr:.2f} | {fr / fo:.2f} | {bo:.2f} | {br:.2f} | {br / bo:.2f} |")
+    for kind, label, V, B, fo, fr, bo, br in rows:
+        lines.append(f"| {kind} | {label} | {V} | {B} | {fo:.2f} | {fr:.2f} | {fr / fo:.2f} | {bo:.2f} | {br:.2f} | {br / bo:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -133,9 +146,8 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
     args = parser.parse_args()
     rows = run(args.repeats)
-    source = "Anny-derived" if "anny" in default_model_file("smpl").name else "procedural"
     if not args.no_write:
-        write_section(section(rows, source, args.repeats))
+        write_section(section(rows, args.repeats))
         print(f"wrote the '## Body models' section of {DOC}")
 
 

@@ -146,6 +146,8 @@ class LinearBlendModel(BodyModel):
         )
         self._levels = lbs.tree_levels(parents)
         self._order = lbs.level_order(self._levels)
+        # Files without pose correctives (zeros) skip the largest matmul of the forward pass.
+        self.has_pose_correctives = bool(posedirs.abs().max() > 0)
 
     def set_data(self, **arrays: Tensor) -> None:
         """Registers float64 arrays as float32 buffers, keeping the float64 originals.
@@ -181,9 +183,11 @@ class LinearBlendModel(BodyModel):
         B, J = rot_mats.shape[:2]
         v_shaped = self.v_template + (coeffs @ self.shapedirs).view(B, -1, 3)  # [B, V, 3]
         joints = self.J_template + (coeffs @ self.J_dirs).view(B, J, 3)  # [B, J, 3]
-        eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)
-        pose_feature = (rot_mats[:, 1:] - eye).reshape(B, -1)  # [B, (J-1)*9]
-        v_posed = v_shaped + (pose_feature @ self.posedirs).view(B, -1, 3)  # [B, V, 3]
+        v_posed = v_shaped
+        if self.has_pose_correctives:
+            eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)
+            pose_feature = (rot_mats[:, 1:] - eye).reshape(B, -1)  # [B, (J-1)*9]
+            v_posed = v_shaped + (pose_feature @ self.posedirs).view(B, -1, 3)  # [B, V, 3]
         posed_joints, A = lbs.kinematic_chain(rot_mats, joints, self.parents, self._levels, self._order)
         vertices = lbs.skin(v_posed, self.lbs_weights, A) + transl[:, None]  # [B, V, 3]
         A = A + F.pad(transl[:, None, :, None], (3, 0, 0, 1))  # translation into column 3: [B, J, 4, 4]

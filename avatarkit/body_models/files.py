@@ -49,14 +49,16 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
 #: Bumped whenever generated geometry changes, so cached files are rebuilt.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 FLAME_PARENTS = [-1, 0, 1, 1, 1]
 SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 _ROOT_PARENT = 4294967295  # how the official files mark the root's parent (uint32 max)
 
 
 def _f64(array: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(array, dtype=np.float32).astype(np.float64)
+    single = np.ascontiguousarray(array, dtype=np.float32)
+    single[np.abs(single) < np.finfo(np.float32).tiny] = 0  # denormals slow every matmul down
+    return single.astype(np.float64)
 
 
 def pack(arrays: dict[str, np.ndarray], parents: list[int], fmt: str) -> dict[str, Any]:

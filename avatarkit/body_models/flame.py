@@ -79,7 +79,8 @@ class Flame(LinearBlendModel):
         self._landmarks(cfg.landmark_path)
 
     def _landmarks(self, landmark_path: str) -> None:
-        self.lmk_faces: Optional[Tensor] = None
+        """Loads FLAME's static landmark embedding (faces and barycentric coordinates)."""
+        self.register_buffer("lmk_faces", None, persistent=False)
         if not landmark_path:
             return
         from avatarkit.body_models.pickles import load_pickle
@@ -88,8 +89,7 @@ class Flame(LinearBlendModel):
         for key in ("lmk_face_idx", "lmk_b_coords"):
             if key not in emb:
                 raise AvatarkitError(f"{landmark_path}: missing key '{key}'; found {sorted(emb)}")
-        self.register_buffer("lmk_faces", torch.as_tensor(np.asarray(emb["lmk_face_idx"]).astype(np.int64)),
-                             persistent=False)  # fmt: skip
+        self.lmk_faces = torch.as_tensor(np.asarray(emb["lmk_face_idx"]).astype(np.int64))  # [L]
         self.set_data(lmk_bary=torch.as_tensor(np.asarray(emb["lmk_b_coords"]), dtype=torch.float64))  # [L, 3]
 
     def forward(

@@ -22,6 +22,8 @@ def _compare(ours, ref, inputs: dict[str, torch.Tensor], dtype: torch.dtype, num
     mine, theirs = ours(**inputs), ref(**inputs)
     _close(mine.vertices, theirs.vertices, dtype, "vertices")
     _close(mine.joints, theirs.joints[:, :num_joints], dtype, "joints")
+    if mine.landmarks is not None:  # smplx appends them to its FLAME joints
+        _close(mine.landmarks, theirs.joints[:, num_joints:], dtype, "landmarks")
     weights = torch.randn_like(mine.vertices)  # a generic loss touches every output direction
     joint_w = torch.randn_like(mine.joints)
     grads = [torch.autograd.grad((out.vertices * weights).sum() + (out.joints[:, :num_joints] * joint_w).sum(),
@@ -33,7 +35,8 @@ def _compare(ours, ref, inputs: dict[str, torch.Tensor], dtype: torch.dtype, num
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_flame_matches_smplx(flame_files, tmp_path, dtype):
     ref = smplx_flame(flame_files["npz"], tmp_path / "smplx", dtype)
-    ours = build("flame", model_path=str(flame_files["pkl"])).to(dtype)
+    embedding = tmp_path / "smplx" / "flame_static_embedding.pkl"
+    ours = build("flame", model_path=str(flame_files["pkl"]), landmark_path=str(embedding)).to(dtype)
     _compare(ours, ref, random_inputs(FLAME_SIZES, BATCH, dtype), dtype, num_joints=5)
 
 
