@@ -1,0 +1,362 @@
+"""Rasterizer benchmark: every backend and a naive tile-padded PyTorch peer, four scene sizes.
+
+    python benchmarks/bench_rasterizer.py            # CPU backends, writes docs
+    python benchmarks/bench_rasterizer.py --device cuda --backends gsplat torch --no-write
+
+Times forward (inference, no autograd) and forward+backward (a random-weighted sum of
+the image and alpha, gradients to every input) on ``rasterizer_scenes.avatar_scene``.
+Writes the ``## Rasterizer`` section of ``docs/benchmarks.md`` and
+``docs/img/rasterizer_scaling.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from rasterizer_scenes import avatar_scene  # noqa: E402
+
+from avatarkit.rasterizers import rasterize  # noqa: E402
+from avatarkit.rasterizers.binning import bin_gaussians, tile_grid  # noqa: E402
+from avatarkit.rasterizers.projection import ALPHA_MIN, project_gaussians  # noqa: E402
+from avatarkit.rasterizers.torch_backend import ALPHA_MAX, T_MIN, tile_pixels, untile  # noqa: E402
+
+DOC = ROOT / "docs" / "benchmarks.md"
+PLOT = ROOT / "docs" / "img" / "rasterizer_scaling.png"
+SIZES = [(2_000, 64), (10_000, 128), (50_000, 256), (100_000, 512)]
+GRAD_KEYS = ("means", "quats", "scales", "opacities", "colors")
+#: The naive peer is skipped where its padded tensors would pass this many bytes...
+NAIVE_MAX_BYTES = 6e9
+#: ... or its forward+backward this many seconds (extrapolated from the smaller sizes).
+NAIVE_MAX_SECONDS = 60.0
+
+
+def naive_rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height, tile_size=16):
+    """The peer: every tile's Gaussian list padded to the longest one, autograd through
+    [tiles, longest list, tile pixels] tensors. Same projection and compositing rules."""
+    proj = project_gaussians(means, quats, scales, None, opacities, viewmats, Ks, width, height)
+    bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
+    C, N = proj.depths.shape
+    tw, th = tile_grid(width, height, tile_size)
+    starts = bins.isect_offsets.reshape(-1).long()
+    counts = torch.diff(starts, append=starts.new_tensor([bins.flatten_ids.numel()]))
+    L = max(int(counts.max()), 1)
+    slot = starts[:, None] + torch.arange(L)  # [T, L]
+    valid = torch.arange(L) < counts[:, None]
+    gid = bins.flatten_ids.long()[slot.clamp(max=max(bins.flatten_ids.numel() - 1, 0))]  # [T, L]
+    flat = lambda t: t.reshape(C * N, -1)[gid]  # noqa: E731
+    mean, conic, col, opac = flat(proj.means2d), flat(proj.conics), flat(colors[None].expand(C, -1, -1)), flat(proj.opacities)
+    pix = tile_pixels(tw, th, tile_size, means).repeat(C, 1, 1)  # [T, P, 2]
+    dx = pix[:, None, :, 0] - mean[..., 0, None]  # [T, L, P]
+    dy = pix[:, None, :, 1] - mean[..., 1, None]
+    sigma = 0.5 * (conic[..., 0, None] * dx * dx + conic[..., 2, None] * dy * dy) + conic[..., 1, None] * dx * dy
+    alpha = torch.clamp(opac * torch.exp(-sigma.clamp_min(0)), max=ALPHA_MAX)
+    alpha = torch.where(valid[..., None] & (sigma >= 0) & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
+    T_run = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha], 1), 1)  # [T, L + 1, P]
+    keep = T_run[:, 1:] >= T_MIN
+    weights = alpha * T_run[:, :-1] * keep
+    image = torch.einsum("tlp,tld->tpd", weights, col)  # [T, P, D]
+    T_final = T_run.gather(1, keep.sum(1, keepdim=True)).squeeze(1)  # [T, P]
+    return untile(image, C, th, tw, tile_size, height, width), untile(1 - T_final[..., None], C, th, tw, tile_size, height, width)
+
+
+def naive_footprint(scene) -> tuple[float, int]:
+    """Bytes of one padded [T, L, P] float tensor, and T·L·P, without running the peer."""
+    with torch.no_grad():
+        proj = project_gaussians(scene["means"], scene["quats"], scene["scales"], None, scene["opacities"],
+                                 scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
+        bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, scene["width"], scene["height"], 16)
+    starts = bins.isect_offsets.reshape(-1).long()
+    counts = torch.diff(starts, append=starts.new_tensor([bins.flatten_ids.numel()]))
+    elems = starts.numel() * int(counts.max()) * 256
+    return elems * 4.0, elems
+
+
+def render(backend: str, scene: dict) -> tuple[Tensor, Tensor]:
+    if backend == "naive":
+        return naive_rasterize(**scene)
+    colors, alphas, _ = rasterize(**scene, backend=backend)
+    return colors, alphas
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(fastest, median) wall time of ``fn`` in milliseconds, after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return min(times), statistics.median(times)
+
+
+def peak_rss_mb(fn) -> float | None:
+    """Peak resident memory above the level before ``fn``, in MB (Linux; None elsewhere).
+
+    Counts what numba's runtime allocates too, which tracemalloc cannot see.
+    """
+    try:
+        # Hand freed heap pages back first, so the baseline is live memory, not allocator slack.
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+        Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
+    except OSError:
+        return None
+    rss = lambda key: int(re.search(rf"{key}:\s+(\d+) kB", Path("/proc/self/status").read_text()).group(1))  # noqa: E731
+    before = rss("VmRSS")
+    fn()
+    return (rss("VmHWM") - before) / 1024
+
+
+def bench_one(backend: str, scene: dict, repeats: int, device: str) -> dict:
+    """Forward and forward+backward timings and peak memory of one backend on one scene."""
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in GRAD_KEYS}
+    g = torch.Generator(device=device).manual_seed(0)
+    with torch.no_grad():
+        img, alpha = render(backend, scene)
+    w_img = torch.rand(img.shape, generator=g, device=device)
+    w_alpha = torch.rand(alpha.shape, generator=g, device=device)
+
+    def forward():
+        with torch.no_grad():
+            render(backend, scene)
+        sync()
+
+    def forward_backward():
+        c, a = render(backend, dict(scene, **leaves))
+        ((c * w_img).sum() + (a * w_alpha).sum()).backward()
+        sync()
+
+    fwd = timed(forward, repeats)
+    fb = timed(forward_backward, repeats)
+    return {"fwd": fwd, "fb": fb, "mem": peak_rss_mb(forward_backward) if device == "cpu" else None}
+
+
+def projection_share(scene: dict, repeats: int) -> float:
+    """Fastest forward+backward of the shared torch projection alone, in ms."""
+    leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in GRAD_KEYS}
+
+    def run():
+        p = project_gaussians(leaves["means"], leaves["quats"], leaves["scales"], None, leaves["opacities"],
+                              scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
+        (p.means2d.sum() + p.conics.sum() + p.opacities.sum() + p.depths.sum()).backward()
+
+    return timed(run, repeats)[0]
+
+
+def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
+    """Intersections, and Gaussian-pixel evaluations of the cpu kernels forward and backward.
+
+    The kernels evaluate whole tile rows inside each Gaussian's screen box; forward walks
+    a tile's list until every pixel stopped, backward from the deepest blended rank.
+    """
+    from avatarkit.rasterizers import cpu_backend as cb
+    from avatarkit.rasterizers import cpu_kernels as K
+
+    with torch.no_grad():
+        colors, _, meta = rasterize(**scene, backend="cpu")
+    proj = project_gaussians(scene["means"], scene["quats"], scene["scales"], None, scene["opacities"],
+                             scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
+    plan, _ = cb.bin_tiles(proj, scene["width"], scene["height"], 16)
+    offsets, fid = plan.offsets, plan.flat_ids
+    tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
+    y0 = (tile % (plan.tile_width * plan.tile_height)) // plan.tile_width * 16
+    my = proj.means2d.detach().reshape(-1, 2)[:, 1].numpy()[fid]
+    ry = plan.radii[fid, 1]
+    r0 = np.maximum(np.ceil(my - ry - y0 - 0.5), 0)
+    r1 = np.minimum(np.minimum(np.floor(my + ry - y0 - 0.5) + 1, 16), scene["height"] - y0)
+    evals = np.maximum(r1 - r0, 0) * 16
+    # Deepest blended rank per tile, from a forward pass through the kernels.
+    arrays = [np.ascontiguousarray(t.detach().reshape(-1, t.shape[-1]).numpy()) for t in (proj.means2d, proj.conics)]
+    C, H, W = 1, scene["height"], scene["width"]
+    out = np.empty((C, H, W, 3), np.float32), np.empty((C, H, W), np.float32), np.empty((C, H, W), np.int32)
+    work, starts = K.schedule(np.diff(offsets), 1)
+    deepest = K.rasterize_forward(arrays[0], arrays[1], scene["colors"].numpy(), proj.opacities.detach().reshape(-1).numpy(),
+                                  plan.radii, offsets, fid, np.zeros((1, 3), np.float32), W, H, 16, plan.tile_width,
+                                  plan.tile_height, work, starts, *out)  # fmt: skip
+    rank = np.arange(fid.size) - offsets[tile]
+    return int(fid.size), int(evals.sum()), int(evals[rank < deepest[tile]].sum())
+
+
+def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dict], list[str]]:
+    rows, notes = [], []
+    naive_rate = None  # seconds of naive forward+backward per padded element
+    for n, res in sizes:
+        scene = avatar_scene(n, res)
+        scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in scene.items()}
+        with torch.no_grad():
+            _, alphas, meta = rasterize(**scene, backend=backends[0] if backends[0] != "naive" else "torch")
+        row = {"n": n, "res": res, "M": int(meta["flatten_ids"].numel()), "coverage": float(alphas.mean())}
+        for backend in backends:
+            if backend == "naive":
+                nbytes, elems = naive_footprint(scene)
+                eta = None if naive_rate is None else naive_rate * elems
+                if nbytes * 16 > NAIVE_MAX_BYTES or (eta is not None and eta > NAIVE_MAX_SECONDS):
+                    why = f"~{nbytes * 16 / 1e9:.0f} GB of padded tensors" if nbytes * 16 > NAIVE_MAX_BYTES else f"~{eta:.0f} s per call"
+                    notes.append(f"naive peer skipped at ({n}, {res}²): {why} (estimated)")
+                    continue
+            reps = repeats if backend not in ("naive", "torch") else max(2, repeats // 3)
+            row[backend] = bench_one(backend, scene, reps, device)
+            if backend == "naive":
+                naive_rate = row[backend]["fb"][0] / 1e3 / elems
+            print(f"N={n:>6} {res}² {backend:>6}: fwd {row[backend]['fwd'][0]:8.1f} ms  "
+                  f"fwd+bwd {row[backend]['fb'][0]:8.1f} ms  peak {row[backend]['mem']} MB", flush=True)
+        if device == "cpu":
+            row["projection_fb"] = projection_share(scene, repeats)
+        rows.append(row)
+    return rows, notes
+
+
+def load_average() -> str:
+    return " / ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+
+
+def plot(rows: list[dict], backends: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for backend in backends:
+        pts = [(r["M"], r[backend]["fb"][0], r[backend]["fwd"][0]) for r in rows if backend in r]
+        if not pts:
+            continue
+        m, fb, fwd = zip(*pts)
+        line = ax.plot(m, fb, "o-", label=f"{backend} fwd+bwd")[0]
+        ax.plot(m, fwd, "s--", color=line.get_color(), alpha=0.6, label=f"{backend} fwd")
+    for r in rows:
+        ax.annotate(f"{r['n'] // 1000}k, {r['res']}²", (r["M"], ax.get_ylim()[0]), fontsize=7, rotation=90,
+                    va="bottom", ha="right", alpha=0.6)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("tile-Gaussian intersections")
+    ax.set_ylabel("fastest call (ms)")
+    ax.set_title("avatarkit rasterizers, one camera")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    PLOT.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(PLOT, dpi=120)
+
+
+def bound_paragraph(scene: dict, measured_ms: float, projection_ms: float) -> str:
+    """How far the cpu backend is from the arithmetic bound at one size, from counted evaluations."""
+    M, fwd_evals, bwd_evals = pixel_evaluations(scene)
+    # Flops per Gaussian-pixel evaluation counted in cpu_kernels (an FMA counts two): the
+    # forward's σ, the 7-term exp polynomial, alpha, T and the selects, plus 2 per
+    # channel; the backward recomputes all that, divides once, and adds the 6 gradient sums.
+    fwd_flops, bwd_flops, peak = 56, 98, 98e9
+    bound_ms = (fwd_evals * fwd_flops + bwd_evals * bwd_flops) / peak * 1e3
+    n, res = scene["means"].shape[0], scene["width"]
+    return (
+        f"**Distance from the physical bound at ({n // 1000}k, {res}²).** The kernels evaluate "
+        f"{fwd_evals / 1e6:.2f} M Gaussian-pixel pairs forward and {bwd_evals / 1e6:.2f} M backward "
+        f"({M} tile intersections, whole tile rows inside each screen box), at about {fwd_flops} and "
+        f"{bwd_flops} flops each. At the ~98 GFLOP/s two AVX2 cores can sustain that is "
+        f"{bound_ms:.1f} ms; the measured forward+backward is {measured_ms:.1f} ms, "
+        f"{measured_ms / bound_ms:.0f}× the bound. Of it, the shared PyTorch projection (≈150 "
+        f"elementwise ops, forward and backward, each paying PyTorch's per-op dispatch and "
+        f"autograd bookkeeping of some microseconds) takes {projection_ms:.1f} ms. What holds the "
+        "pixel stage back: tile rows are 16 pixels, two AVX2 vectors, so a Gaussian touching 5 rows "
+        "runs ten short vector iterations with loop and mask overhead; pixels outside a Gaussian's "
+        "ellipse but inside its box rows are evaluated and discarded; the backward divides once per "
+        "evaluation to recover T; per-tile state initialisation, the serial counting sort of the "
+        "binning and the numpy/torch conversions around the kernels are fixed costs that do not "
+        "shrink with the image."
+    )
+
+
+def section(rows: list[dict], notes: list[str], backends: list[str], repeats: int, device: str, loads: tuple) -> str:
+    import numba
+
+    lines = [
+        "## Rasterizer",
+        "",
+        f"`python benchmarks/bench_rasterizer.py` on {platform.machine()}, {os.cpu_count()} CPU cores, "
+        f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
+        f"numba {numba.__version__}, device {device}. Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
+        "body-sized ellipsoid, one camera, body ≈80 % of the image height, scales ∝ N^-1/2), RGB, float32. "
+        f"Fastest of {repeats} calls (median in brackets) in ms; `torch` and `naive` get a third of the repeats. "
+        "Forward is inference under `no_grad`; forward+backward adds `backward()` of a random-weighted sum of "
+        "image and alpha with gradients to means, quats, scales, opacities and colors. Peak = resident memory "
+        "above the level before one forward+backward (numba's allocations included). `naive` is the peer "
+        "written in the benchmark: each tile's list padded to the longest one, autograd through "
+        "[tiles × longest list × 256] tensors. ×naive = naive time / backend time, forward+backward. "
+        f"Load average (1/5/15 min) before the run {loads[0]}, after {loads[1]}: other jobs shared the two "
+        "cores, so medians wander; fastest calls are the steadier figure.",
+        "",
+        "| N | image | intersections | backend | forward (ms) | fwd+bwd (ms) | peak (MB) | ×naive |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        for backend in backends:
+            if backend not in r:
+                continue
+            b = r[backend]
+            ratio = f"{r['naive']['fb'][0] / b['fb'][0]:.1f}" if "naive" in r else "–"
+            mem = "–" if b["mem"] is None else f"{b['mem']:.0f}"
+            lines.append(
+                f"| {r['n'] // 1000}k | {r['res']}² | {r['M']} | {backend} | {b['fwd'][0]:.1f} ({b['fwd'][1]:.1f}) | "
+                f"{b['fb'][0]:.1f} ({b['fb'][1]:.1f}) | {mem} | {ratio} |"
+            )
+    lines += [""] + [f"- {note}." for note in notes]
+    if "projection_fb" in rows[0]:
+        share = ", ".join(f"{r['n'] // 1000}k: {r['projection_fb']:.1f} ms" for r in rows)
+        lines += [f"- Shared PyTorch projection alone, forward+backward (part of every backend's figure): {share}."]
+    lines += ["", "![scaling](img/rasterizer_scaling.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def write_section(text: str) -> None:
+    """Replaces (or appends) this benchmark's section, leaving the rest of the file alone."""
+    doc = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
+    pattern = re.compile(r"^## Rasterizer\n.*?(?=^## |\Z)", re.S | re.M)
+    doc = pattern.sub(lambda _: text + "\n", doc) if pattern.search(doc) else doc.rstrip("\n") + "\n\n" + text
+    DOC.parent.mkdir(parents=True, exist_ok=True)
+    DOC.write_text(doc)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", nargs="+", default=["cpu", "torch", "naive"])
+    parser.add_argument("--sizes", nargs="+", default=[f"{n}x{r}" for n, r in SIZES], help="N x resolution, e.g. 10000x128")
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-write", action="store_true", help="print only, leave docs alone")
+    args = parser.parse_args()
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    before = load_average()
+    rows, notes = run(args.backends, sizes, args.repeats, args.device)
+    loads = (before, load_average())
+    text = section(rows, notes, args.backends, args.repeats, args.device, loads)
+    bound_at = next((r for r in rows if (r["n"], r["res"]) == (10_000, 128) and "cpu" in r), None)
+    if bound_at is not None:
+        para = bound_paragraph(avatar_scene(10_000, 128), bound_at["cpu"]["fb"][0], bound_at["projection_fb"])
+        text = text.rstrip("\n") + "\n\n" + para + "\n"
+    print(text)
+    for note in notes:
+        print(note)
+    if not args.no_write:
+        plot(rows, args.backends)
+        write_section(text)
+        print(f"wrote the '## Rasterizer' section of {DOC} and {PLOT}")
+
+
+if __name__ == "__main__":
+    main()
