@@ -45,7 +45,9 @@ class Ch(ChumpyData):
         self.x = x
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"x": self.x}
+        # The bookkeeping entries a pickled chumpy leaf carries next to its array.
+        return {"x": self.x, "_dirty_vars": set(), "_itr": None, "_depends_on_deps": {},
+                "_make_dense": False, "_make_sparse": False}  # fmt: skip
 
 
 _NUMPY_NAMES = {
@@ -59,10 +61,12 @@ _NUMPY_NAMES = {
 _SPARSE_MODULES = ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse.csr", "scipy.sparse._csr",
                    "scipy.sparse.coo", "scipy.sparse._coo", "scipy.sparse._arrays")  # fmt: skip
 _SPARSE_NAMES = {"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"}
-# Python 2 pickles name builtins and copyreg by their old module names.
+# Python 2 pickles name builtins and copyreg by their old module names. chumpy's state
+# holds a set (``_dirty_vars``), which pickles as a call of ``set`` on a list.
 _PLAIN_NAMES = {
     ("copy_reg", "_reconstructor"), ("copyreg", "_reconstructor"),
     ("__builtin__", "object"), ("builtins", "object"),
+    ("__builtin__", "set"), ("builtins", "set"), ("__builtin__", "frozenset"), ("builtins", "frozenset"),
 }  # fmt: skip
 
 
