@@ -65,12 +65,16 @@ def bin_tiles(proj: Projection, width: int, height: int, tile_size: int) -> tupl
     means2d = np.ascontiguousarray(proj.means2d.detach().cpu().reshape(C * N, 2).numpy(), dtype)
     radii = np.ascontiguousarray(proj.radii.cpu().reshape(C * N, 2).numpy())
     depths = proj.depths.detach().cpu().reshape(C * N).float().numpy()
-    rects = np.empty((C * N, 4), np.int64)
+    rects = np.empty((C * N, 4), np.int32)
     counts = K.tile_rects(means2d, radii, tile_size, tw, th, rects)  # [C*N]
+    depth_bits = depths.view(np.int32).astype(np.int64)  # positive floats: bits sort like values
     listed = np.flatnonzero(counts)
-    # Visiting Gaussians nearest first makes the counting sort leave every tile front to back.
-    order = listed[np.argsort(depths[listed], kind="stable")]
-    offsets, flat_ids, isect_ids = K.fill_bins(rects, order, depths.view(np.int32).astype(np.int64), N, tw, th, C)
+    # Visiting Gaussians nearest first makes the counting sort leave every tile front to
+    # back. Sorting (depth bits, index) keys breaks ties by index, as the torch binning
+    # does, and an int64 sort is several times faster than numpy's stable argsort.
+    order = np.sort((depth_bits[listed] << 32) | listed) & 0xFFFFFFFF  # [V]
+    offsets = K.count_bins(rects, max(N, 1), tw, th, C)
+    flat_ids, isect_ids = K.fill_bins(rects, order, depth_bits, offsets, max(N, 1), tw, th)
     device = proj.depths.device
     bins = TileBins(
         tiles_per_gauss=torch.from_numpy(counts.astype(np.int32)).reshape(C, N).to(device),

@@ -114,7 +114,7 @@ def _exp_neg(s):
 # ---------------------------------------------------------------------------- binning
 
 
-@numba.njit(parallel=True, **JIT)
+@numba.njit(**JIT)
 def tile_rects(means2d, radii, tile_size, tile_width, tile_height, rects):
     """Tile rectangle [x0, y0, x1, y1) each screen box covers (gsplat's rule).
 
@@ -124,14 +124,14 @@ def tile_rects(means2d, radii, tile_size, tile_width, tile_height, rects):
         tile_size: tile side in pixels.
         tile_width: tiles across.
         tile_height: tiles down.
-        rects: output rectangles. [G, 4] int64
+        rects: output rectangles. [G, 4] int32
 
     Returns:
         Tiles per Gaussian. [G] int64
     """
     counts = np.zeros(means2d.shape[0], np.int64)
     ts = like(means2d, tile_size)
-    for g in prange(means2d.shape[0]):
+    for g in range(means2d.shape[0]):
         if radii[g, 0] <= 0 and radii[g, 1] <= 0:
             rects[g, :] = 0
             continue
@@ -145,43 +145,65 @@ def tile_rects(means2d, radii, tile_size, tile_width, tile_height, rects):
     return counts
 
 
+# Binning is serial on purpose: it is a few ms at 100k Gaussians, and every parallel
+# region is a barrier that costs a scheduler time slice whenever other processes hold
+# the cores.
+
+
 @numba.njit(**JIT)
-def fill_bins(rects, order, depth_bits, n_gauss, tile_width, tile_height, n_images):
-    """Counting sort of (tile, Gaussian) pairs by tile; ``order`` makes each tile front to back.
+def count_bins(rects, n_gauss, tile_width, tile_height, n_images):
+    """Intersections per tile, as run starts.
 
     Args:
-        rects: tile rectangles. [G, 4] int64
-        order: listed Gaussians (flat index), ascending depth. [V] int64
-        depth_bits: float32 depth bits, the low half of the sort keys. [G] int64
+        rects: tile rectangles of every Gaussian. [C*N, 4] int32
         n_gauss: Gaussians per image, N.
         tile_width: tiles across.
         tile_height: tiles down.
         n_images: cameras, C.
 
     Returns:
-        Tile run starts with the total appended [C*TH*TW + 1], flatten_ids [M] int32 and
-        isect_ids [M] int64.
+        Tile run starts with the total appended. [C*TH*TW + 1] int64
     """
     per_image = tile_width * tile_height
-    offsets = np.zeros(n_images * per_image + 1, np.int64)
-    for g in order:
+    counts = np.zeros(n_images * per_image + 1, np.int64)
+    for g in range(rects.shape[0]):
         base = (g // n_gauss) * per_image + 1
         for ty in range(rects[g, 1], rects[g, 3]):
             for tx in range(rects[g, 0], rects[g, 2]):
-                offsets[base + ty * tile_width + tx] += 1
-    offsets = np.cumsum(offsets)
-    cursor = offsets[:-1].copy()
+                counts[base + ty * tile_width + tx] += 1
+    return np.cumsum(counts)
+
+
+@numba.njit(**JIT)
+def fill_bins(rects, order, depth_bits, offsets, n_gauss, tile_width, tile_height):
+    """Counting sort of (tile, Gaussian) pairs: ``order`` is front to back, so every tile is.
+
+    Args:
+        rects: tile rectangles of every Gaussian. [C*N, 4] int32
+        order: the listed Gaussians' flat indices (camera · N + Gaussian), ascending depth. [V] int64
+        depth_bits: float32 depth bits, the low half of the sort keys. [C*N] int64
+        offsets: tile run starts from ``count_bins``. [C*TH*TW + 1] int64
+        n_gauss: Gaussians per image, N.
+        tile_width: tiles across.
+        tile_height: tiles down.
+
+    Returns:
+        flatten_ids [M] int32 and isect_ids [M] int64, gsplat's layout.
+    """
+    per_image = tile_width * tile_height
     flat_ids = np.empty(offsets[-1], np.int32)
     isect_ids = np.empty(offsets[-1], np.int64)
+    cursor = offsets[:-1].copy()
     for g in order:
         base = (g // n_gauss) * per_image
         for ty in range(rects[g, 1], rects[g, 3]):
             for tx in range(rects[g, 0], rects[g, 2]):
                 t = base + ty * tile_width + tx
-                flat_ids[cursor[t]] = g
-                isect_ids[cursor[t]] = (t << 32) | depth_bits[g]
-                cursor[t] += 1
-    return offsets, flat_ids, isect_ids
+                k = cursor[t]
+                flat_ids[k] = g
+                isect_ids[k] = (t << 32) | depth_bits[g]
+                cursor[t] = k + 1
+    return flat_ids, isect_ids
 
 
 @numba.njit(**JIT)
