@@ -166,10 +166,7 @@ def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
     a tile's list until every pixel stopped, backward from the deepest blended rank.
     """
     from avatarkit.rasterizers import cpu_backend as cb
-    from avatarkit.rasterizers import cpu_kernels as K
 
-    with torch.no_grad():
-        colors, _, meta = rasterize(**scene, backend="cpu")
     proj = project_gaussians(scene["means"], scene["quats"], scene["scales"], None, scene["opacities"],
                              scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
     plan, _ = cb.bin_tiles(proj, scene["width"], scene["height"], 16)
@@ -182,13 +179,8 @@ def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
     r1 = np.minimum(np.minimum(np.floor(my + ry - y0 - 0.5) + 1, 16), scene["height"] - y0)
     evals = np.maximum(r1 - r0, 0) * 16
     # Deepest blended rank per tile, from a forward pass through the kernels.
-    arrays = [np.ascontiguousarray(t.detach().reshape(-1, t.shape[-1]).numpy()) for t in (proj.means2d, proj.conics)]
-    C, H, W = 1, scene["height"], scene["width"]
-    out = np.empty((C, H, W, 3), np.float32), np.empty((C, H, W), np.float32), np.empty((C, H, W), np.int32)
-    work, starts = K.schedule(np.diff(offsets), 1)
-    deepest = K.rasterize_forward(arrays[0], arrays[1], scene["colors"].numpy(), proj.opacities.detach().reshape(-1).numpy(),
-                                  plan.radii, offsets, fid, np.zeros((1, 3), np.float32), W, H, 16, plan.tile_width,
-                                  plan.tile_height, work, starts, *out)  # fmt: skip
+    pack = cb.pack_gaussians(proj.means2d, proj.conics, scene["colors"][None], proj.opacities, plan, torch.float32)
+    deepest = cb.forward_kernels(pack, np.zeros((1, 3), np.float32), plan)[3]
     rank = np.arange(fid.size) - offsets[tile]
     return int(fid.size), int(evals.sum()), int(evals[rank < deepest[tile]].sum())
 

@@ -90,57 +90,71 @@ def as_array(t: Tensor, dtype: torch.dtype) -> np.ndarray:
     return t.detach().to(device="cpu", dtype=dtype).contiguous().numpy()
 
 
+def pack_gaussians(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, plan: Plan, dtype) -> np.ndarray:
+    """One row per Gaussian with everything the pixel kernels read (columns ``K.G_*``).
+
+    Returns:
+        Packed rows, padded to a multiple of 16 columns (a 64-byte line in float32). [C*N, K]
+    """
+    C, N, D = colors.shape
+    width = -(-(K.G_COLOR + D) // 16) * 16
+    pack = np.zeros((C * N, width), np.float64 if dtype == torch.float64 else np.float32)
+    pack[:, K.G_MX : K.G_MY + 1] = as_array(means2d.reshape(C * N, 2), dtype)
+    pack[:, K.G_A : K.G_C + 1] = as_array(conics.reshape(C * N, 3), dtype)
+    pack[:, K.G_O] = as_array(opacities.reshape(C * N), dtype)
+    pack[:, K.G_RY] = plan.radii[:, 1]
+    pack[:, K.G_COLOR : K.G_COLOR + D] = as_array(colors.reshape(C * N, D), dtype)
+    return pack
+
+
+def forward_kernels(pack: np.ndarray, bg: np.ndarray, plan: Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Runs the forward kernel on every tile.
+
+    Returns:
+        Colours [C, H, W, D], final transmittance [C, H, W], last blended rank + 1 per pixel
+        [C, H, W] int32, and the deepest such rank per tile [C*TH*TW].
+    """
+    C, D = bg.shape
+    out_color = np.empty((C, plan.height, plan.width, D), pack.dtype)
+    out_T = np.empty((C, plan.height, plan.width), pack.dtype)
+    out_last = np.empty((C, plan.height, plan.width), np.int32)
+    work, starts = K.schedule(np.diff(plan.offsets), numba.get_num_threads())
+    deepest = K.rasterize_forward(
+        pack, plan.offsets, plan.flat_ids, bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
+        plan.tile_height, work, starts, out_color, out_T, out_last,
+    )  # fmt: skip
+    return out_color, out_T, out_last, deepest
+
+
 class PixelStage(torch.autograd.Function):
     """Compositing of projected Gaussians with the numba kernels, forward and backward."""
 
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, backgrounds, plan: Plan):
-        C, N, D = colors.shape
         dtype = torch.float64 if means2d.dtype == torch.float64 else torch.float32
-        arrays = [as_array(t.reshape(C * N, t.shape[-1]), dtype) for t in (means2d, conics, colors)]
-        opac = as_array(opacities.reshape(C * N), dtype)
+        pack = pack_gaussians(means2d, conics, colors, opacities, plan, dtype)
         bg = as_array(backgrounds, dtype)
-        out_color = np.empty((C, plan.height, plan.width, D), arrays[0].dtype)
-        out_T = np.empty((C, plan.height, plan.width), arrays[0].dtype)
-        out_last = np.empty((C, plan.height, plan.width), np.int32)
-        costs = np.diff(plan.offsets)
-        work, starts = K.schedule(costs, numba.get_num_threads())
-        deepest = K.rasterize_forward(
-            *arrays, opac, plan.radii, plan.offsets, plan.flat_ids, bg, plan.width, plan.height,
-            plan.tile_size, plan.tile_width, plan.tile_height, work, starts, out_color, out_T, out_last,
-        )  # fmt: skip
+        out_color, out_T, out_last, deepest = forward_kernels(pack, bg, plan)
         T = torch.from_numpy(out_T)
-        ctx.plan, ctx.last, ctx.deepest = plan, out_last, deepest
-        ctx.save_for_backward(means2d, conics, colors, opacities, backgrounds, T)
+        ctx.plan, ctx.pack, ctx.bg, ctx.last, ctx.deepest = plan, pack, bg, out_last, deepest
+        ctx.shapes = [(t.shape, t.device, t.dtype) for t in (means2d, conics, colors, opacities, backgrounds)]
+        ctx.save_for_backward(T)
         device, out_dtype = means2d.device, means2d.dtype
         render = torch.from_numpy(out_color).to(device=device, dtype=out_dtype)
         return render, (1 - T[..., None]).to(device=device, dtype=out_dtype)
 
     @staticmethod
     def backward(ctx, g_render, g_alphas):
-        means2d, conics, colors, opacities, backgrounds, T = ctx.saved_tensors
-        plan = ctx.plan
-        C, N, D = colors.shape
-        dtype = T.dtype
-        arrays = [as_array(t.reshape(C * N, t.shape[-1]), dtype) for t in (means2d, conics, colors)]
+        (T,) = ctx.saved_tensors
+        plan, pack = ctx.plan, ctx.pack
         work, starts = K.schedule(ctx.deepest, numba.get_num_threads())
-        g_color = as_array(g_render, dtype)
+        g_color = as_array(g_render, T.dtype)
         buf = K.rasterize_backward(
-            *arrays, as_array(opacities.reshape(C * N), dtype), plan.radii, plan.offsets, plan.flat_ids,
-            as_array(backgrounds, dtype), plan.width, plan.height, plan.tile_size, plan.tile_width,
-            plan.tile_height, work, starts, g_color, as_array(g_alphas[..., 0], dtype), T.numpy(), ctx.last,
+            pack, plan.offsets, plan.flat_ids, ctx.bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
+            plan.tile_height, work, starts, g_color, as_array(g_alphas[..., 0], T.dtype), T.numpy(), ctx.last,
         )  # fmt: skip
-        grads = torch.from_numpy(K.gather_grads(buf, plan.flat_ids, C * N, numba.get_num_threads()))  # [C*N, 6+D]
+        grads = torch.from_numpy(K.gather_grads(buf, plan.flat_ids, pack.shape[0], numba.get_num_threads()))
         g_bg = (torch.from_numpy(g_color) * T[..., None]).sum((1, 2))  # [C, D]
-
-        def back(g: Tensor, like: Tensor) -> Tensor:
-            return g.reshape(like.shape).to(device=like.device, dtype=like.dtype)
-
-        return (
-            back(grads[:, 0:2], means2d),
-            back(grads[:, 2:5], conics),
-            back(grads[:, 6:], colors),
-            back(grads[:, 5], opacities),
-            back(g_bg, backgrounds),
-            None,
-        )
+        parts = (grads[:, 0:2], grads[:, 2:5], grads[:, 6:], grads[:, 5], g_bg)
+        out = [g.reshape(shape).to(device=device, dtype=dtype) for g, (shape, device, dtype) in zip(parts, ctx.shapes)]
+        return (*out, None)

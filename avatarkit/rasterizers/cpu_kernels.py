@@ -50,6 +50,10 @@ S = MAX_TILE * MAX_TILE
 F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC = (np.uint64(k * S) for k in range(7))
 B_PX, B_PY, B_T, B_LAST, B_K, B_U, B_ALPHA, B_TB, B_W, B_V, B_VIS, B_GC = (np.uint64(k * S) for k in range(12))
 N_FORWARD_FIELDS, N_BACKWARD_FIELDS = 6, 11  # fields before the per-channel ones
+# Columns of the packed per-Gaussian rows the pixel kernels read: one row (a cache line
+# for up to 8 channels) per Gaussian instead of five arrays, i.e. one cache miss per
+# tile intersection instead of five.
+G_MX, G_MY, G_A, G_B, G_C, G_O, G_RY, G_COLOR = 0, 1, 2, 3, 4, 5, 6, 8
 
 
 def like(x, value):
@@ -315,10 +319,10 @@ def accumulate_rows(st, p0, p1, d, col):
 
 
 @numba.njit(**JIT)
-def forward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
-                 tile_size, tile_width, tile_height, out_color, out_T, out_last):  # fmt: skip
+def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                 out_color, out_T, out_last):  # fmt: skip
     """Composites one tile front to back and writes its pixels; returns its deepest blended rank."""
-    P, D = tile_size * tile_size, colors.shape[1]
+    P, D = tile_size * tile_size, bg.shape[1]
     per_image = tile_width * tile_height
     cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
     x0, y0 = tx * tile_size, ty * tile_size
@@ -328,14 +332,14 @@ def forward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids,
         if n_done == P:
             break
         g = flat_ids[j]
-        r0, r1 = row_span(means2d[g, 1], radii[g, 1], y0, tile_size, height)
+        r0, r1 = row_span(pack[g, G_MY], pack[g, G_RY], y0, tile_size, height)
         if r0 >= r1:
             continue
         p0, p1 = r0 * tile_size, r1 * tile_size
-        n_done += blend_rows(st, p0, p1, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
-                             conics[g, 2], opac[g], like(st, j - start + 1))  # fmt: skip
+        n_done += blend_rows(st, p0, p1, pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C],
+                             pack[g, G_O], like(st, j - start + 1))  # fmt: skip
         for d in range(D):
-            accumulate_rows(st, p0, p1, d, colors[g, d])
+            accumulate_rows(st, p0, p1, d, pack[g, G_COLOR + d])
     deepest = 0
     for p in range(P):
         x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
@@ -350,16 +354,12 @@ def forward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids,
 
 
 @numba.njit(parallel=True, **JIT)
-def rasterize_forward(means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
-                      tile_size, tile_width, tile_height, work, work_starts, out_color, out_T, out_last):  # fmt: skip
+def rasterize_forward(pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height, work,
+                      work_starts, out_color, out_T, out_last):  # fmt: skip
     """Forward pass over all tiles, one prange iteration per worker of ``schedule``.
 
     Args:
-        means2d: pixel-space centres. [G, 2]
-        conics: conics (a, b, c). [G, 3]
-        colors: features. [G, D]
-        opac: effective opacities. [G]
-        radii: box half extents. [G, 2] int32
+        pack: per Gaussian: centre, conic, opacity, box half height, features (columns G_*). [G, K]
         offsets: tile run starts, total appended. [T + 1] int64
         flat_ids: sorted Gaussian ids per tile. [M] int32
         bg: backgrounds. [C, D]
@@ -377,13 +377,13 @@ def rasterize_forward(means2d, conics, colors, opac, radii, offsets, flat_ids, b
     Returns:
         Per tile, the deepest rank any of its pixels blended: the backward pass's work. [T] int64
     """
-    n_fields = N_FORWARD_FIELDS + colors.shape[1]
+    n_fields = N_FORWARD_FIELDS + bg.shape[1]
     deepest = np.zeros(work.size, np.int64)
     for w in prange(work_starts.size - 1):
-        st = np.empty(n_fields * S, means2d.dtype)
+        st = np.empty(n_fields * S, pack.dtype)
         for i in range(work_starts[w], work_starts[w + 1]):
-            deepest[work[i]] = forward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width,
-                         height, tile_size, tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
+            deepest[work[i]] = forward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size,
+                                            tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
     return deepest
 
 
@@ -486,10 +486,10 @@ def geometry_grads(st, p0, p1, mx, my, a, b, c, o):
 
 
 @numba.njit(**JIT)
-def backward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height, tile_size,
-                  tile_width, tile_height, g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
+def backward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                  g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
     """Walks one tile back to front, writing each intersection's gradient row into ``buf``."""
-    P, D = tile_size * tile_size, colors.shape[1]
+    D = bg.shape[1]
     per_image = tile_width * tile_height
     cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
     x0, y0 = tx * tile_size, ty * tile_size
@@ -498,23 +498,23 @@ def backward_tile(t, st, means2d, conics, colors, opac, radii, offsets, flat_ids
     buf[start + deepest : offsets[t + 1], :] = 0
     for j in range(start + deepest - 1, start - 1, -1):
         g = flat_ids[j]
-        r0, r1 = row_span(means2d[g, 1], radii[g, 1], y0, tile_size, height)
+        r0, r1 = row_span(pack[g, G_MY], pack[g, G_RY], y0, tile_size, height)
         if r0 >= r1:
             buf[j, :] = 0
             continue
         p0, p1 = r0 * tile_size, r1 * tile_size
-        mx, my, a, b, c, o = means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g]
+        mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
         unblend_rows(st, p0, p1, mx, my, a, b, c, o, like(st, j - start))
         for d in range(D):
-            buf[j, 6 + d] = channel_grads(st, p0, p1, d, colors[g, d])
+            buf[j, 6 + d] = channel_grads(st, p0, p1, d, pack[g, G_COLOR + d])
         buf[j, 0], buf[j, 1], buf[j, 2], buf[j, 3], buf[j, 4], buf[j, 5] = geometry_grads(
             st, p0, p1, mx, my, a, b, c, o
         )
 
 
 @numba.njit(parallel=True, **JIT)
-def rasterize_backward(means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height, tile_size,
-                       tile_width, tile_height, work, work_starts, g_color, g_alpha, out_T, out_last):  # fmt: skip
+def rasterize_backward(pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height, work,
+                       work_starts, g_color, g_alpha, out_T, out_last):  # fmt: skip
     """Backward pass over all tiles; arguments as ``rasterize_forward`` plus the upstream gradients.
 
     Args:
@@ -524,13 +524,13 @@ def rasterize_backward(means2d, conics, colors, opac, radii, offsets, flat_ids, 
     Returns:
         One gradient row per intersection, d L / d (mean x, mean y, a, b, c, opacity, features). [M, 6 + D]
     """
-    D = colors.shape[1]
-    buf = np.empty((flat_ids.size, 6 + D), means2d.dtype)
+    D = bg.shape[1]
+    buf = np.empty((flat_ids.size, 6 + D), pack.dtype)
     for w in prange(work_starts.size - 1):
-        st = np.empty((N_BACKWARD_FIELDS + D) * S, means2d.dtype)
+        st = np.empty((N_BACKWARD_FIELDS + D) * S, pack.dtype)
         for i in range(work_starts[w], work_starts[w + 1]):
-            backward_tile(work[i], st, means2d, conics, colors, opac, radii, offsets, flat_ids, bg, width, height,
-                          tile_size, tile_width, tile_height, g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
+            backward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width,
+                          tile_height, g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
     return buf
 
 
