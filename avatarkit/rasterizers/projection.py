@@ -51,8 +51,8 @@ Vec3 = tuple[Tensor, Tensor, Tensor]
 
 
 def dot3(a: Vec3, b: Vec3) -> Tensor:
-    """Componentwise dot product of two 3-vectors of tensors."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    """Componentwise dot product of two 3-vectors of tensors (fused multiply-adds: fewer passes)."""
+    return torch.addcmul(torch.addcmul(a[0] * b[0], a[1], b[1]), a[2], b[2])
 
 
 def rotation_rows(quats: Tensor) -> tuple[Vec3, Vec3, Vec3]:
@@ -196,12 +196,13 @@ def project_gaussians(
     t0 = tuple(ja * rot[0][k] + jb * rot[2][k] for k in range(3))
     t1 = tuple(jc * rot[1][k] + jd * rot[2][k] for k in range(3))
     xx, xy, yy = ewa_covariance(t0, t1, quats, scales, covars)
-    means2d = torch.stack([fx * x * rz + cx, fy * y * rz + cy], dim=-1)  # [C, N, 2]
+    mx, my = fx * x * rz + cx, fy * y * rz + cy  # [C, N]
     det_raw = xx * yy - xy * xy  # [C, N]
     xx, yy = xx + eps2d, yy + eps2d
     det = xx * yy - xy * xy
     inv_det = 1.0 / torch.where(det > 0, det, torch.ones_like(det))
-    conics = torch.stack([yy * inv_det, -xy * inv_det, xx * inv_det], dim=-1)  # [C, N, 3]
+    means2d = interleave(mx, my)  # [C, N, 2]
+    conics = interleave(yy * inv_det, -xy * inv_det, xx * inv_det)  # [C, N, 3]
     opac = opacities[None, :].expand_as(depths)  # [C, N]
     compensations = None
     if antialiased:
@@ -209,22 +210,25 @@ def project_gaussians(
         compensations = torch.sqrt((det_raw * inv_det).clamp_min(1e-20))
         opac = opac * compensations
     valid = in_depth & (det > 0)
-    radii = screen_radii(means2d.detach(), torch.stack([xx, yy], -1).detach(), opac.detach(), valid, width, height)
+    radii = screen_radii(mx.detach(), my.detach(), xx.detach(), yy.detach(), opac.detach(), valid, width, height)
     return Projection(means2d, conics, depths, radii, opac, compensations)
 
 
 @torch.no_grad()
 def screen_radii(
-    means2d: Tensor, var2d: Tensor, opacities: Tensor, valid: Tensor, width: int, height: int
+    x: Tensor, y: Tensor, var_x: Tensor, var_y: Tensor, opacities: Tensor, valid: Tensor, width: int, height: int
 ) -> Tensor:
     """Half extents of the screen box outside which a Gaussian's alpha is below 1/255.
 
     The box is opacity-aware: a faint Gaussian reaches ``sqrt(2 ln(o / α_min))`` standard
     deviations before its alpha drops under the threshold, never more than 3.33.
+    Non-finite centres or variances are culled: every comparison with NaN is false.
 
     Args:
-        means2d: pixel-space centres. [C, N, 2]
-        var2d: 2D variances along x and y, filter included. [C, N, 2]
+        x: pixel-space centre x. [C, N]
+        y: pixel-space centre y. [C, N]
+        var_x: 2D variance along x, filter included. [C, N]
+        var_y: 2D variance along y, filter included. [C, N]
         opacities: effective opacities. [C, N]
         valid: Gaussians not culled already. [C, N]
         width: image width in pixels.
@@ -233,14 +237,27 @@ def screen_radii(
     Returns:
         Radii in pixels, 0 where culled. [C, N, 2] int32
     """
-    visible = valid & (opacities >= ALPHA_MIN)
     extent = torch.sqrt(2.0 * torch.log(opacities.clamp_min(ALPHA_MIN) / ALPHA_MIN)).clamp(max=MAX_EXTENT)
-    r = torch.ceil(extent[..., None] * var2d.clamp_min(0).sqrt())  # [C, N, 2]
-    r = torch.where(torch.isfinite(r), r, torch.zeros_like(r))
-    x, y = means2d.unbind(-1)
-    on_screen = (x + r[..., 0] > 0) & (x - r[..., 0] < width) & (y + r[..., 1] > 0) & (y - r[..., 1] < height)
-    visible &= on_screen & (r > 0).any(-1) & torch.isfinite(means2d).all(-1)
-    return torch.where(visible[..., None], r, torch.zeros_like(r)).to(torch.int32)
+    # An infinite variance covers every tile; 2^30 keeps it an int32.
+    rx = torch.ceil(extent * var_x.clamp_min(0).sqrt()).clamp(max=2.0**30)
+    ry = torch.ceil(extent * var_y.clamp_min(0).sqrt()).clamp(max=2.0**30)
+    visible = valid & (opacities >= ALPHA_MIN) & ((rx > 0) | (ry > 0))
+    visible &= (x + rx > 0) & (x - rx < width) & (y + ry > 0) & (y - ry < height)
+    return interleave(torch.where(visible, rx, 0.0), torch.where(visible, ry, 0.0)).to(torch.int32)
+
+
+def interleave(*cols: Tensor) -> Tensor:
+    """Stacks same-shape tensors along a new last dimension (differentiable).
+
+    Faster on CPU than ``torch.stack(dim=-1)``, whose strided copy kernel is slow.
+
+    Returns:
+        The stacked tensor. [..., len(cols)]
+    """
+    out = cols[0].new_empty(*cols[0].shape, len(cols))
+    for i, col in enumerate(cols):
+        out[..., i] = col
+    return out
 
 
 def campos_from_viewmats(viewmats: Tensor) -> Tensor:
