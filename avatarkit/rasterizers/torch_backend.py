@@ -32,13 +32,18 @@ class TorchRasterizer(TwoStageRasterizer):
     class Config:
         #: Gaussians per tile composited in one vectorised step; trades memory for speed.
         block: int = 64
+        #: Side of the tiles composited (``tile_size`` still sets the bins in ``meta``).
+        #: Smaller tiles evaluate fewer pixels outside each Gaussian's screen box.
+        composite_tile: int = 4
 
     def rasterize_to_pixels(
         self, proj: Projection, colors: Tensor, backgrounds: Optional[Tensor], width: int, height: int, tile_size: int
     ) -> tuple[Tensor, Tensor, TileBins]:
         bins = bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, tile_size)
+        side = min(tile_size, self.config.composite_tile)
+        fine = bins if side == tile_size else bin_gaussians(proj.means2d, proj.radii, proj.depths, width, height, side)
         render, alphas = composite_tiles(
-            proj.means2d, proj.conics, colors, proj.opacities, backgrounds, bins, width, height, tile_size, self.config.block
+            proj.means2d, proj.conics, colors, proj.opacities, backgrounds, fine, width, height, side, self.config.block
         )
         return render, alphas, bins
 
