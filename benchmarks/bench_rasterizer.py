@@ -202,7 +202,7 @@ def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dic
                     why = f"~{nbytes * 16 / 1e9:.0f} GB of padded tensors" if nbytes * 16 > NAIVE_MAX_BYTES else f"~{eta:.0f} s per call"
                     notes.append(f"naive peer skipped at ({n}, {res}²): {why} (estimated)")
                     continue
-            reps = repeats if backend not in ("naive", "torch") else max(2, repeats // 3)
+            reps = {"torch": max(3, repeats // 3), "naive": 3}.get(backend, repeats)
             row[backend] = bench_one(backend, scene, reps, device)
             if backend == "naive":
                 naive_rate = row[backend]["fb"][0] / 1e3 / elems
@@ -284,7 +284,7 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
         f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
         f"numba {numba.__version__}, device {device}. Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
         "body-sized ellipsoid, one camera, body ≈80 % of the image height, scales ∝ N^-1/2), RGB, float32. "
-        f"Fastest of {repeats} calls (median in brackets) in ms; `torch` and `naive` get a third of the repeats. "
+        f"Fastest of {repeats} calls (median in brackets) in ms; `torch` gets a third of the repeats, `naive` 3. "
         "Forward is inference under `no_grad`; forward+backward adds `backward()` of a random-weighted sum of "
         "image and alpha with gradients to means, quats, scales, opacities and colors. Peak = resident memory "
         "above the level before one forward+backward (numba's allocations included). `naive` is the peer "
