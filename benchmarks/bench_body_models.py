@@ -53,22 +53,8 @@ def smplx_model(kind: str, path: Path, folder: Path):
     return smplx.FLAME(model_path=str(folder), num_betas=300, num_expression_coeffs=100, **extras)
 
 
-def timed(fn, repeats: int) -> float:
-    """Fastest wall time of ``fn`` in milliseconds, after warm-up calls.
-
-    The minimum, not the median: on a shared machine other load only ever adds time.
-    """
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * min(times)
-
-
-def measure(model, kind: str, batch: int, repeats: int) -> tuple[float, float]:
+def calls(model, kind: str, batch: int):
+    """The forward and the forward+backward call of ``model`` on fixed random inputs."""
     g = torch.Generator().manual_seed(0)
     inputs = {k: (0.3 * torch.randn(batch, n, generator=g)).requires_grad_() for k, n in SIZES[kind].items()}
 
@@ -80,7 +66,25 @@ def measure(model, kind: str, batch: int, repeats: int) -> tuple[float, float]:
         out = model(**inputs)
         torch.autograd.grad(out.vertices.sum(), list(inputs.values()))
 
-    return timed(forward, repeats), timed(backward, repeats)
+    return forward, backward
+
+
+def fastest(fns, repeats: int) -> list[float]:
+    """Fastest wall time of each function in milliseconds, calling them in turn.
+
+    Interleaving makes every function see the same background load, and the minimum
+    (not the median) drops what other processes add.
+    """
+    for fn in fns:
+        for _ in range(3):
+            fn()
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - start)
+    return [1e3 * b for b in best]
 
 
 def model_files(tmp: Path) -> list[tuple[str, str, Path]]:
@@ -102,8 +106,8 @@ def run(repeats: int) -> list[tuple[str, str, int, int, float, float, float, flo
             folder.mkdir()
             ref = smplx_model(kind, path, folder)
             for batch in (1, 64):
-                f_ours, b_ours = measure(ours, kind, batch, repeats)
-                f_ref, b_ref = measure(ref, kind, batch, repeats)
+                (fwd, bwd), (ref_fwd, ref_bwd) = calls(ours, kind, batch), calls(ref, kind, batch)
+                f_ours, f_ref, b_ours, b_ref = fastest([fwd, ref_fwd, bwd, ref_bwd], repeats)
                 rows.append((kind, label, ours.num_vertices, batch, f_ours, f_ref, b_ours, b_ref))
                 print(f"{kind} ({label}, V={ours.num_vertices}) B={batch}: forward {f_ours:.2f} ms vs smplx "
                       f"{f_ref:.2f} ms, fwd+bwd {b_ours:.2f} ms vs {b_ref:.2f} ms", flush=True)  # fmt: skip
@@ -118,10 +122,12 @@ def section(rows, repeats: int) -> str:
         "generated model file, float32, "
         f"{platform.processor() or platform.machine()} CPU, "
         f"{torch.get_num_threads()} torch threads, torch {torch.__version__}. Fastest of {repeats} "
-        "calls in milliseconds; "
+        "interleaved calls in milliseconds; "
         "ratio = smplx time / avatarkit time (above 1: avatarkit is faster). Backward is "
         "`autograd.grad` of the vertex sum with respect to every input. Anny-derived files have "
-        "no pose correctives, which avatarkit skips; the procedural files have them.",
+        "no pose correctives, which avatarkit skips; the procedural files have them. Both "
+        "models run in the same process, their calls interleaved, so compare ratios within one "
+        "run: on a busy machine single rows move by tens of percent between runs.",
         "",
         "| model | file | vertices | batch | forward (ms) | smplx (ms) | ratio | fwd+bwd (ms) | smplx (ms) | ratio |",
         "|---|---|---|---|---|---|---|---|---|---|",

@@ -79,8 +79,7 @@ def kinematic_chain(
         Posed joint positions [B, J, 3] and the transforms that map rest points to posed
         ones, ``[R | t - R j]`` in the last two dims. [B, J, 4, 4]
     """
-    rel = joints.clone()  # [B, J, 3]
-    rel[:, 1:] = joints[:, 1:] - joints[:, parents[1:]]
+    rel = joints - joints[:, parents.clamp_min(0)]  # offsets from the parents (the root's is unused) [B, J, 3]
     root_ids = levels[0][0]
     world_R = [rot_mats[:, root_ids]]  # per level: [B, n_level, 3, 3]
     world_t = [joints[:, root_ids]]  # per level: [B, n_level, 3]
@@ -92,8 +91,7 @@ def kinematic_chain(
     t = torch.cat(world_t, 1)[:, order]  # [B, J, 3]
     t_rel = t - (R @ joints[..., None])[..., 0]  # [B, J, 3]
     top = torch.cat([R, t_rel[..., None]], -1)  # [B, J, 3, 4]
-    bottom = torch.zeros_like(top[..., :1, :])  # [B, J, 1, 4]
-    bottom[..., 3] = 1
+    bottom = top.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*top.shape[:2], 1, 4)  # [B, J, 1, 4]
     return t, torch.cat([top, bottom], -2)
 
 
@@ -123,4 +121,5 @@ def skin(points: Tensor, weights: Tensor, transforms: Tensor) -> Tensor:
     """
     B, J = transforms.shape[:2]
     T = (weights @ transforms[:, :, :3, :].reshape(B, J, 12)).unflatten(-1, (3, 4))  # [B, V, 3, 4]
-    return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
+    R, t = T.split([3, 1], -1)  # split, not two slices: its backward is one cat, no zero-filled buffers
+    return (R @ points[..., None])[..., 0] + t[..., 0]
