@@ -5,8 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from avatarkit.body_models import build
-from smplx_ref import FLAME_SIZES, SMPL_SIZES, random_inputs, smplx_flame, smplx_smpl
+pytest.importorskip("smplx")
+
+from avatarkit.body_models import build  # noqa: E402
+from smplx_ref import FLAME_SIZES, SMPL_SIZES, random_inputs, smplx_flame, smplx_smpl  # noqa: E402
 
 TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
 BATCH = 8
