@@ -21,9 +21,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-from torch import Tensor
+# Before torch loads its OpenMP runtime: idle threads sleep instead of spinning on the
+# cores numba's threads need (see avatarkit/rasterizers/cpu_kernels.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import Tensor  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -282,7 +286,9 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
         "",
         f"`python benchmarks/bench_rasterizer.py` on {platform.machine()}, {os.cpu_count()} CPU cores, "
         f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
-        f"numba {numba.__version__}, device {device}. Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
+        f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} "
+        "(set by the script before torch loads; with spinning OpenMP threads the cpu figures were 1.5-3× worse "
+        "on this two-core machine). Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
         "body-sized ellipsoid, one camera, body ≈80 % of the image height, scales ∝ N^-1/2), RGB, float32. "
         f"Fastest of {repeats} calls (median in brackets) in ms; `torch` gets a third of the repeats, `naive` 3. "
         "Forward is inference under `no_grad`; forward+backward adds `backward()` of a random-weighted sum of "

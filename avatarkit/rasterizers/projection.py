@@ -140,6 +140,37 @@ def ewa_covariance(
     return dot3(s0, t0), dot3(s0, t1), dot3(s1, t1)
 
 
+def pinhole(
+    x: Tensor, y: Tensor, rz: Tensor, rot: tuple[Vec3, Vec3, Vec3], Ks: Tensor, width: int, height: int
+) -> tuple[tuple[Tensor, Tensor], Vec3, Vec3]:
+    """Pixel centres, and the rows of T = J R that carry camera rotations to pixel offsets.
+
+    J is the Jacobian of the pinhole map at the centre, frozen at 1.3× the field of view.
+
+    Args:
+        x: camera-space x. [C, N]
+        y: camera-space y. [C, N]
+        rz: 1 / depth (1 where culled). [C, N]
+        rot: rows of each camera's rotation, components [C, 1].
+        Ks: pinhole intrinsics. [C, 3, 3]
+        width: image width in pixels.
+        height: image height in pixels.
+
+    Returns:
+        Pixel centre (x, y), each [C, N], and the two rows of T, components [C, N].
+    """
+    fx, fy, cx, cy = Ks[:, 0, 0, None], Ks[:, 1, 1, None], Ks[:, 0, 2, None], Ks[:, 1, 2, None]  # [C, 1]
+    lim_x, lim_y = FOV_MARGIN * 0.5 * width / fx, FOV_MARGIN * 0.5 * height / fy
+    u = torch.clamp(x * rz, min=-cx / fx - lim_x, max=(width - cx) / fx + lim_x)  # [C, N]
+    v = torch.clamp(y * rz, min=-cy / fy - lim_y, max=(height - cy) / fy + lim_y)  # [C, N]
+    # J = [[fx/z, 0, -fx·u/z], [0, fy/z, -fy·v/z]]; its zeros make each row of T = J R a
+    # sum of two camera rows.
+    ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
+    t0 = tuple(ja * rot[0][k] + jb * rot[2][k] for k in range(3))
+    t1 = tuple(jc * rot[1][k] + jd * rot[2][k] for k in range(3))
+    return (fx * x * rz + cx, fy * y * rz + cy), t0, t1
+
+
 def project_gaussians(
     means: Tensor,
     quats: Optional[Tensor],
@@ -157,8 +188,7 @@ def project_gaussians(
 ) -> Projection:
     """Projects world-space Gaussians into every camera and culls the invisible ones.
 
-    The 2D covariance is ``T Σ Tᵀ`` with ``T = J R``: the Jacobian of the pinhole map at
-    the centre (frozen at 1.3× the field of view) times the camera rotation. Culled:
+    The 2D covariance is ``T Σ Tᵀ`` with ``T = J R`` (see ``pinhole``). Culled:
     centre nearer than ``near_plane`` or beyond ``far_plane``, a 2D covariance that is
     not positive definite, an opacity below 1/255, or a screen box off the image.
 
@@ -184,19 +214,9 @@ def project_gaussians(
     in_depth = (depths >= near_plane) & (depths <= far_plane) & (depths > 0)
     # Culled Gaussians still flow through autograd (with zero upstream gradient), so
     # they must not divide by zero and turn that zero into NaN.
-    z = torch.where(in_depth, depths, torch.ones_like(depths))
-    rz = 1.0 / z
-    fx, fy, cx, cy = Ks[:, 0, 0, None], Ks[:, 1, 1, None], Ks[:, 0, 2, None], Ks[:, 1, 2, None]  # [C, 1]
-    lim_x, lim_y = FOV_MARGIN * 0.5 * width / fx, FOV_MARGIN * 0.5 * height / fy
-    u = torch.clamp(x * rz, min=-cx / fx - lim_x, max=(width - cx) / fx + lim_x)  # [C, N]
-    v = torch.clamp(y * rz, min=-cy / fy - lim_y, max=(height - cy) / fy + lim_y)  # [C, N]
-    # J = [[fx/z, 0, -fx·u/z], [0, fy/z, -fy·v/z]]; its zeros make each row of T = J R a
-    # sum of two camera rows.
-    ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
-    t0 = tuple(ja * rot[0][k] + jb * rot[2][k] for k in range(3))
-    t1 = tuple(jc * rot[1][k] + jd * rot[2][k] for k in range(3))
+    rz = 1.0 / torch.where(in_depth, depths, torch.ones_like(depths))
+    (mx, my), t0, t1 = pinhole(x, y, rz, rot, Ks, width, height)
     xx, xy, yy = ewa_covariance(t0, t1, quats, scales, covars)
-    mx, my = fx * x * rz + cx, fy * y * rz + cy  # [C, N]
     det_raw = xx * yy - xy * xy  # [C, N]
     xx, yy = xx + eps2d, yy + eps2d
     det = xx * yy - xy * xy
