@@ -21,10 +21,6 @@ import sys
 import time
 from pathlib import Path
 
-# Before torch loads its OpenMP runtime: idle threads sleep instead of spinning on the
-# cores numba's threads need (see avatarkit/rasterizers/cpu_kernels.py).
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
@@ -278,6 +274,24 @@ def bound_paragraph(scene: dict, measured_ms: float, projection_ms: float) -> st
     )
 
 
+#: Issue 4's targets, forward+backward on this two-core machine: (backend, N, res) -> ms.
+TARGETS_MS = {("cpu", 10_000, 128): 10, ("cpu", 50_000, 256): 40, ("cpu", 100_000, 512): 100, ("torch", 10_000, 128): 250}
+
+
+def targets(rows: list[dict]) -> list[str]:
+    """One line comparing the measured fastest calls (and cpu peak memory) with the targets."""
+    parts = []
+    for (backend, n, res), limit in TARGETS_MS.items():
+        row = next((r for r in rows if (r["n"], r["res"]) == (n, res) and backend in r), None)
+        if row is not None:
+            got = row[backend]["fb"][0]
+            parts.append(f"{backend} ({n // 1000}k, {res}²) {got:.1f} ms vs ≤ {limit} ms {'met' if got <= limit else 'missed'}")
+    big = next((r for r in rows if (r["n"], r["res"]) == (100_000, 512) and "cpu" in r), None)
+    if big is not None and big["cpu"]["mem"] is not None:
+        parts.append(f"cpu peak at (100k, 512²) {big['cpu']['mem']:.0f} MB vs ≤ 100 MB {'met' if big['cpu']['mem'] <= 100 else 'missed'}")
+    return [f"- Targets (fastest call): {'; '.join(parts)}."] if parts else []
+
+
 def section(rows: list[dict], notes: list[str], backends: list[str], repeats: int, device: str, loads: tuple) -> str:
     import numba
 
@@ -286,9 +300,8 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
         "",
         f"`python benchmarks/bench_rasterizer.py` on {platform.machine()}, {os.cpu_count()} CPU cores, "
         f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
-        f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} "
-        "(set by the script before torch loads; with spinning OpenMP threads the cpu figures were 1.5-3× worse "
-        "on this two-core machine). Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
+        f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}. "
+        "Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
         "body-sized ellipsoid, one camera, body ≈80 % of the image height, scales ∝ N^-1/2), RGB, float32. "
         f"Fastest of {repeats} calls (median in brackets) in ms; `torch` gets a third of the repeats, `naive` 3. "
         "Forward is inference under `no_grad`; forward+backward adds `backward()` of a random-weighted sum of "
@@ -317,6 +330,7 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
     if "projection_fb" in rows[0]:
         share = ", ".join(f"{r['n'] // 1000}k: {r['projection_fb']:.1f} ms" for r in rows)
         lines += [f"- Shared PyTorch projection alone, forward+backward (part of every backend's figure): {share}."]
+    lines += targets(rows)
     lines += ["", "![scaling](img/rasterizer_scaling.png)", ""]
     return "\n".join(lines) + "\n"
 

@@ -18,12 +18,6 @@ from avatarkit.paths import cache_dir
 # cache unless the user chose a folder; set before numba reads its configuration.
 if not os.environ.get("NUMBA_CACHE_DIR"):
     os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
-# PyTorch and numba each bring an OpenMP runtime; with the default wait policy the idle
-# threads of one spin on the cores the other needs, which made forward passes up to 10×
-# slower on two cores. Passive waiting costs microseconds per parallel region. This
-# reaches numba's pool, started on first use; PyTorch's reads it only if set before
-# torch is imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
