@@ -153,7 +153,7 @@ class PixelStage(torch.autograd.Function):
             pack, plan.offsets, plan.flat_ids, ctx.bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
             plan.tile_height, work, starts, g_color, as_array(g_alphas[..., 0], T.dtype), T.numpy(), ctx.last,
         )  # fmt: skip
-        grads = torch.from_numpy(K.gather_grads(buf, plan.flat_ids, pack.shape[0], numba.get_num_threads()))
+        grads = torch.from_numpy(K.gather_grads(buf, plan.flat_ids, pack.shape[0]))  # [C*N, 6 + D]
         g_bg = (torch.from_numpy(g_color) * T[..., None]).sum((1, 2))  # [C, D]
         parts = (grads[:, 0:2], grads[:, 2:5], grads[:, 6:], grads[:, 5], g_bg)
         out = [g.reshape(shape).to(device=device, dtype=dtype) for g, (shape, device, dtype) in zip(parts, ctx.shapes)]

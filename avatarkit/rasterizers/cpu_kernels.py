@@ -534,26 +534,24 @@ def rasterize_backward(pack, offsets, flat_ids, bg, width, height, tile_size, ti
     return buf
 
 
-@numba.njit(parallel=True, **JIT)
-def gather_grads(buf, flat_ids, n_gauss, n_parts):
-    """Sums intersection rows per Gaussian; each part owns a Gaussian range (no races, fixed order).
+@numba.njit(**JIT)
+def gather_grads(buf, flat_ids, n_gauss):
+    """Sums intersection rows per Gaussian, in intersection order (so deterministic).
+
+    Serial: about a millisecond at 200k intersections, less than a parallel region's
+    launch and a second pass over the rows would cost on two cores.
 
     Args:
         buf: per-intersection gradients. [M, K]
         flat_ids: Gaussian of each intersection. [M] int32
         n_gauss: Gaussians in all, C * N.
-        n_parts: parallel parts.
 
     Returns:
         Per-Gaussian gradients. [C * N, K]
     """
     out = np.zeros((n_gauss, buf.shape[1]), buf.dtype)
-    chunk = (n_gauss + n_parts - 1) // n_parts
-    for part in prange(n_parts):
-        lo, hi = part * chunk, min((part + 1) * chunk, n_gauss)
-        for j in range(flat_ids.size):
-            g = flat_ids[j]
-            if lo <= g < hi:
-                for k in range(buf.shape[1]):
-                    out[g, k] += buf[j, k]
+    for j in range(flat_ids.size):
+        g = flat_ids[j]
+        for k in range(buf.shape[1]):
+            out[g, k] += buf[j, k]
     return out
