@@ -13,21 +13,29 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import os
 import platform
+import subprocess
 import re
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torch import Tensor  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
+#: OpenMP wait policy as this process started; ``import avatarkit`` then sets its default
+#: before torch loads, as the avatarkit command line does, so the timings are a user's.
+STARTING_POLICY = os.environ.get("OMP_WAIT_POLICY")
+import avatarkit  # noqa: E402,F401
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import Tensor  # noqa: E402
 
 from rasterizer_scenes import avatar_scene  # noqa: E402
 
@@ -300,7 +308,8 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
         "",
         f"`python benchmarks/bench_rasterizer.py` on {platform.machine()}, {os.cpu_count()} CPU cores, "
         f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
-        f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}. "
+        f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} "
+        f"({'set by `import avatarkit`' if STARTING_POLICY is None else 'from the environment'}, before torch loaded). "
         "Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
         "body-sized ellipsoid, one camera, body ≈80 % of the image height, scales ∝ N^-1/2), RGB, float32. "
         f"Fastest of {repeats} calls (median in brackets) in ms; `torch` gets a third of the repeats, `naive` 3. "
@@ -326,7 +335,7 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
                 f"| {r['n'] // 1000}k | {r['res']}² | {r['M']} | {backend} | {b['fwd'][0]:.1f} ({b['fwd'][1]:.1f}) | "
                 f"{b['fb'][0]:.1f} ({b['fb'][1]:.1f}) | {mem} | {ratio} |"
             )
-    lines += [""] + [f"- {note}." for note in notes]
+    lines += [""] + [note if note.startswith("- ") else f"- {note}." for note in notes]
     if "projection_fb" in rows[0]:
         share = ", ".join(f"{r['n'] // 1000}k: {r['projection_fb']:.1f} ms" for r in rows)
         lines += [f"- Shared PyTorch projection alone, forward+backward (part of every backend's figure): {share}."]
@@ -344,6 +353,23 @@ def write_section(text: str) -> None:
     DOC.write_text(doc)
 
 
+def other_policy_rows(policy: str, sizes, repeats: int) -> list[dict]:
+    """The cpu backend's rows from this script rerun in a child with another OpenMP wait policy."""
+    out = Path(tempfile.mkdtemp()) / "rows.json"
+    cmd = [sys.executable, __file__, "--backends", "cpu", "--no-write", "--repeats", str(repeats), "--json", str(out),
+           "--sizes", *[f"{n}x{r}" for n, r in sizes]]  # fmt: skip
+    subprocess.run(cmd, env=dict(os.environ, OMP_WAIT_POLICY=policy), check=True, stdout=subprocess.DEVNULL)
+    rows = json.loads(out.read_text())
+    shutil.rmtree(out.parent)
+    return rows
+
+
+def policy_line(policy: str, rows: list[dict]) -> str:
+    cells = ", ".join(f"{r['n'] // 1000}k: {r['cpu']['fwd'][0]:.1f} / {r['cpu']['fb'][0]:.1f} ms" for r in rows)
+    return (f"- cpu backend with OMP_WAIT_POLICY={policy} instead (forward / forward+backward, fastest call, "
+            f"same command in a child process): {cells}.")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backends", nargs="+", default=["cpu", "torch", "naive"])
@@ -351,12 +377,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-write", action="store_true", help="print only, leave docs alone")
+    parser.add_argument("--json", type=Path, help="also dump the measured rows here")
+    parser.add_argument("--compare-policy", default="ACTIVE", help="OpenMP wait policy of the cpu rerun ('' to skip)")
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     before = load_average()
     rows, notes = run(args.backends, sizes, args.repeats, args.device)
+    if args.json:
+        args.json.write_text(json.dumps(rows))
+    extra = []
+    if not args.no_write and args.compare_policy and "cpu" in args.backends:
+        extra = [policy_line(args.compare_policy, other_policy_rows(args.compare_policy, sizes, args.repeats))]
     loads = (before, load_average())
-    text = section(rows, notes, args.backends, args.repeats, args.device, loads)
+    text = section(rows, notes + extra, args.backends, args.repeats, args.device, loads)
     bound_at = next((r for r in rows if (r["n"], r["res"]) == (10_000, 128) and "cpu" in r), None)
     if bound_at is not None:
         para = bound_paragraph(avatar_scene(10_000, 128), bound_at["cpu"]["fb"][0], bound_at["projection_fb"])
