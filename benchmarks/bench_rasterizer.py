@@ -194,15 +194,21 @@ def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
 
 
 def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dict], list[str]]:
-    rows, notes = [], []
-    naive_rate = None  # seconds of naive forward+backward per padded element
+    """Every backend at every size, one backend at a time (the fast ones first, so a quiet
+    spell on a shared machine is spent on the measurements that are short)."""
+    notes: list[str] = []
+    scenes = {}
+    rows = []
     for n, res in sizes:
-        scene = avatar_scene(n, res)
-        scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in scene.items()}
+        scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in avatar_scene(n, res).items()}
         with torch.no_grad():
-            _, alphas, meta = rasterize(**scene, backend=backends[0] if backends[0] != "naive" else "torch")
-        row = {"n": n, "res": res, "M": int(meta["flatten_ids"].numel()), "coverage": float(alphas.mean())}
-        for backend in backends:
+            _, alphas, meta = rasterize(**scene, backend=next((b for b in backends if b != "naive"), "torch"))
+        scenes[n, res] = scene
+        rows.append({"n": n, "res": res, "M": int(meta["flatten_ids"].numel()), "coverage": float(alphas.mean())})
+    for backend in backends:
+        naive_rate = None  # seconds of naive forward+backward per padded element
+        for row in rows:
+            n, res, scene = row["n"], row["res"], scenes[row["n"], row["res"]]
             if backend == "naive":
                 nbytes, elems = naive_footprint(scene)
                 eta = None if naive_rate is None else naive_rate * elems
@@ -216,9 +222,9 @@ def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dic
                 naive_rate = row[backend]["fb"][0] / 1e3 / elems
             print(f"N={n:>6} {res}² {backend:>6}: fwd {row[backend]['fwd'][0]:8.1f} ms  "
                   f"fwd+bwd {row[backend]['fb'][0]:8.1f} ms  peak {row[backend]['mem']} MB", flush=True)
-        if device == "cpu":
-            row["projection_fb"] = projection_share(scene, repeats)
-        rows.append(row)
+    if device == "cpu":
+        for row in rows:
+            row["projection_fb"] = projection_share(scenes[row["n"], row["res"]], repeats)
     return rows, notes
 
 
