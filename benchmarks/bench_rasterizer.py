@@ -388,12 +388,12 @@ def main() -> None:
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     before = load_average()
-    rows, notes = run(args.backends, sizes, args.repeats, args.device)
-    if args.json:
-        args.json.write_text(json.dumps(rows))
     extra = []
     if not args.no_write and args.compare_policy and "cpu" in args.backends:
         extra = [policy_line(args.compare_policy, other_policy_rows(args.compare_policy, sizes, args.repeats))]
+    rows, notes = run(args.backends, sizes, args.repeats, args.device)
+    if args.json:
+        args.json.write_text(json.dumps(rows))
     loads = (before, load_average())
     text = section(rows, notes + extra, args.backends, args.repeats, args.device, loads)
     bound_at = next((r for r in rows if (r["n"], r["res"]) == (10_000, 128) and "cpu" in r), None)
