@@ -8,13 +8,11 @@ import sys
 import textwrap
 from pathlib import Path
 
+from builders import FAST
 
 PLUGIN = '''
 from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers.triangle_binding import TriangleBinding
-
-from builders import FAST
-
 
 @DEFORMERS.register("shrunk_binding")
 class ShrunkBinding(TriangleBinding):
