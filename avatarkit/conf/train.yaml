@@ -45,6 +45,7 @@ lr:
   sh_dc: 2.5e-3
   sh_rest: 1.25e-4
   eps: 1.0e-15
+  body: 1.0e-4            # trainable parts of the body model (the cage's offsets)
   extra: {}
 
 loss:

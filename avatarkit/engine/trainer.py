@@ -46,6 +46,7 @@ class LearningRates:
     sh_dc: float = 2.5e-3
     sh_rest: float = 1.25e-4
     eps: float = 1e-15
+    body: float = 1e-4  # trainable parts of the body model (the cage's offsets)
     extra: dict[str, float] = field(default_factory=dict)  # deformer networks, by parameter prefix
 
 
@@ -86,13 +87,21 @@ class Trainer:
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
         self.optimizer = self._make_optimizer()
-        # Body parameters are inputs, not trained here, so each timestep's mesh is posed once.
-        with torch.no_grad():
-            self.body_out = {t: body(**body_args(self.data.body_params(t), torch.float32))
-                             for t in self.data.timesteps("train")}  # fmt: skip
+        self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
+        # A body model without trainable parts (all but the cage) poses each timestep's mesh once.
+        self.body_out: dict[int, Any] = {}
+        if not any(p.requires_grad for p in body.parameters()):
+            with torch.no_grad():
+                self.body_out = {t: body(**p) for t, p in self.body_params.items()}
         self.step = 0
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+
+    def _posed(self, timestep: int):
+        """World-space Gaussians of a training timestep."""
+        if timestep in self.body_out:
+            return self.avatar.deform(self.body_out[timestep])
+        return self.avatar.pose(self.body_params[timestep])
 
     def _make_optimizer(self) -> torch.optim.Adam:
         lr = self.lrs
@@ -100,11 +109,13 @@ class Trainer:
         rates = {"means": lr.means * scale, "quats": lr.quats, "scales": lr.scales, "opacities": lr.opacities,
                  "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest}  # fmt: skip
         opt = self.avatar.gaussians.make_optimizer(rates, eps=lr.eps)
+        # The deformer's own networks, and through it the body model's trainable parts (cage offsets).
         for name, p in self.avatar.deformer.named_parameters():
             prefix = next((k for k in lr.extra if name.startswith(k)), None)
-            if prefix is None:
+            if prefix is None and not name.startswith("body."):
                 raise AvatarkitError(f"no learning rate for deformer parameter '{name}' (set lr.extra.<prefix>)")
-            opt.add_param_group({"params": [p], "lr": lr.extra[prefix], "name": f"deformer.{name}"})
+            rate = lr.extra[prefix] if prefix is not None else lr.body
+            opt.add_param_group({"params": [p], "lr": rate, "name": f"deformer.{name}"})
         return opt
 
     def _update_lr(self) -> None:
@@ -121,7 +132,7 @@ class Trainer:
             gt = _resize(gt, self.settings.image_scale)
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
-        gs = self.avatar.deform(self.body_out[frame.timestep])
+        gs = self._posed(frame.timestep)
         out = self.avatar.render(self.rasterizer, gs, frame, self.background, sh_degree, self.render_cfg,
                                  self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
@@ -177,7 +188,7 @@ class Trainer:
         """Writes ground truth beside the render of a fixed train frame."""
         frame = self.frames[0]
         with torch.no_grad():
-            gs = self.avatar.deform(self.body_out[frame.timestep])
+            gs = self._posed(frame.timestep)
             out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
                                      self.render_cfg, self.settings.image_scale)  # fmt: skip
         gt = torch.from_numpy(np.array(self.data.load(frame)[0]))

@@ -46,3 +46,14 @@ def test_short_run_beats_the_untrained_baseline(tmp_path):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["splits"]["val"]["psnr"] == pytest.approx(trained)
     assert saved["checkpoint_step"] == 300
+
+
+def test_gaussianavatars_trains_on_a_learned_cage(tmp_path):
+    """The cage's offsets are trained with the avatar: they move after a few steps."""
+    cfg = compose_run(["method=gaussianavatars", "body_model=cage", "body_model.num_vertices=128", *FAST,
+                       "train.iterations=3"])  # fmt: skip
+    trainer = Trainer(cfg, tmp_path)
+    offsets = trainer.avatar.body.offsets
+    assert any(g["name"] == "deformer.body.offsets" for g in trainer.optimizer.param_groups)
+    trainer.fit()
+    assert offsets.abs().sum() > 0
