@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.body_models import BODY_MODELS
+from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
@@ -126,7 +126,8 @@ class LoadedRun:
 def find_run(run: str, outputs: str = "outputs") -> Path:
     """A run folder by path, or ``last``: the newest run under ``outputs``."""
     if run == "last":
-        runs = sorted(Path(outputs).glob("**/config.yaml"), key=lambda p: p.stat().st_mtime)
+        found = [p for p in Path(outputs).glob("**/config.yaml") if ".hydra" not in p.parts]  # Hydra's own copy
+        runs = sorted(found, key=lambda p: p.stat().st_mtime)
         if not runs:
             raise AvatarkitError(f"run=last: no run under {Path(outputs).resolve()} (no config.yaml found)")
         return runs[-1].parent
