@@ -6,10 +6,13 @@ import shutil
 from pathlib import Path
 
 import hydra
+import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from avatarkit.cli import reports_errors
+from avatarkit.engine import checkpoint
+from avatarkit.engine.avatar import find_run
 from avatarkit.engine.trainer import Trainer
 
 
@@ -18,12 +21,19 @@ from avatarkit.engine.trainer import Trainer
 def main(cfg: DictConfig) -> float:
     """Trains and returns the final training PSNR, the objective for Hydra sweepers."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-    try:
-        trainer = Trainer(plain, run_dir)
-    except Exception:
+    if cfg.resume:
+        # The run continues in its own folder with its own config; this invocation's is dropped.
         _remove_if_only_setup_files(run_dir)
-        raise
+        run_dir = find_run(str(cfg.resume), cfg.outputs)
+        trainer = Trainer(yaml.safe_load((run_dir / "config.yaml").read_text()), run_dir)
+        trainer.load_state(checkpoint.load(checkpoint.latest(run_dir)))
+    else:
+        plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+        try:
+            trainer = Trainer(plain, run_dir)
+        except Exception:
+            _remove_if_only_setup_files(run_dir)
+            raise
     stats = trainer.fit()
     print(f"run: {run_dir}")
     return stats.get("psnr", float("nan"))

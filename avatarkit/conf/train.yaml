@@ -13,6 +13,7 @@ defaults:
 method_name: ${hydra:runtime.choices.method}
 subject: ${hydra:runtime.choices.data}
 seed: 0
+resume: null            # a run folder (or "last") to continue from its newest checkpoint
 outputs: outputs
 
 train:

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import signal
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,6 +98,7 @@ class Trainer:
             with torch.no_grad():
                 self.body_out = {t: body(**p) for t, p in self.body_params.items()}
         self.step = 0
+        self.elapsed = 0.0  # training seconds before this process, for resumed runs
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
@@ -157,15 +162,26 @@ class Trainer:
         return stats
 
     def fit(self) -> dict[str, float]:
-        """Runs to the end of the schedule; returns the last logged stats (train PSNR, ...)."""
+        """Runs to the end of the schedule; returns the last logged stats (train PSNR, ...).
+
+        SIGINT and SIGTERM (a cluster's pre-emption) end the current step, save a
+        checkpoint and exit with 130 / 143; ``avatarkit train resume=<run>`` continues.
+        """
         self.run_dir.mkdir(parents=True, exist_ok=True)
         log = (self.run_dir / "metrics.jsonl").open("a")
         total = self.schedule.iterations
-        start = time.perf_counter()
+        start = time.perf_counter() - self.elapsed
         last: dict[str, float] = {}
         window: list[dict[str, float]] = []
-        with tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar:
+        with _stop_requests() as stop, tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar:
             while self.step < total:
+                if stop:
+                    self.elapsed = time.perf_counter() - start
+                    self.save()
+                    log.close()
+                    bar.write(f"stopped by signal {stop[0]} at step {self.step}; resume with: "
+                              f"avatarkit train resume={self.run_dir}", file=sys.stderr)  # fmt: skip
+                    raise SystemExit(128 + stop[0])
                 stats = self.train_step()
                 window.append(stats)
                 bar.update(1)
@@ -180,6 +196,7 @@ class Trainer:
                 if self.settings.preview_every and self.step % self.settings.preview_every == 0:
                     self.preview()
                 if self.step % self.settings.checkpoint_every == 0 or self.step == total:
+                    self.elapsed = time.perf_counter() - start
                     self.save()
         log.close()
         return last
@@ -213,12 +230,42 @@ class Trainer:
             "densifier": self.densifier.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()},
             "sh_degree": self.settings.sh_degree,
+            "elapsed_s": self.elapsed,
         }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Continues from a checkpoint of this run: the same steps follow as if uninterrupted."""
+        if state.get("config_hash") != config_hash(self.cfg):
+            raise AvatarkitError(f"{self.run_dir}: the checkpoint was written with another config; cannot resume")
+        self.avatar.gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
+        self.avatar.deformer.load_state_dict(state["deformer"])
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.densifier.load_state_dict(state["densifier"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.rng.set_state(state["rng"]["sampler"])
+        self.step, self.elapsed = state["step"], state["elapsed_s"]
 
     def save(self) -> Path:
         path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
         checkpoint.save(path, self.state())
         return path
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """Collects SIGINT/SIGTERM into a list instead of dying mid-step (main thread only)."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = {sig: signal.signal(sig, lambda signum, _frame: received.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}  # fmt: skip
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _resize(img: torch.Tensor, scale: float) -> torch.Tensor:
