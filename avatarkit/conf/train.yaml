@@ -23,6 +23,8 @@ train:
   log_every: 50
   preview_every: 500      # 0: no preview images
   checkpoint_every: 1000
+  on_nonfinite: stop      # NaN/Inf in loss, gradient or parameter: stop | rollback (to the last checkpoint)
+  rollback_lr_factor: 0.5
 
 # Iteration numbers as the paper's code states them; a run of train.iterations steps
 # scales them all by train.iterations / paper_iterations, then applies the floors.

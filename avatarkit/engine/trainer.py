@@ -37,6 +37,12 @@ class TrainSettings:
     log_every: int = 50
     preview_every: int = 500
     checkpoint_every: int = 1000
+    on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
+    rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
+
+
+class NonFiniteError(AvatarkitError):
+    """A NaN or Inf appeared in the loss, a gradient or a parameter."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,9 @@ class Trainer:
                 self.body_out = {t: body(**p) for t, p in self.body_params.items()}
         self.step = 0
         self.elapsed = 0.0  # training seconds before this process, for resumed runs
+        self.lr_scale = 1.0  # lowered by each rollback after a numerical fault
+        if self.settings.on_nonfinite not in ("stop", "rollback"):
+            raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got '{self.settings.on_nonfinite}'")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
@@ -107,6 +116,24 @@ class Trainer:
         if timestep in self.body_out:
             return self.avatar.deform(self.body_out[timestep])
         return self.avatar.pose(self.body_params[timestep])
+
+    def _check_finite(self, what: str, tensors: dict[str, torch.Tensor | None]) -> None:
+        """Raises :class:`NonFiniteError` naming the step, the group and the count of bad values."""
+        for name, t in tensors.items():
+            if t is not None and not bool(torch.isfinite(t).all()):
+                bad = int((~torch.isfinite(t.detach())).sum())
+                raise NonFiniteError(f"step {self.step + 1}: {what} '{name}' has {bad} non-finite value(s)")
+
+    def _rollback(self, fault: NonFiniteError) -> None:
+        """Returns to the newest checkpoint with lower learning rates (``on_nonfinite=rollback``)."""
+        ckpts = sorted((self.run_dir / "checkpoints").glob("step-*.pt"))
+        if not ckpts:
+            raise NonFiniteError(f"{fault}; no checkpoint to roll back to yet") from fault
+        self.load_state(checkpoint.load(ckpts[-1]))
+        self.lr_scale *= self.settings.rollback_lr_factor
+        for group in self.optimizer.param_groups:
+            group["lr"] *= self.settings.rollback_lr_factor
+        tqdm.write(f"{fault}; rolled back to step {self.step}, learning rates × {self.lr_scale:g}", file=sys.stderr)
 
     def _make_optimizer(self) -> torch.optim.Adam:
         lr = self.lrs
@@ -127,7 +154,7 @@ class Trainer:
         lr = self.lrs
         scale = self.extent if lr.means_scale_by_extent else 1.0
         rate = exponential_lr(self.step, self.schedule.iterations, lr.means * scale, lr.means_final * scale)
-        self.avatar.gaussians.set_lr("means", rate)
+        self.avatar.gaussians.set_lr("means", rate * self.lr_scale)
 
     def train_step(self) -> dict[str, float]:
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
@@ -147,7 +174,10 @@ class Trainer:
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
         loss = sum(terms.values())
         loss.backward()
+        self._check_finite("loss", {"total": loss.detach()})
+        self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self.optimizer.param_groups})
         self.optimizer.step()
+        self._check_finite("parameter", {g["name"]: g["params"][0] for g in self.optimizer.param_groups})
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
         self.densifier.step_post_backward(
@@ -182,7 +212,16 @@ class Trainer:
                     bar.write(f"stopped by signal {stop[0]} at step {self.step}; resume with: "
                               f"avatarkit train resume={self.run_dir}", file=sys.stderr)  # fmt: skip
                     raise SystemExit(128 + stop[0])
-                stats = self.train_step()
+                try:
+                    stats = self.train_step()
+                except NonFiniteError as fault:
+                    if self.settings.on_nonfinite != "rollback":
+                        raise
+                    self._rollback(fault)
+                    bar.reset(total=total)
+                    bar.update(self.step)
+                    window.clear()
+                    continue
                 window.append(stats)
                 bar.update(1)
                 if self.step % self.settings.log_every == 0 or self.step == total:
@@ -231,6 +270,7 @@ class Trainer:
             "rng": {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()},
             "sh_degree": self.settings.sh_degree,
             "elapsed_s": self.elapsed,
+            "lr_scale": self.lr_scale,
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
@@ -244,7 +284,7 @@ class Trainer:
         self.densifier.load_state_dict(state["densifier"])
         torch.set_rng_state(state["rng"]["torch"])
         self.rng.set_state(state["rng"]["sampler"])
-        self.step, self.elapsed = state["step"], state["elapsed_s"]
+        self.step, self.elapsed, self.lr_scale = state["step"], state["elapsed_s"], state["lr_scale"]
 
     def save(self) -> Path:
         path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
