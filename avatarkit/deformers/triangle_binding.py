@@ -8,7 +8,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from avatarkit import memory
 from avatarkit.deformers.base import DEFORMERS, Deformer
+from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
 
@@ -50,6 +52,9 @@ class TriangleBinding(Deformer):
     def initial(self, rest, sh_degree: int):
         F = self.body.faces.shape[0]
         n = F * self.cfg.gaussians_per_face
+        if self.cfg.gaussians_per_face < 1:
+            raise AvatarkitError(f"deformer.gaussians_per_face must be ≥ 1, got {self.cfg.gaussians_per_face}")
+        memory.require(memory.gaussian_state_bytes(n, sh_degree), f"{n} Gaussians ({F} faces)", "deformer.gaussians_per_face")
         g = torch.Generator().manual_seed(0)
         dtype = rest.vertices.dtype
         params = {

@@ -18,6 +18,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from avatarkit import memory
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
@@ -87,6 +88,9 @@ class Trainer:
         if not self.frames:
             raise AvatarkitError("the dataset's train split is empty")
         self.extent = camera_extent(self.frames)
+        W = max(round(f.width * self.settings.image_scale) for f in self.frames)
+        H = max(round(f.height * self.settings.image_scale) for f in self.frames)
+        memory.require(4 * 4 * W * H * 3, f"a {W}×{H} training image", "train.image_scale")
         self.densifier = DENSIFIERS.build(cfg["densifier"])
         self.rasterizer = RASTERIZERS.build(cfg["rasterizer"])
         self.render_cfg = dict(cfg["render"])
@@ -95,6 +99,8 @@ class Trainer:
         first = body_args(self.data.body_params(self.frames[0].timestep), torch.float32)
         rest = body(**{k: v for k, v in first.items() if k == "betas"})  # the subject's shape at rest
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
+        n = next(iter(params.values())).shape[0]
+        memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
         self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
         self.optimizer = self._make_optimizer()
         self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}

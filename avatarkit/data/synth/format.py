@@ -10,9 +10,10 @@ import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from avatarkit import memory
 from avatarkit.data.base import DATASETS
 from avatarkit.data.nersemble import NersembleFormat
-from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, make_subject
+from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, SUPERSAMPLE, make_subject
 from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
@@ -60,6 +61,9 @@ def cached_subject(spec: SynthSpec) -> Path:
     """
     if spec.kind not in KINDS:
         raise AvatarkitError(f"data.kind '{spec.kind}': expected one of {sorted(KINDS)}")
+    # The mesh rasterizer's supersampled buffers: depth, face id, barycentrics and RGBA per subpixel.
+    subpixels = (spec.resolution * SUPERSAMPLE) ** 2
+    memory.require(subpixels * 4 * 10, f"rendering a {spec.resolution}² synthetic subject", "data.resolution")
     root = cache_dir("subjects")
     final = root / spec.key()
     if (final / DONE_MARKER).is_file():
