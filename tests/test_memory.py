@@ -29,3 +29,9 @@ def test_a_huge_synthetic_resolution_is_refused_before_generation(tmp_path):
     cfg = compose_run([*FAST, "data.resolution=200000"])
     with pytest.raises(AvatarkitError, match=r"synthetic subject .* lower data\.resolution"):
         Trainer(cfg, tmp_path)
+
+
+def test_an_image_cache_larger_than_memory_is_refused(tmp_path):
+    cfg = compose_run([*FAST, "data.cache_mb=1e12"])
+    with pytest.raises(AvatarkitError, match=r"image cache .* lower data\.cache_mb"):
+        Trainer(cfg, tmp_path)

@@ -91,6 +91,8 @@ class Trainer:
         W = max(round(f.width * self.settings.image_scale) for f in self.frames)
         H = max(round(f.height * self.settings.image_scale) for f in self.frames)
         memory.require(4 * 4 * W * H * 3, f"a {W}×{H} training image", "train.image_scale")
+        cache_mb = float(cfg["data"].get("cache_mb", 0))
+        memory.require(cache_mb * 2**20, f"an image cache of {cache_mb:g} MB", "data.cache_mb")
         self.densifier = DENSIFIERS.build(cfg["densifier"])
         self.rasterizer = RASTERIZERS.build(cfg["rasterizer"])
         self.render_cfg = dict(cfg["render"])
