@@ -246,9 +246,6 @@ def plot(rows: list[dict], backends: list[str]) -> None:
         m, fb, fwd = zip(*pts)
         line = ax.plot(m, fb, "o-", label=f"{backend} fwd+bwd")[0]
         ax.plot(m, fwd, "s--", color=line.get_color(), alpha=0.6, label=f"{backend} fwd")
-    for r in rows:
-        ax.annotate(f"{r['n'] // 1000}k, {r['res']}²", (r["M"], ax.get_ylim()[0]), fontsize=7, rotation=90,
-                    va="bottom", ha="right", alpha=0.6)  # fmt: skip
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("tile-Gaussian intersections")
@@ -373,7 +370,9 @@ def other_policy_rows(policy: str, sizes, repeats: int) -> list[dict]:
 def policy_line(policy: str, rows: list[dict]) -> str:
     cells = ", ".join(f"{r['n'] // 1000}k: {r['cpu']['fwd'][0]:.1f} / {r['cpu']['fb'][0]:.1f} ms" for r in rows)
     return (f"- cpu backend with OMP_WAIT_POLICY={policy} instead (forward / forward+backward, fastest call, "
-            f"same command in a child process): {cells}.")
+            f"same command in a child process, run first): {cells}. With sleeping OpenMP workers every PyTorch op "
+            "over 32k elements wakes one, and at 50k-100k Gaussians the projection is hundreds of such ops; with "
+            "spinning workers, other processes on the cores cost more instead.")
 
 
 def main() -> None:
