@@ -147,3 +147,15 @@ def test_other_tile_sizes(backend):
 def test_cpu_rejects_tiles_larger_than_its_kernels():
     with pytest.raises(AvatarkitError, match="tile_size"):
         rasterize(**random_scene(), tile_size=32, backend="cpu")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_covariances_from_quats_and_scales_render_the_same(backend):
+    from avatarkit.rasterizers.projection import covariance_from_quat_scale
+
+    scene = random_scene(seed=14)
+    want = rasterize(**scene, backend=backend)
+    covars = covariance_from_quat_scale(scene["quats"], scene["scales"])
+    got = rasterize(**dict(scene, quats=None, scales=None, covars=covars), backend=backend)
+    torch.testing.assert_close(got[0], want[0], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(got[2]["conics"], want[2]["conics"], atol=1e-4, rtol=1e-4)
