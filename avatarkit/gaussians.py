@@ -11,10 +11,6 @@ from torch import Tensor, nn
 SH_C0 = 0.28209479177387814
 
 
-def rgb_to_sh(rgb: Tensor) -> Tensor:
-    return (rgb - 0.5) / SH_C0
-
-
 def inverse_sigmoid(x: Tensor) -> Tensor:
     return torch.log(x / (1 - x))
 

@@ -11,7 +11,7 @@ from torch import Tensor
 from avatarkit import memory
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
-from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
 
 
@@ -63,7 +63,7 @@ class TriangleBinding(Deformer):
             "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype),
             "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype)),
             # Random DC colour, as the official initialisation.
-            "sh_dc": (torch.rand(n, 1, 3, generator=g, dtype=dtype) - 0.5) / 0.28209479177387814,
+            "sh_dc": (torch.rand(n, 1, 3, generator=g, dtype=dtype) - 0.5) / SH_C0,
             "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
         }
         binding = torch.arange(F).repeat_interleave(self.cfg.gaussians_per_face)  # [N]

@@ -22,7 +22,6 @@ class Render:
     rgb: Tensor  # [H, W, 3]
     alpha: Tensor  # [H, W, 1]
     meta: dict[str, Any]
-    gaussians: Gaussians
 
 
 def body_args(params: dict[str, np.ndarray], dtype: torch.dtype) -> dict[str, Tensor]:
@@ -80,7 +79,7 @@ class Avatar(nn.Module):
             backgrounds=background[None].to(gs.means),
             **render_cfg,
         )
-        return Render(colors[0], alphas[0], meta, gs)
+        return Render(colors[0], alphas[0], meta)
 
 
 def scaled_camera(frame: Frame, scale: float) -> tuple[np.ndarray, np.ndarray, int, int]:
