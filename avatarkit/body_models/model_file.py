@@ -51,7 +51,7 @@ def _read(path: Path) -> dict[str, Any]:
         try:
             with np.load(path, allow_pickle=False) as npz:
                 return {key: npz[key] for key in npz.files}
-        except ValueError as exc:  # object arrays need pickle, which is refused
+        except Exception as exc:  # torn zips, and object arrays (they need pickle, which is refused)
             raise AvatarkitError(f"{path}: unreadable npz model file ({exc})") from exc
     if path.suffix == ".pkl":
         return load_pickle(path)
@@ -88,5 +88,22 @@ def load_model_file(path: str | Path, num_joints: int) -> dict[str, Any]:
         if len(found) != len(dims) or any(e != f for e, f in zip(expected, found)):
             shown = "[" + ", ".join(str(e) for e in expected) + "]"
             raise AvatarkitError(f"{path}: key '{key}' must have shape {shown}, found {list(found)}")
+        if value.dtype.kind not in "fiu":
+            raise AvatarkitError(f"{path}: key '{key}' holds {value.dtype} values, expected numbers")
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise AvatarkitError(f"{path}: key '{key}' holds {int((~np.isfinite(value)).sum())} NaN/Inf value(s)")
         data[key] = value.astype(np.float64) if value.dtype.kind == "f" else value
+    _check_indices(data, path, num_joints)
     return data
+
+
+def _check_indices(data: dict[str, Any], path: Path, num_joints: int) -> None:
+    """Face corners must name vertices, and every joint's parent an earlier joint (or the root)."""
+    faces, vertices = np.asarray(data["f"]), len(data["v_template"])
+    if faces.size and (faces.min() < 0 or faces.max() >= vertices):
+        raise AvatarkitError(f"{path}: key 'f' indexes vertices {faces.min()}..{faces.max()}, the file has {vertices}")
+    parents = np.asarray(data["kintree_table"], np.int64)[0, 1:]
+    if ((parents < 0) | (parents >= np.arange(1, num_joints))).any():
+        raise AvatarkitError(
+            f"{path}: key 'kintree_table' row 0 must give each joint an earlier parent, found {parents.tolist()}"
+        )

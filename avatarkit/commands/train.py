@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
+from typing import Any
 
 import hydra
 import yaml
@@ -13,7 +15,10 @@ from omegaconf import DictConfig, OmegaConf
 from avatarkit.cli import reports_errors
 from avatarkit.engine import checkpoint
 from avatarkit.engine.avatar import find_run
-from avatarkit.engine.trainer import Trainer
+from avatarkit.engine.losses import LossConfig
+from avatarkit.engine.schedule import PaperSchedule
+from avatarkit.engine.trainer import LearningRates, Trainer, TrainSettings
+from avatarkit.errors import AvatarkitError
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="train")
@@ -28,8 +33,9 @@ def main(cfg: DictConfig) -> float:
         trainer = Trainer(yaml.safe_load((run_dir / "config.yaml").read_text()), run_dir)
         trainer.load_state(checkpoint.load(checkpoint.latest(run_dir)))
     else:
-        plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
         try:
+            plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+            check_config(plain)
             trainer = Trainer(plain, run_dir)
         except Exception:
             _remove_if_only_setup_files(run_dir)
@@ -37,6 +43,37 @@ def main(cfg: DictConfig) -> float:
     stats = trainer.fit()
     print(f"run: {run_dir}")
     return stats.get("psnr", float("nan"))
+
+
+#: Top-level keys of a run config besides the sections checked against their dataclasses.
+_TOP_KEYS = {"data", "body_model", "deformer", "densifier", "rasterizer", "render", "method_name", "subject",
+             "seed", "resume", "outputs"}  # fmt: skip
+
+
+def check_config(cfg: dict[str, Any]) -> None:
+    """Refuses keys that no setting reads and a seed that is not an integer.
+
+    Keys added with ``+`` pass Hydra's own check, and the settings dataclasses would
+    report them as a bare ``TypeError``; here they are named with the accepted ones.
+
+    Args:
+        cfg: the resolved run config (plain dicts).
+    """
+    sections = {"train": TrainSettings, "lr": LearningRates, "loss": LossConfig, "schedule": PaperSchedule}
+    unknown = sorted(set(cfg) - _TOP_KEYS - set(sections))
+    if unknown:
+        raise AvatarkitError(f"unknown top-level key(s) {unknown}; accepted: {sorted(_TOP_KEYS | set(sections))}")
+    for name, settings in sections.items():
+        known = {f.name for f in dataclasses.fields(settings)}
+        section = cfg.get(name)
+        if not isinstance(section, dict):
+            raise AvatarkitError(f"'{name}' must be a mapping of settings, got {section!r}")
+        extra = sorted(set(section) - known)
+        if extra:
+            raise AvatarkitError(f"{name}: unknown key(s) {extra}; accepted: {sorted(known)}")
+    seed = cfg.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise AvatarkitError(f"seed must be an integer, got {seed!r}")
 
 
 def _remove_if_only_setup_files(run_dir: Path) -> None:

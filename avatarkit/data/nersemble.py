@@ -8,6 +8,7 @@ SMPL body use the same json with ``smpl_param_path`` instead (see docs/data.md).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -46,21 +47,66 @@ def _get(frame: dict, top: dict, key: str) -> Any:
     return frame[key] if key in frame else top.get(key)
 
 
+def _number(value: Any, key: str, where: str, positive: bool = False, integer: bool = False) -> float:
+    """A json number checked to be finite (and positive or whole where asked)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and integer:
+        ok = float(value).is_integer()
+    if ok and positive:
+        ok = value > 0
+    if not ok:
+        what = "a positive " if positive else "a finite "
+        raise AvatarkitError(f"{where}: '{key}' must be {what}{'integer' if integer else 'number'}, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _path_value(entry: dict, key: str, where: str) -> str:
+    """A listed relative path: a non-empty string."""
+    value = entry[key]
+    if not isinstance(value, str) or not value:
+        raise AvatarkitError(f"{where}: '{key}' must be a relative file path (a string), got {value!r}")
+    return value
+
+
+def _optional(frame: dict, top: dict, key: str, where: str, **checks: bool) -> float | None:
+    value = _get(frame, top, key)
+    return None if value is None else _number(value, key, where, **checks)
+
+
 def _intrinsics(frame: dict, top: dict, w: int, h: int, where: str) -> np.ndarray:
     """K from ``fl_x, fl_y, cx, cy`` or from ``camera_angle_x`` (and optional ``_y``). [3, 3]"""
-    fx, fy = _get(frame, top, "fl_x"), _get(frame, top, "fl_y")
+    fx = _optional(frame, top, "fl_x", where, positive=True)
+    fy = _optional(frame, top, "fl_y", where, positive=True)
     if fx is None:
-        angle_x = _get(frame, top, "camera_angle_x")
+        angle_x = _optional(frame, top, "camera_angle_x", where, positive=True)
         if angle_x is None:
             raise AvatarkitError(f"{where}: frame has neither 'fl_x' nor 'camera_angle_x'")
-        fx = fov_to_focal(float(angle_x), w)
-        angle_y = _get(frame, top, "camera_angle_y")
-        fy = fov_to_focal(float(angle_y), h) if angle_y is not None else fx
+        angle_y = _optional(frame, top, "camera_angle_y", where, positive=True)
+        for key, angle in (("camera_angle_x", angle_x), ("camera_angle_y", angle_y)):
+            if angle is not None and angle >= math.pi:
+                raise AvatarkitError(f"{where}: '{key}' is {angle} rad; a field of view lies in (0, pi)")
+        fx = fov_to_focal(angle_x, w)
+        fy = fov_to_focal(angle_y, h) if angle_y is not None else fx
     fy = fx if fy is None else fy
-    cx, cy = _get(frame, top, "cx"), _get(frame, top, "cy")
+    cx, cy = _optional(frame, top, "cx", where), _optional(frame, top, "cy", where)
     cx = w / 2.0 if cx is None else cx
     cy = h / 2.0 if cy is None else cy
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], np.float32)
+
+
+def _camera_to_world(value: Any, where: str) -> np.ndarray:
+    """``transform_matrix`` as an invertible, finite 4x4 array. [4, 4]"""
+    try:
+        c2w = np.asarray(value, np.float64)
+    except (TypeError, ValueError) as exc:  # ragged rows, strings
+        raise AvatarkitError(f"{where}: 'transform_matrix' must be 4 rows of 4 numbers ({exc})") from exc
+    if c2w.shape != (4, 4):
+        raise AvatarkitError(f"{where}: 'transform_matrix' has shape {c2w.shape}, expected 4x4")
+    if not np.isfinite(c2w).all():
+        raise AvatarkitError(f"{where}: 'transform_matrix' holds NaN/Inf values")
+    if abs(np.linalg.det(c2w[:3, :3])) < 1e-8:
+        raise AvatarkitError(f"{where}: 'transform_matrix' is singular; expected a rigid camera-to-world transform")
+    return c2w
 
 
 def _resolve(root: Path, rel: str) -> Path:
@@ -95,7 +141,14 @@ def _vector(data: dict[str, np.ndarray], key: str, size: int | None, path: Path,
         if default and size is not None:
             return np.zeros(size, np.float32)
         raise AvatarkitError(f"{path}: key '{key}' missing; keys present: {sorted(data)}")
-    value = data[key].astype(np.float32).reshape(-1)
+    raw = data[key]
+    if raw.dtype.kind not in "fiu":
+        raise AvatarkitError(f"{path}: '{key}' holds {raw.dtype} values, expected numbers")
+    if raw.ndim > 2 or (raw.ndim == 2 and raw.shape[0] != 1):
+        raise AvatarkitError(f"{path}: '{key}' has shape {list(raw.shape)}, expected [N] or [1, N]")
+    value = raw.astype(np.float32).reshape(-1)
+    if value.size == 0:
+        raise AvatarkitError(f"{path}: '{key}' is empty")
     if size is not None and value.size != size:
         raise AvatarkitError(f"{path}: '{key}' has {value.size} values, expected {size}")
     return value
@@ -222,7 +275,7 @@ class NersembleFormat(DatasetFormat):
         if self._canonical_betas is None and path.is_file():
             data = _read_npz(path)
             if "shape" in data:
-                self._canonical_betas = data["shape"].astype(np.float32).reshape(-1)
+                self._canonical_betas = _vector(data, "shape", None, path, False)
         return self._canonical_betas
 
     def _params_source(self, timestep: int) -> str:
@@ -234,15 +287,17 @@ class NersembleFormat(DatasetFormat):
             return []
         try:
             top = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
             raise AvatarkitError(f"{path}: not valid json ({exc})") from exc
-        entries = top.get("frames")
+        entries = top.get("frames") if isinstance(top, dict) else None
         if not isinstance(entries, list):
             raise AvatarkitError(f"{path}: expected a 'frames' list at the top level")
         parsed = [self._parse_frame(e, top, split, f"{path} frames[{i}]") for i, e in enumerate(entries)]
         return self._assign_timesteps(parsed)
 
-    def _parse_frame(self, entry: dict, top: dict, split: str, where: str) -> tuple[Frame, Path]:
+    def _parse_frame(self, entry: Any, top: dict, split: str, where: str) -> tuple[Frame, Path]:
+        if not isinstance(entry, dict):
+            raise AvatarkitError(f"{where}: expected an object with 'file_path', 'transform_matrix', ..., got {entry!r}")
         for key in ("file_path", "transform_matrix"):
             if key not in entry:
                 raise AvatarkitError(f"{where}: key '{key}' missing")
@@ -253,26 +308,26 @@ class NersembleFormat(DatasetFormat):
         if self._kind not in (None, kind):
             raise AvatarkitError(f"{where}: lists '{param_key}' but earlier frames use {self._kind} parameters")
         self._kind = kind
-        image = _resolve(self.root, entry["file_path"])
-        mask = _resolve(self.root, entry["fg_mask_path"]) if entry.get("fg_mask_path") else None
+        image = _resolve(self.root, _path_value(entry, "file_path", where))
+        mask = _resolve(self.root, _path_value(entry, "fg_mask_path", where)) if entry.get("fg_mask_path") else None
         w, h = _get(entry, top, "w"), _get(entry, top, "h")
         if w is None or h is None:
             w, h = _image_size(image)
-        c2w = np.asarray(entry["transform_matrix"], np.float64)
-        if c2w.shape != (4, 4):
-            raise AvatarkitError(f"{where}: 'transform_matrix' has shape {c2w.shape}, expected 4x4")
+        w = _number(w, "w", where, positive=True, integer=True)
+        h = _number(h, "h", where, positive=True, integer=True)
+        c2w = _camera_to_world(entry["transform_matrix"], where)
         frame = Frame(
             image_path=image,
             mask_path=mask,
-            K=_readonly(_intrinsics(entry, top, int(w), int(h), where)),
+            K=_readonly(_intrinsics(entry, top, w, h, where)),
             w2c=_readonly(opengl_c2w_to_opencv_w2c(c2w)),
-            width=int(w),
-            height=int(h),
-            timestep=int(entry.get("timestep_index", 0)),
-            camera=int(entry.get("camera_index", 0)),
+            width=w,
+            height=h,
+            timestep=_number(entry.get("timestep_index", 0), "timestep_index", where, integer=True),
+            camera=_number(entry.get("camera_index", 0), "camera_index", where, integer=True),
             split=split,
         )
-        return frame, self.root / entry[param_key]
+        return frame, self.root / _path_value(entry, param_key, where)
 
     def _assign_timesteps(self, parsed: list[tuple[Frame, Path]]) -> list[Frame]:
         """Registers each frame's parameter file under its timestep.

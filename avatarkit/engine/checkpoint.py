@@ -40,10 +40,13 @@ def load(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise AvatarkitError(f"{path}: checkpoint not found")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch reports refused globals and torn files alike
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise AvatarkitError(f"{path}: not a loadable avatarkit checkpoint ({first})") from exc
+    if not isinstance(state, dict):
+        raise AvatarkitError(f"{path}: a checkpoint holds a dict of training state, found {type(state).__name__}")
+    return state
 
 
 def latest(run_dir: Path) -> Path:

@@ -41,6 +41,33 @@ class TrainSettings:
     on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
 
+    def __post_init__(self) -> None:
+        """Refuses settings of the wrong type or range before any data or model is built."""
+        import math  # local: this method is the only part of the module that needs it
+
+        def integer(name: str, low: int, high: int | None = None) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+                bound = f"{low}..{high}" if high is not None else f">= {low}"
+                raise AvatarkitError(f"train.{name} must be an integer {bound}, got {value!r}")
+
+        def number(name: str, low: float, high: float, closed_high: bool) -> None:
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            if not (ok and low < value and (value <= high if closed_high else value < high)):
+                raise AvatarkitError(f"train.{name} must be a number in ({low}, {high}{']' if closed_high else ')'}, got {value!r}")
+
+        if self.iterations is not None:
+            integer("iterations", 1)
+        integer("sh_degree", 0, 3)
+        number("image_scale", 0.0, 16.0, True)
+        integer("log_every", 1)
+        integer("preview_every", 0)
+        integer("checkpoint_every", 1)  # the loop saves when step % checkpoint_every == 0
+        if self.on_nonfinite not in ("stop", "rollback"):
+            raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got {self.on_nonfinite!r}")
+        number("rollback_lr_factor", 0.0, 1.0, False)
+
 
 class NonFiniteError(AvatarkitError):
     """A NaN or Inf appeared in the loss, a gradient or a parameter."""

@@ -114,7 +114,27 @@ class SynthFormat(NersembleFormat):
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
+        _check_settings(cfg)
         spec = SynthSpec(cfg.kind, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant)
         root = cached_subject(spec)
         super().__init__(NersembleFormat.Config(root=str(root), background=cfg.background, cache_mb=cfg.cache_mb))
         self.cfg = cfg
+
+
+def _check_settings(cfg: SynthFormat.Config) -> None:
+    """Refuses settings of the wrong type or range before anything is generated."""
+
+    def integer(name: str, low: int, high: int | None = None, optional: bool = False) -> None:
+        value = getattr(cfg, name)
+        if optional and value is None:
+            return
+        if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
+            bound = f"{low}..{high}" if high is not None else f">= {low}"
+            raise AvatarkitError(f"data.{name} must be an integer {bound}{' or null' if optional else ''}, got {value!r}")
+
+    if cfg.kind not in ("head", "body"):
+        raise AvatarkitError(f"data.kind must be 'head' or 'body', got {cfg.kind!r}")
+    integer("seed", 0)
+    integer("resolution", 8)  # the upper bound is a memory estimate, made where the subject is generated
+    integer("n_cameras", 1, optional=True)
+    integer("n_frames", 1, optional=True)
