@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import signal
 import sys
 import threading
@@ -43,8 +44,6 @@ class TrainSettings:
 
     def __post_init__(self) -> None:
         """Refuses settings of the wrong type or range before any data or model is built."""
-        import math  # local: this method is the only part of the module that needs it
-
         def integer(name: str, low: int, high: int | None = None) -> None:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
@@ -141,8 +140,6 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0  # training seconds before this process, for resumed runs
         self.lr_scale = 1.0  # lowered by each rollback after a numerical fault
-        if self.settings.on_nonfinite not in ("stop", "rollback"):
-            raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got '{self.settings.on_nonfinite}'")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
