@@ -20,7 +20,9 @@ class Gaussians:
     """World-space Gaussians of one frame, activated, as a rasterizer takes them.
 
     Either ``quats`` + ``scales`` or ``covars`` describe the shape; either ``sh`` (with
-    ``sh_degree``) or ``colors`` the appearance.
+    ``sh_degree``) or ``colors`` the appearance. ``sh_frames``, where set, says that the SH
+    coefficients are expressed in a per-Gaussian frame (GART): the colour seen along a world
+    direction d is SH(frameᵀ·d), evaluated outside the rasterizer.
     """
 
     means: Tensor  # [N, 3]
@@ -30,6 +32,7 @@ class Gaussians:
     covars: Tensor | None = None  # [N, 3, 3]
     sh: Tensor | None = None  # [N, K, 3]
     colors: Tensor | None = None  # [N, 3]
+    sh_frames: Tensor | None = None  # [N, 3, 3], columns = the frame's axes in world space
 
 
 class GaussianSet(nn.Module):

@@ -57,4 +57,27 @@ class Deformer(nn.Module, ABC):
         """
 
 
+    def regularisers(self, gaussians: GaussianSet, posed: Any, visible: Tensor) -> dict[str, Tensor]:
+        """The deformer's own weighted loss terms for one step (weights in its ``Config``).
+
+        Args:
+            gaussians: the trainable set.
+            posed: the body model's output for the step's frame (batch 1).
+            visible: Gaussians seen in the step's render. [N] bool
+
+        Returns:
+            Scalar terms by name; empty where the deformer has none.
+        """
+        del gaussians, posed, visible
+        return {}
+
+    def canonical_vertices(self) -> Tensor | None:
+        """The body mesh in the space of ``gaussians["means"]``, or None (face-local). [V, 3]"""
+        return None
+
+    @abstractmethod
+    def anchors(self, gaussians: GaussianSet) -> Tensor:
+        """The body vertex each Gaussian belongs to. [N] long"""
+
+
 DEFORMERS: Registry[Deformer] = Registry("deformer", Deformer)

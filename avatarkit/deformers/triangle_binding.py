@@ -69,6 +69,9 @@ class TriangleBinding(Deformer):
         binding = torch.arange(F).repeat_interleave(self.cfg.gaussians_per_face)  # [N]
         return params, {"binding": binding}
 
+    def anchors(self, gaussians: GaussianSet) -> Tensor:
+        return self.body.faces[gaussians["binding"], 0]
+
     def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
         T, R, k = face_frames(posed.vertices[0], self.body.faces)  # [F, 3], [F, 3, 3], [F, 1]
         b = gaussians["binding"]

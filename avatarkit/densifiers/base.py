@@ -36,6 +36,8 @@ class StepContext:
         width, height: image size of the render.
         extent: scene radius (3DGS's camera extent) that size thresholds are relative to.
         schedule: when to act.
+        deformer: the avatar's deformer, for body-relative rules (see the properties).
+        error: per-pixel L1 error of the render, detached. [H, W]
     """
 
     step: int
@@ -47,6 +49,23 @@ class StepContext:
     height: int
     extent: float
     schedule: Schedule
+    deformer: Any = None
+    error: Tensor | None = None
+
+    @property
+    def canonical_vertices(self) -> Tensor | None:
+        """The body mesh in the space of ``gaussians["means"]``; None for face-local Gaussians. [V, 3]"""
+        return self.deformer.canonical_vertices()
+
+    @property
+    def anchors(self) -> Tensor:
+        """The body vertex each Gaussian belongs to (parent face's first vertex, or nearest). [N] long"""
+        return self.deformer.anchors(self.gaussians)
+
+    @property
+    def vertex_regions(self) -> Tensor | None:
+        """Region label of every body vertex (``body_models.regions.REGIONS``), or None. [V] long"""
+        return getattr(self.deformer.body, "vertex_regions", None)
 
 
 class Densifier(ABC):

@@ -15,6 +15,7 @@ from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
+from avatarkit.rasterizers.sh import sh_to_rgb
 
 
 @dataclass
@@ -64,18 +65,23 @@ class Avatar(nn.Module):
     ) -> Render:
         """Renders ``gs`` through the camera of ``frame``."""
         K, w2c, W, H = scaled_camera(frame, image_scale)
+        colors = gs.colors
+        if gs.sh_frames is not None:  # SH in per-Gaussian frames: colour computed here
+            centre = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3]).to(gs.means)  # [3]
+            local = torch.einsum("nij,ni->nj", gs.sh_frames, gs.means - centre)  # frameᵀ·d [N, 3]
+            colors = sh_to_rgb(sh_degree, local, gs.sh)  # [N, 3]
         colors, alphas, meta = rasterizer(
             means=gs.means,
             quats=gs.quats,
             scales=gs.scales,
             opacities=gs.opacities,
-            colors=gs.sh if gs.colors is None else gs.colors,
+            colors=gs.sh if colors is None else colors,
             covars=gs.covars,
             viewmats=torch.as_tensor(w2c)[None].to(gs.means),
             Ks=torch.as_tensor(K)[None].to(gs.means),
             width=W,
             height=H,
-            sh_degree=sh_degree if gs.colors is None else None,
+            sh_degree=sh_degree if colors is None else None,
             backgrounds=background[None].to(gs.means),
             **render_cfg,
         )

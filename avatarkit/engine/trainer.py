@@ -144,10 +144,11 @@ class Trainer:
         (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
     def _posed(self, timestep: int):
-        """World-space Gaussians of a training timestep."""
-        if timestep in self.body_out:
-            return self.avatar.deform(self.body_out[timestep])
-        return self.avatar.pose(self.body_params[timestep])
+        """The body model's output and the world-space Gaussians of a training timestep."""
+        body_out = self.body_out.get(timestep)
+        if body_out is None:
+            body_out = self.avatar.body(**self.body_params[timestep])
+        return body_out, self.avatar.deform(body_out)
 
     def _check_finite(self, what: str, tensors: dict[str, torch.Tensor | None]) -> None:
         """Raises :class:`NonFiniteError` naming the step, the group and the count of bad values."""
@@ -196,7 +197,7 @@ class Trainer:
             gt = _resize(gt, self.settings.image_scale)
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
-        gs = self._posed(frame.timestep)
+        body_out, gs = self._posed(frame.timestep)
         out = self.avatar.render(self.rasterizer, gs, frame, self.background, sh_degree, self.render_cfg,
                                  self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
@@ -204,6 +205,7 @@ class Trainer:
         g = self.avatar.gaussians
         visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
+        terms |= self.avatar.deformer.regularisers(g, body_out, visible)
         loss = sum(terms.values())
         loss.backward()
         self._check_finite("loss", {"total": loss.detach()})
@@ -216,7 +218,8 @@ class Trainer:
             StepContext(step=self.step, gaussians=g, means2d=out.meta["means2d"], radii=out.meta["radii"],
                         world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
                         width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
-                        schedule=self.schedule.densify)  # fmt: skip
+                        schedule=self.schedule.densify, deformer=self.avatar.deformer,
+                        error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
         )
         with torch.no_grad():
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
@@ -276,7 +279,7 @@ class Trainer:
         """Writes ground truth beside the render of a fixed train frame."""
         frame = self.frames[0]
         with torch.no_grad():
-            gs = self._posed(frame.timestep)
+            _, gs = self._posed(frame.timestep)
             out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
                                      self.render_cfg, self.settings.image_scale)  # fmt: skip
         gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
