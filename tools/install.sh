@@ -9,6 +9,6 @@ python=${PYTHON:-python3}
 stamp=.venv/.avatarkit-installed
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev,anny,sweeps]" torch==2.13.0
+  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev,anny,sweeps,viewer]" torch==2.13.0
   echo "$want" > "$stamp"
 fi
