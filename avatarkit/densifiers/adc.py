@@ -4,19 +4,42 @@ prune transparent and oversized ones, reset opacity on a schedule.
 Children are sampled in the Gaussians' own parameter space (canonical or face-local),
 where the stored log-scale and quaternion describe the Gaussian's extent exactly, so the
 same code serves free and bound Gaussians.
+
+The other densifiers are this one with some steps replaced (the hooks ``_select``,
+``_clones``, ``_merges``, ``_extra_prune`` and ``protect``); the order of one densification
+is fixed here:
+
+1. ``_select`` picks the clones and splits from the original set, a cap trims them;
+2. clones, split children and merged Gaussians (if any) are appended, in that order;
+3. split parents, merged pairs and pruned Gaussians are removed together, after
+   ``protect`` had its veto. Survivors keep their order; newcomers follow them.
+
+Compared with gsplat's ``DefaultStrategy`` (1.5.3, which tests/densifiers compare against on
+identical inputs): the mean-gradient threshold is inclusive here (3DGS's ``>=``, gsplat
+``>``); densification starts at ``densify_from`` inclusive (gsplat: after
+``refine_start_iter``); pixel gradients are scaled to NDC by (W/2, H/2) only, where gsplat
+also multiplies by the number of cameras in the batch, because its loss averages over them
+(the trainer here renders one camera a step, so the two agree); clone/split size and
+world-size pruning use the rendered world-space scales (gsplat the stored ``exp(scales)``),
+and world size is judged before the split, so split children are never pruned for size in
+the step that made them (gsplat prunes a child still over the limit); screen-size pruning
+counts pixels (``max_screen_size``) where gsplat's optional rule uses a fraction of the
+image and is off by default; world-size pruning starts after ``prune_big_after`` (gsplat:
+after ``reset_every``). gsplat 1.5.3's periodic opacity reset never fires
+(``step % reset_every == 0 & step > 0`` is a chained comparison that is always false);
+the reset here does.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext
+from avatarkit.densifiers.ops import split_children, within_budget
 from avatarkit.gaussians import inverse_sigmoid
-from avatarkit.rotations import quat_to_rotmat
 
 
 @DENSIFIERS.register("adc")
@@ -28,7 +51,7 @@ class ADC(Densifier):
         prune_opacity: float = 0.005
         max_screen_size: float = 20.0  # pixels; 0 disables screen-size pruning
         max_world_size: float = 0.1  # × extent; 0 disables world-size pruning
-        reset_opacity: float = 0.01
+        reset_opacity: float = 0.01  # opacity cap of the periodic reset; 0 disables the reset
         split_children: int = 2
         split_shrink: float = 1.6
         max_gaussians: int = 0  # 0: no cap
@@ -42,9 +65,10 @@ class ADC(Densifier):
     def step_post_backward(self, ctx: StepContext) -> None:
         self._accumulate(ctx)
         s, step = ctx.schedule, ctx.step
-        if s.densify_from <= step < s.densify_until and step % s.densify_every == 0:
+        if s.densify_from <= step < s.densify_until and step % s.densify_every == 0 and len(ctx.gaussians):
             self._densify_and_prune(ctx)
-        if s.opacity_reset_every and step % s.opacity_reset_every == 0 and step < s.densify_until:
+        reset = s.opacity_reset_every and step % s.opacity_reset_every == 0 and step < s.densify_until
+        if reset and self.cfg.reset_opacity > 0:
             g = ctx.gaussians
             cap = inverse_sigmoid(torch.tensor(self.cfg.reset_opacity)).to(g["opacities"])
             g.reset("opacities", torch.minimum(g["opacities"].detach(), cap))
@@ -69,29 +93,66 @@ class ADC(Densifier):
         g = ctx.gaussians
         grads = self.grad_sum / self.count.clamp_min(1)  # [N]
         big = ctx.world_scales.detach().amax(-1) > self.cfg.percent_dense * ctx.extent  # [N]
-        hot = grads >= self.cfg.grad_threshold
+        clone, split, priority = self._select(ctx, grads, big)
         if self.cfg.max_gaussians:
             room = max(self.cfg.max_gaussians - len(g), 0)
-            hot &= _top(grads, hot, room)
-        clone, split = hot & ~big, hot & big
+            clone, split = within_budget(priority, clone, split, room, self.cfg.split_children - 1)
         n0 = len(g)
         parents = g.tensors()
-        g.extend({k: v[clone] for k, v in parents.items()})
-        g.extend(self._split_children(parents, split))
+        merged, merged_away = self._merges(ctx, parents, grads, big, clone | split)
+        g.extend(self._clones(parents, clone))
+        g.extend(split_children(parents, split, self.cfg.split_children, self.cfg.split_shrink))
+        if merged is not None:
+            g.extend(merged)
         grown = len(g) - n0
-        remove = torch.cat([split, torch.zeros(grown, dtype=torch.bool)])  # originals of splits
+        remove = torch.cat([split | merged_away, torch.zeros(grown, dtype=torch.bool)])  # parents that leave
         prune = self._prune_mask(ctx, torch.cat([self.max_radii, torch.zeros(grown)]))
+        extra = self._extra_prune(ctx)
+        if extra is not None:
+            prune |= extra
         g.keep(~self.protect(g, remove | prune))
-        self.grad_sum = self.count = self.max_radii = None
+        self._reset_stats()
 
-    def _split_children(self, parents: dict[str, Tensor], mask: Tensor) -> dict[str, Tensor]:
-        n = self.cfg.split_children
-        sel = {k: v[mask].repeat_interleave(n, 0) for k, v in parents.items()}
-        std = sel["scales"].exp()  # [M, 3]
-        offset = (quat_to_rotmat(sel["quats"]) @ (torch.randn_like(std) * std)[..., None]).squeeze(-1)
-        sel["means"] = sel["means"] + offset  # [M, 3]
-        sel["scales"] = sel["scales"] - math.log(self.cfg.split_shrink * n / 2)
-        return sel
+    def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Which Gaussians clone and which split (disjoint), and who goes first under a cap.
+
+        Args:
+            ctx: this step's context (the original set).
+            grads: mean NDC-space gradient norm of each Gaussian since the last densification. [N]
+            big: world size above ``percent_dense`` × extent. [N] bool
+
+        Returns:
+            (clone, split, priority), each [N].
+        """
+        del ctx
+        hot = grads >= self.cfg.grad_threshold
+        return hot & ~big, hot & big, grads
+
+    def _clones(self, parents: dict[str, Tensor], mask: Tensor) -> dict[str, Tensor]:
+        """The copies made for masked parents (3DGS: exact copies). [M, ...]"""
+        return {k: v[mask] for k, v in parents.items()}
+
+    def _merges(
+        self, ctx: StepContext, parents: dict[str, Tensor], grads: Tensor, big: Tensor, busy: Tensor
+    ) -> tuple[dict[str, Tensor] | None, Tensor]:
+        """Gaussians that replace merged pairs, and the originals they replace.
+
+        Args:
+            ctx: this step's context (the original set).
+            parents: the original set's tensors. [N, ...]
+            grads, big: as for :meth:`_select`. [N]
+            busy: Gaussians already cloning or splitting. [N] bool
+
+        Returns:
+            (new Gaussians or None, originals removed [N] bool). ADC merges nothing.
+        """
+        del ctx, parents, grads, big
+        return None, torch.zeros_like(busy)
+
+    def _extra_prune(self, ctx: StepContext) -> Tensor | None:
+        """Further Gaussians of the grown set to remove, or None. [N'] bool"""
+        del ctx
+        return None
 
     def _prune_mask(self, ctx: StepContext, max_radii: Tensor) -> Tensor:
         g = ctx.gaussians
@@ -112,18 +173,11 @@ class ADC(Densifier):
         del gaussians
         return drop
 
+    def _reset_stats(self) -> None:
+        self.grad_sum = self.count = self.max_radii = None
+
     def state_dict(self):
         return {"grad_sum": self.grad_sum, "count": self.count, "max_radii": self.max_radii}
 
     def load_state_dict(self, state):
         self.grad_sum, self.count, self.max_radii = state["grad_sum"], state["count"], state["max_radii"]
-
-
-def _top(values: Tensor, mask: Tensor, k: int) -> Tensor:
-    """The ``k`` largest ``values`` among ``mask`` (all of them when fewer)."""
-    if mask.sum() <= k:
-        return mask
-    keep = torch.zeros_like(mask)
-    idx = torch.where(mask)[0]
-    keep[idx[values[idx].topk(k).indices]] = True
-    return keep

@@ -54,8 +54,9 @@ class StepContext:
 
     @property
     def canonical_vertices(self) -> Tensor | None:
-        """The body mesh in the space of ``gaussians["means"]``; None for face-local Gaussians. [V, 3]"""
-        return self.deformer.canonical_vertices()
+        """The body mesh in the space of ``gaussians["means"]``; None for face-local Gaussians
+        or without a deformer. [V, 3]"""
+        return None if self.deformer is None else self.deformer.canonical_vertices()
 
     @property
     def anchors(self) -> Tensor:
@@ -65,7 +66,7 @@ class StepContext:
     @property
     def vertex_regions(self) -> Tensor | None:
         """Region label of every body vertex (``body_models.regions.REGIONS``), or None. [V] long"""
-        return getattr(self.deformer.body, "vertex_regions", None)
+        return getattr(getattr(self.deformer, "body", None), "vertex_regions", None)
 
 
 class Densifier(ABC):

@@ -1,0 +1,12 @@
+# HUGS: ADC in which only anisotropic Gaussians split, with a cap and no opacity reset.
+name: anisotropic
+grad_threshold: 2.0e-4
+percent_dense: 0.01
+prune_opacity: 0.005
+max_screen_size: 20.0
+max_world_size: 0.1
+reset_opacity: 0.0        # HUGS resets no human opacity
+split_children: 2
+split_shrink: 1.6
+max_gaussians: 524288
+anisotropy: 2.0           # split only if the largest scale >= this x the median of its three

@@ -1,0 +1,172 @@
+"""Tensor helpers the densifiers share: children of splits, nearest neighbours, the KL
+divergence between Gaussians, budgets.
+
+Everything works on the per-Gaussian tensors of :meth:`GaussianSet.tensors` (detached), in
+the space the Gaussians are stored in (canonical or face-local).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from avatarkit.rotations import quat_to_rotmat
+
+# Rows of a chunked distance matrix, so that [rows, M] stays near 64 MiB of float32.
+_CHUNK_ENTRIES = 1 << 24
+
+
+def sample_in(gaussians: dict[str, Tensor]) -> Tensor:
+    """One point drawn from each Gaussian N(means, R·diag(exp(scales))²·Rᵀ). [M, 3]
+
+    The draw is R·(z ⊙ exp(s)) + μ with z ~ N(0, I) taken as ``torch.randn_like`` of the
+    scales, in the Gaussians' order (gsplat draws the same way).
+    """
+    std = gaussians["scales"].exp()  # [M, 3]
+    z = torch.randn_like(std)  # [M, 3]
+    offset = (quat_to_rotmat(gaussians["quats"]) @ (z * std)[..., None]).squeeze(-1)  # [M, 3]
+    return gaussians["means"] + offset
+
+
+def split_children(parents: dict[str, Tensor], mask: Tensor, n: int, shrink: float) -> dict[str, Tensor]:
+    """The ``n`` children of every masked parent: positions drawn from the parent, scale
+    ÷ (shrink · n / 2) (÷1.6 for 3DGS's two children), every other tensor copied.
+
+    Args:
+        parents: per-Gaussian tensors by name. [N, ...]
+        mask: the parents to split. [N] bool
+        n: children per parent.
+        shrink: 3DGS's 1.6 for two children.
+
+    Returns:
+        Children, child c of the m-th masked parent at row c·M + m (gsplat's layout). [n·M, ...]
+    """
+    kids = {k: v[mask].repeat(n, *[1] * (v.dim() - 1)) for k, v in parents.items()}
+    kids["means"] = sample_in(kids)
+    kids["scales"] = kids["scales"] - math.log(shrink * n / 2)
+    return kids
+
+
+def covariances(quats: Tensor, log_scales: Tensor) -> Tensor:
+    """Σ = R·diag(exp(s))²·Rᵀ. [N, 3, 3]"""
+    R = quat_to_rotmat(quats)  # [N, 3, 3]
+    L = R * log_scales.exp()[..., None, :]  # [N, 3, 3] = R·S
+    return L @ L.transpose(-1, -2)
+
+
+def gaussian_kl(mu0: Tensor, q0: Tensor, s0: Tensor, mu1: Tensor, q1: Tensor, s1: Tensor) -> Tensor:
+    """KL(N0 ‖ N1) of 3D Gaussians given by means, quaternions and log-scales.
+
+    KL = ½ [tr(Σ1⁻¹Σ0) + (μ1−μ0)ᵀΣ1⁻¹(μ1−μ0) − 3 + ln det Σ1 − ln det Σ0], with
+    Σ1⁻¹ = R1·S1⁻²·R1ᵀ and ln det Σ = 2 Σ s, so nothing is inverted numerically.
+
+    Args:
+        mu0, mu1: means. [N, 3]
+        q0, q1: quaternions, wxyz, any norm. [N, 4]
+        s0, s1: log-scales. [N, 3]
+
+    Returns:
+        The divergence of each pair. [N]
+    """
+    R1 = quat_to_rotmat(q1)  # [N, 3, 3]
+    inv_std1 = torch.exp(-s1)  # [N, 3]
+    # Σ0 and the offset in N1's principal frame, whitened by its scales.
+    A = (R1.transpose(-1, -2) @ quat_to_rotmat(q0)) * s0.exp()[..., None, :]  # [N, 3, 3] = R1ᵀ·R0·S0
+    A = A * inv_std1[..., :, None]  # [N, 3, 3] = S1⁻¹·R1ᵀ·R0·S0
+    d = (R1.transpose(-1, -2) @ (mu1 - mu0)[..., None]).squeeze(-1) * inv_std1  # [N, 3]
+    trace = A.square().sum((-1, -2))  # [N] = tr(Σ1⁻¹Σ0)
+    mahalanobis = d.square().sum(-1)  # [N]
+    log_det = 2 * (s1 - s0).sum(-1)  # [N] = ln det Σ1 − ln det Σ0
+    return 0.5 * (trace + mahalanobis - 3 + log_det)
+
+
+def nearest_other(points: Tensor, groups: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Each point's nearest other point, optionally only among points of its own group.
+
+    Args:
+        points: positions. [N, 3]
+        groups: group label of each point (e.g. the parent face); None: one group. [N]
+
+    Returns:
+        (index, distance); index -1 and distance inf where a point has no other point. [N]
+    """
+    n = points.shape[0]
+    index = torch.full((n,), -1, dtype=torch.long, device=points.device)
+    dist = torch.full((n,), math.inf, dtype=points.dtype, device=points.device)
+    rows = max(1, _CHUNK_ENTRIES // max(n, 1))
+    for start in range(0, n, rows):
+        stop = min(start + rows, n)
+        d = torch.cdist(points[start:stop], points, compute_mode="donot_use_mm_for_euclid_dist")  # [r, N]
+        r = torch.arange(stop - start, device=points.device)
+        d[r, r + start] = math.inf
+        if groups is not None:
+            d = d.masked_fill(groups[start:stop, None] != groups[None], math.inf)
+        dist[start:stop], index[start:stop] = d.min(1)
+    index[torch.isinf(dist)] = -1
+    return index, dist
+
+
+def nearest_distance(points: Tensor, targets: Tensor) -> Tensor:
+    """Distance from each point to its nearest target (e.g. a body vertex). [N]
+
+    Args:
+        points: positions. [N, 3]
+        targets: positions, V ≥ 1. [V, 3]
+    """
+    out = torch.empty(points.shape[0], dtype=points.dtype, device=points.device)
+    rows = max(1, _CHUNK_ENTRIES // max(targets.shape[0], 1))
+    for start in range(0, points.shape[0], rows):
+        stop = min(start + rows, points.shape[0])
+        d = torch.cdist(points[start:stop], targets.to(points), compute_mode="donot_use_mm_for_euclid_dist")
+        out[start:stop] = d.min(1).values
+    return out
+
+
+def within_budget(priority: Tensor, clone: Tensor, split: Tensor, room: int, split_cost: int) -> tuple[Tensor, Tensor]:
+    """Keeps the highest-priority clones and splits whose net growth fits in ``room``.
+
+    A clone adds one Gaussian, a split ``split_cost`` (children minus the parent). Candidates
+    are taken in order of priority while the running growth stays within ``room``.
+
+    Args:
+        priority: larger first (e.g. the mean gradient). [N]
+        clone, split: disjoint candidate masks. [N] bool
+        room: how many Gaussians may be added.
+        split_cost: net Gaussians added by one split.
+
+    Returns:
+        (clone, split), subsets of the inputs.
+    """
+    idx = torch.where(clone | split)[0]
+    order = idx[torch.argsort(priority[idx], descending=True, stable=True)]  # [K]
+    cost = torch.where(split[order], split_cost, 1)  # [K]
+    chosen = torch.zeros_like(clone)
+    chosen[order[torch.cumsum(cost, 0) <= room]] = True
+    return clone & chosen, split & chosen
+
+
+def allot(budget: int, scores: list[float], capacity: list[int]) -> list[int]:
+    """Splits ``budget`` whole units over bins in proportion to ``scores``, at most
+    ``capacity`` per bin; what a full bin cannot take goes to the others.
+
+    Shares are rounded down, and a round where every share is below one hands single units
+    to the largest shares, so the result sums to min(budget, capacity of bins with a score).
+    """
+    out = [0] * len(scores)
+    left = budget
+    while left > 0:
+        open_ = [r for r, s in enumerate(scores) if s > 0 and out[r] < capacity[r]]
+        if not open_:
+            break
+        total = sum(scores[r] for r in open_)
+        quota = {r: left * scores[r] / total for r in open_}
+        give = {r: min(int(quota[r]), capacity[r] - out[r]) for r in open_}
+        if not any(give.values()):
+            for r in sorted(open_, key=lambda r: -quota[r])[:left]:
+                give[r] = 1
+        for r, g in give.items():
+            out[r] += g
+        left -= sum(give.values())
+    return out
