@@ -25,6 +25,7 @@ train:
   checkpoint_every: 1000
   on_nonfinite: stop      # NaN/Inf in loss, gradient or parameter: stop | rollback (to the last checkpoint)
   rollback_lr_factor: 0.5
+  random_background: false  # GART/HUGS: a random background colour every step (needs masks)
 
 # Iteration numbers as the paper's code states them; a run of train.iterations steps
 # scales them all by train.iterations / paper_iterations, then applies the floors.
@@ -58,6 +59,7 @@ loss:
   xyz_local_threshold: 1.0
   scale_local: 0.0
   scale_local_threshold: 0.6
+  mask: 0.0               # GauHuman: L2 between the rendered alpha and the mask
 
 render:
   rasterize_mode: classic

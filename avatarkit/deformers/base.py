@@ -24,11 +24,25 @@ class Deformer(nn.Module, ABC):
     """
 
     Config: Any
+    #: Default learning rates of the deformer's own networks, by parameter-name prefix;
+    #: ``lr.extra`` in the run config overrides them.
+    learning_rates: dict[str, float] = {}
 
     def __init__(self, cfg: Any, body: nn.Module):
         super().__init__()
         self.cfg = cfg
         self.body = body
+
+    def prepare(self, shape: dict[str, Tensor]) -> None:
+        """Builds what depends on the subject's shape (a canonical body, networks sized by it).
+
+        Called once before :meth:`initial` when training starts, and before loading a
+        checkpoint's state when a run is rebuilt, so both see the same modules.
+
+        Args:
+            shape: the subject's shape arguments of the body model (``betas``), batch 1.
+        """
+        del shape
 
     @abstractmethod
     def initial(self, rest: Any, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:

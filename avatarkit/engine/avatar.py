@@ -113,6 +113,12 @@ def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Def
     return data, body, deformer
 
 
+def subject_shape(data: DatasetFormat) -> dict[str, Tensor]:
+    """The subject's shape arguments (``betas``) from the first training frame, batch 1."""
+    first = data.frames("train")[0].timestep
+    return {k: v for k, v in body_args(data.body_params(first), torch.float32).items() if k == "betas"}
+
+
 def camera_extent(frames: list[Frame]) -> float:
     """3DGS's scene radius: 1.1 × the largest camera-centre distance from their mean."""
     centres = np.stack([-f.w2c[:3, :3].T @ f.w2c[:3, 3] for f in frames])  # [C, 3]
@@ -153,6 +159,7 @@ def load_run(run_dir: Path) -> LoadedRun:
     data, body, deformer = build_components(cfg)
     state = checkpoint.load(checkpoint.latest(run_dir))
     gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
+    deformer.prepare(subject_shape(data))
     deformer.load_state_dict(state["deformer"])
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
     return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"])

@@ -20,6 +20,7 @@ class LossConfig:
     xyz_local_threshold: float = 1.0
     scale_local: float = 0.0  # GaussianAvatars: mean relu(exp(s_local) - threshold), visible only
     scale_local_threshold: float = 0.6
+    mask: float = 0.0  # GauHuman: λ·mean((alpha - mask)²)
 
 
 @functools.lru_cache(maxsize=8)

@@ -23,7 +23,7 @@ from avatarkit import memory
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
-from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent
+from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent, subject_shape
 from avatarkit.engine.losses import LossConfig, local_regularisers, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule, exponential_lr
 from avatarkit.gaussians import GaussianSet
@@ -41,6 +41,7 @@ class TrainSettings:
     checkpoint_every: int = 1000
     on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
+    random_background: bool = False  # GART/HUGS: a random background colour every step (needs masks)
 
     def __post_init__(self) -> None:
         """Refuses settings of the wrong type or range before any data or model is built."""
@@ -124,8 +125,9 @@ class Trainer:
         self.render_cfg = dict(cfg["render"])
         self.background = torch.tensor(self.data.background, dtype=torch.float32)
 
-        first = body_args(self.data.body_params(self.frames[0].timestep), torch.float32)
-        rest = body(**{k: v for k, v in first.items() if k == "betas"})  # the subject's shape at rest
+        shape = subject_shape(self.data)
+        deformer.prepare(shape)
+        rest = body(**shape)  # the subject's shape at rest
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
@@ -175,11 +177,12 @@ class Trainer:
                  "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest}  # fmt: skip
         opt = self.avatar.gaussians.make_optimizer(rates, eps=lr.eps)
         # The deformer's own networks, and through it the body model's trainable parts (cage offsets).
+        extra = {**self.avatar.deformer.learning_rates, **lr.extra}  # the config's override the part's defaults
         for name, p in self.avatar.deformer.named_parameters():
-            prefix = next((k for k in lr.extra if name.startswith(k)), None)
+            prefix = next((k for k in sorted(extra, key=len, reverse=True) if name.startswith(k)), None)
             if prefix is None and not name.startswith("body."):
                 raise AvatarkitError(f"no learning rate for deformer parameter '{name}' (set lr.extra.<prefix>)")
-            rate = lr.extra[prefix] if prefix is not None else lr.body
+            rate = extra[prefix] if prefix is not None else lr.body
             opt.add_param_group({"params": [p], "lr": rate, "name": f"deformer.{name}"})
         return opt
 
@@ -191,17 +194,29 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
-        rgb, _ = self.data.load(frame)
+        rgb, mask = self.data.load(frame)
         gt = torch.from_numpy(np.array(rgb))  # the cached array is read-only
+        fg = None if mask is None else torch.from_numpy(np.array(mask))[..., None]  # [H, W, 1]
         if self.settings.image_scale != 1.0:
             gt = _resize(gt, self.settings.image_scale)
+            fg = None if fg is None else _resize(fg, self.settings.image_scale)
+        background = self.background
+        if self.settings.random_background:
+            if fg is None:
+                raise AvatarkitError(f"{frame.image_path}: train.random_background needs a mask or an RGBA image")
+            background = torch.rand(3, generator=self.rng)
+            gt = gt + (background - self.background) * (1 - fg)  # recomposite onto the new colour
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
         body_out, gs = self._posed(frame.timestep)
-        out = self.avatar.render(self.rasterizer, gs, frame, self.background, sh_degree, self.render_cfg,
+        out = self.avatar.render(self.rasterizer, gs, frame, background, sh_degree, self.render_cfg,
                                  self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
         terms = photometric(self.loss_cfg, out.rgb, gt)
+        if self.loss_cfg.mask:
+            if fg is None:
+                raise AvatarkitError(f"{frame.image_path}: loss.mask needs a mask or an RGBA image")
+            terms["mask"] = self.loss_cfg.mask * (out.alpha - fg).pow(2).mean()
         g = self.avatar.gaussians
         visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)

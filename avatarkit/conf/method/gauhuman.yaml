@@ -1,0 +1,49 @@
+# @package _global_
+# GauHuman (Hu & Liu, CVPR 2024): 3DGS Gaussians on SMPL vertices in the big pose, skinned
+# by nearest-vertex weights with a learned log-offset MLP and a pose-refinement MLP.
+# Numbers as the official code states them (ZJU-MoCap); see docs/methods.md.
+defaults:
+  - override /data: synth_body
+  - override /body_model: smpl
+  - override /deformer: lbs
+  - override /densifier: adc
+
+deformer:
+  weights: nearest
+  weight_offsets: true
+  pose_refiner: true
+  canonical_pose: big
+  shape_output: covariance
+  init_scale: knn
+  init_rotation: identity
+  init_opacity: 0.1
+  init_color: random
+
+densifier:
+  grad_threshold: 2.0e-4
+  prune_opacity: 0.005
+
+schedule:
+  paper_iterations: 1200
+  densify_from: 400
+  densify_until: 1000
+  densify_every: 100
+  opacity_reset_every: 0   # starts after 3000 steps in the official code: never within 1200
+  prune_big_after: 3000
+  sh_up_every: 1000
+
+data:
+  background: [0.0, 0.0, 0.0]
+
+train:
+  sh_degree: 3
+
+lr:
+  extra:
+    weight_source.offsets: 5.0e-5
+    refiner: 5.0e-5
+
+loss:
+  l1: 1.0
+  ssim: 0.01
+  mask: 0.1

@@ -1,0 +1,313 @@
+"""Linear blend skinning of canonical Gaussians (GART, HUGS, GauHuman).
+
+Gaussians live in a canonical pose of the subject's body (the rest pose, GART's Da-pose,
+HUGS's star pose, GauHuman's big pose). Each is moved by T = Σ_j w_j·A_j·C_j⁻¹, where A_j
+is joint j's skinning transform of the frame, C_j that of the canonical pose and w its
+skinning weights from the configured source (:mod:`skinning_weights`):
+
+    μ = R·μ_c + t,   frame = R·R(q),   Σ = frame·S²·frameᵀ
+
+with R, t the blended (not re-orthonormalised) 3×3 and translation. GART and GauHuman
+render Σ as a precomputed covariance; HUGS converts the frame to a quaternion and keeps
+the scale. Optional pose networks (:mod:`pose_networks`) correct the joint rotations
+(GauHuman), add latent bones (GART) or per-Gaussian residuals (``pose_residual``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+from torch import Tensor
+from torch.nn import functional as F
+
+from avatarkit import memory
+from avatarkit.deformers import skinning_weights as sw
+from avatarkit.deformers.base import DEFORMERS, Deformer
+from avatarkit.deformers.pose_networks import GaussianResidual, LatentBones, PoseRefiner, pose_features
+from avatarkit.errors import AvatarkitError
+from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.rotations import quat_to_rotmat, rotmat_to_quat
+
+
+def canonical_body_pose(name: str, joints: int) -> Tensor | None:
+    """The ``body_pose`` of a named canonical pose for a J-joint SMPL-style body, or None for rest.
+
+    Angles (z axis, legs apart): GART's Da-pose ±45° at the hips, HUGS's star pose ±1 rad
+    at the hips, GauHuman's big pose ±45° at the hips and ∓30° at the ankles.
+    """
+    if name == "rest":
+        return None
+    presets = {
+        "da": {(1, 2): math.pi / 4, (2, 2): -math.pi / 4},
+        "star": {(1, 2): 1.0, (2, 2): -1.0},
+        "big": {(1, 2): math.pi / 4, (2, 2): -math.pi / 4, (7, 2): -math.pi / 6, (8, 2): math.pi / 6},
+    }
+    if name not in presets:
+        raise AvatarkitError(f"deformer.canonical_pose must be one of {['rest', *presets]}, got {name!r}")
+    if joints != 24:
+        raise AvatarkitError(f"deformer.canonical_pose={name!r} is an SMPL pose; this body has {joints} joints (use 'rest')")
+    pose = torch.zeros(1, 23, 3)
+    for (joint, axis), angle in presets[name].items():
+        pose[0, joint - 1, axis] = angle
+    return pose.reshape(1, -1)
+
+
+def vertex_normals_and_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted vertex normals [V, 3] and one third of the incident face areas [V]."""
+    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    normals, areas = np.zeros_like(vertices), np.zeros(len(vertices))
+    for k in range(3):
+        np.add.at(normals, faces[:, k], cross)
+        np.add.at(areas, faces[:, k], np.linalg.norm(cross, axis=1) / 6)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.where(length > 1e-12, normals / np.maximum(length, 1e-12), [[0.0, 0.0, 1.0]])  # unused vertices: +z
+    return normals, areas
+
+
+def frames_from_normals(normals: np.ndarray) -> np.ndarray:
+    """Rotations whose z axis is the given unit normal. [V, 3] → [V, 3, 3]"""
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+    x = np.cross(helper, normals)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return np.stack([x, np.cross(normals, x), normals], -1)
+
+
+@DEFORMERS.register("lbs")
+class LBS(Deformer):
+    """Canonical Gaussians skinned by per-Gaussian weights."""
+
+    learning_rates = {  # as each method's official code sets them (docs/methods.md)
+        "weight_source.correction": 1e-4,  # GART
+        "weight_source.extra": 3e-5,  # GART latent-bone weights
+        "latent": 3e-5,  # GART latent-bone MLP
+        "weight_source.offsets": 5e-5,  # GauHuman
+        "refiner": 5e-5,  # GauHuman
+        "weight_source.planes": 1e-3,  # HUGS
+        "weight_source.decoder": 1e-4,  # HUGS deformation head
+    }
+
+    @dataclass(frozen=True)
+    class Config:
+        weights: str = "nearest"  # nearest | voxel | triplane
+        canonical_pose: str = "rest"  # rest | da | star | big
+        shape_output: str = "covariance"  # covariance (Σ precomputed) | quaternion
+        sh_in_frame: bool = False  # GART: SH expressed in each Gaussian's posed frame
+        # initialisation: one Gaussian per canonical vertex, after midpoint subdivisions
+        subdivisions: int = 0
+        init_scale: str = "knn"  # knn (3-NN distance, isotropic) | area (disc + half thickness) | edge (½ max edge)
+        init_rotation: str = "identity"  # identity | normal (z = vertex normal)
+        init_opacity: float = 0.1
+        init_color: str = "random"  # random | grey
+        # nearest
+        weight_offsets: bool = False  # GauHuman's log-offset MLP
+        # voxel
+        voxel_resolution: int = 64
+        voxel_knn: int = 30
+        voxel_smoothing: int = 30
+        voxel_tv: float = 0.0
+        voxel_correction: float = 0.0
+        latent_bones: int = 0
+        latent_tv: float = 0.0
+        # triplane
+        triplane_resolution: int = 256
+        triplane_channels: int = 32
+        triplane_prefit_steps: int = 200
+        lbs_knn: int = 6
+        lbs_loss: float = 0.0  # HUGS: λ·MSE(weights, mean weights of the k nearest vertices)
+        # pose
+        pose_refiner: bool = False  # GauHuman
+        # regularisers on the canonical Gaussians
+        knn_std: float = 0.0  # GART: std of quats, scales, opacities and SH over the k nearest
+        knn_std_k: int = 3
+        small_scale: float = 0.0  # GART: λ·mean(max scale²)
+
+    def __init__(self, cfg: Any, body: torch.nn.Module):
+        super().__init__(cfg, body)
+        choices = {"weights": ("nearest", "voxel", "triplane"), "shape_output": ("covariance", "quaternion"),
+                   "init_scale": ("knn", "area", "edge"), "init_rotation": ("identity", "normal"),
+                   "init_color": ("random", "grey")}  # fmt: skip
+        for key, allowed in choices.items():
+            if getattr(cfg, key) not in allowed:
+                raise AvatarkitError(f"deformer.{key} must be one of {list(allowed)}, got {getattr(cfg, key)!r}")
+        if cfg.latent_bones and cfg.weights != "voxel":
+            raise AvatarkitError("deformer.latent_bones needs deformer.weights=voxel (their weights are voxel channels)")
+        self._prepared = False
+
+    # -- canonical body -------------------------------------------------------------------
+
+    def prepare(self, shape: dict[str, Tensor]) -> None:
+        """Poses the subject's body in the canonical pose and builds the weight source."""
+        cfg = self.cfg
+        with torch.no_grad():
+            pose = canonical_body_pose(cfg.canonical_pose, self.body.num_joints)
+            canon = self.body(**shape, **({} if pose is None else {"body_pose": pose}))
+            rest = self.body(**shape)
+        verts = canon.vertices[0].detach().float()  # [V, 3]
+        self.register_buffer("canon_vertices", verts, persistent=False)
+        self.register_buffer("canon_inverse", torch.linalg.inv(canon.joint_transforms[0].detach().float()),
+                             persistent=False)  # [J, 4, 4]  fmt: skip
+        self.tree = cKDTree(verts.double().numpy())
+        W = self.body.lbs_weights.detach().float()
+        J = W.shape[1]
+        if cfg.weights == "nearest":
+            self.weight_source = sw.NearestWeights(verts, W, cfg.weight_offsets)
+        elif cfg.weights == "voxel":
+            self.weight_source = sw.VoxelWeights(verts, W, cfg.voxel_resolution, cfg.voxel_knn, cfg.voxel_smoothing,
+                                                 cfg.latent_bones, 1e-4)  # fmt: skip
+        else:
+            self.weight_source = sw.TriplaneWeights(verts, W, cfg.triplane_resolution, cfg.triplane_channels, 128,
+                                                    cfg.triplane_prefit_steps)  # fmt: skip
+        parents = self.body.parents
+        self.refiner = PoseRefiner(parents, rest.joints[0, :J]) if cfg.pose_refiner else None
+        self.latent = LatentBones(parents, cfg.latent_bones) if cfg.latent_bones else None
+        self._prepared = True
+
+    def canonical_vertices(self) -> Tensor:
+        return self.canon_vertices
+
+    def anchors(self, gaussians: GaussianSet) -> Tensor:
+        _, idx = self.tree.query(gaussians["means"].detach().double().cpu().numpy())
+        return torch.as_tensor(idx, dtype=torch.long)
+
+    # -- Gaussians -------------------------------------------------------------------------
+
+    def initial(self, rest, sh_degree: int):
+        del rest  # the canonical pose, not the rest pose, is where Gaussians start
+        cfg = self.cfg
+        v = self.canon_vertices.double().numpy()
+        f = self.body.faces.cpu().numpy()
+        for _ in range(cfg.subdivisions):
+            v, f = trimesh.remesh.subdivide(v, f)
+        n = len(v)
+        memory.require(memory.gaussian_state_bytes(n, sh_degree), f"{n} Gaussians", "deformer.subdivisions")
+        normals, areas = vertex_normals_and_areas(v, f)
+        if cfg.init_scale == "knn":
+            d, _ = cKDTree(v).query(v, k=4)
+            s = np.sqrt((d[:, 1:] ** 2).mean(1))[:, None].repeat(3, 1)
+        elif cfg.init_scale == "area":
+            r = np.sqrt(areas / np.pi)
+            s = np.stack([r, r, 0.5 * r], 1)
+        else:
+            edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1)  # [F, 3]
+            longest = np.zeros(n)
+            for k in range(3):
+                np.maximum.at(longest, f[:, k], np.maximum(edges[:, k], edges[:, (k + 1) % 3]))
+            s = (0.5 * longest)[:, None].repeat(3, 1)
+        s = np.maximum(s, 1e-5)
+        rot = frames_from_normals(normals) if cfg.init_rotation == "normal" else np.eye(3)[None].repeat(n, 0)
+        g = torch.Generator().manual_seed(0)
+        dtype = torch.float32
+        colors = torch.rand(n, 1, 3, generator=g) if cfg.init_color == "random" else torch.full((n, 1, 3), 0.5)
+        params = {
+            "means": torch.as_tensor(v, dtype=dtype),
+            "quats": rotmat_to_quat(torch.as_tensor(rot, dtype=dtype)),
+            "scales": torch.as_tensor(s, dtype=dtype).log(),
+            "opacities": inverse_sigmoid(torch.full((n, 1), cfg.init_opacity, dtype=dtype)),
+            "sh_dc": (colors - 0.5) / SH_C0,
+            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
+        }
+        return params, {}
+
+    def weights(self, x: Tensor) -> Tensor:
+        """Skinning weights of canonical points, over the joints then any latent bones. [N, J(+K)]"""
+        return self.weight_source(x)
+
+    def transforms(self, posed) -> Tensor:
+        """Canonical → posed transforms of every joint (and latent bone) of a frame. [J(+K), 4, 4]"""
+        A = posed.joint_transforms[0]
+        if self.refiner is not None:
+            A = self.refiner(A)
+        T = A @ self.canon_inverse.to(A.dtype)
+        if self.latent is not None:
+            T = torch.cat([T, self.latent(posed.joint_transforms[0]) @ self.canon_inverse[0].to(A.dtype)], 0)
+        return T
+
+    def skin(self, gaussians: GaussianSet, posed) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Blended transforms applied to the canonical Gaussians.
+
+        Returns:
+            means [N, 3], posed frames R·R(q) [N, 3, 3], activated scales [N, 3], opacities [N].
+        """
+        x = gaussians["means"]
+        T = self.transforms(posed)  # [J, 4, 4]
+        W = self.weights(x).to(T.dtype)  # [N, J]
+        M = (W @ T[:, :3, :].reshape(T.shape[0], 12)).view(-1, 3, 4)  # [N, 3, 4]
+        R, t = M[..., :3], M[..., 3]
+        means = (R @ x[..., None])[..., 0] + t
+        frames = R @ quat_to_rotmat(F.normalize(gaussians["quats"], dim=-1))
+        return means, frames, gaussians["scales"].exp(), gaussians["opacities"].squeeze(-1)
+
+    def output(self, gaussians: GaussianSet, means: Tensor, frames: Tensor, scales: Tensor, opacity_logits: Tensor) -> Gaussians:
+        """Activated world-space Gaussians in the configured shape form."""
+        sh = torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1)
+        common = dict(means=means, opacities=torch.sigmoid(opacity_logits), sh=sh,
+                      sh_frames=frames if self.cfg.sh_in_frame else None)  # fmt: skip
+        if self.cfg.shape_output == "covariance":
+            covars = frames @ torch.diag_embed(scales**2) @ frames.transpose(1, 2)
+            return Gaussians(covars=covars, **common)
+        return Gaussians(quats=F.normalize(rotmat_to_quat(frames), dim=-1), scales=scales, **common)
+
+    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+        means, frames, scales, logits = self.skin(gaussians, posed)
+        return self.output(gaussians, means, frames, scales, logits)
+
+    # -- losses ----------------------------------------------------------------------------
+
+    def regularisers(self, gaussians: GaussianSet, posed, visible: Tensor) -> dict[str, Tensor]:
+        cfg, terms = self.cfg, {}
+        src = self.weight_source
+        if cfg.weights == "voxel":
+            if cfg.voxel_tv:
+                terms["voxel_tv"] = cfg.voxel_tv * sw.total_variation(src.correction)
+            if cfg.voxel_correction:
+                terms["voxel_correction"] = cfg.voxel_correction * src.correction.pow(2).mean()
+            if cfg.latent_tv and src.extra is not None:
+                terms["latent_tv"] = cfg.latent_tv * sw.total_variation(src.extra)
+        if cfg.lbs_loss:
+            x = gaussians["means"]
+            target = sw.knn_weights(self.tree, self.body.lbs_weights.float(), x, cfg.lbs_knn)
+            terms["lbs"] = cfg.lbs_loss * F.mse_loss(self.weights(x)[:, : target.shape[1]], target)
+        if cfg.knn_std:
+            terms["knn_std"] = cfg.knn_std * self._knn_std(gaussians)
+        if cfg.small_scale:
+            terms["small_scale"] = cfg.small_scale * gaussians["scales"].exp().max(-1).values.pow(2).mean()
+        return terms
+
+    def _knn_std(self, gaussians: GaussianSet) -> Tensor:
+        """Mean std over each Gaussian's k nearest neighbours of its attributes (GART)."""
+        x = gaussians["means"].detach().cpu().double().numpy()
+        k = min(self.cfg.knn_std_k + 1, len(x))
+        _, idx = cKDTree(x).query(x, k=k)
+        idx = torch.as_tensor(np.asarray(idx).reshape(len(x), k))
+        attrs = torch.cat([F.normalize(gaussians["quats"], dim=-1), gaussians["scales"].exp(),
+                           torch.sigmoid(gaussians["opacities"]), gaussians["sh_dc"].flatten(1)], 1)  # fmt: skip
+        return attrs[idx].std(1).mean()
+
+
+@DEFORMERS.register("pose_residual")
+class PoseResidual(LBS):
+    """LBS plus a pose-conditioned MLP of per-Gaussian residuals (position, rotation, scale,
+    opacity), zero at initialisation."""
+
+    learning_rates = {**LBS.learning_rates, "residual": 1e-4}
+
+    @dataclass(frozen=True)
+    class Config(LBS.Config):
+        residual_freqs: int = 6
+        residual_width: int = 128
+
+    def prepare(self, shape: dict[str, Tensor]) -> None:
+        super().prepare(shape)
+        self.residual = GaussianResidual(self.body.num_joints, self.cfg.residual_freqs, self.cfg.residual_width)
+
+    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+        means, frames, scales, logits = self.skin(gaussians, posed)
+        code = pose_features(posed.joint_transforms[0], self.body.parents).to(means.dtype)
+        d_mean, d_rot, d_scale, d_opacity = self.residual(gaussians["means"], code)
+        return self.output(gaussians, means + d_mean, frames @ d_rot, scales * d_scale.exp(), logits + d_opacity)
