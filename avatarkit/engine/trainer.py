@@ -336,6 +336,17 @@ class Trainer:
         self.rng.set_state(state["rng"]["sampler"])
         self.step, self.elapsed, self.lr_scale = state["step"], state["elapsed_s"], state["lr_scale"]
 
+    def start_from(self, gaussians: dict[str, dict[str, torch.Tensor]], deformer_state: dict[str, Any]) -> None:
+        """Starts from another avatar's Gaussians and deformer state (``train init_from=FILE``).
+
+        Args:
+            gaussians: ``params`` and ``attrs`` of a :class:`GaussianSet`, by name.
+            deformer_state: the deformer's ``state_dict``.
+        """
+        self.avatar.gaussians = GaussianSet(gaussians["params"], gaussians["attrs"])
+        self.avatar.deformer.load_state_dict(deformer_state)
+        self.optimizer = self._make_optimizer()
+
     def save(self) -> Path:
         path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
         checkpoint.save(path, self.state())
