@@ -19,6 +19,7 @@ from avatarkit.engine.losses import LossConfig
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.engine.trainer import LearningRates, Trainer, TrainSettings
 from avatarkit.errors import AvatarkitError
+from avatarkit.export.source import start_training_from
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="train")
@@ -37,6 +38,8 @@ def main(cfg: DictConfig) -> float:
             plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
             check_config(plain)
             trainer = Trainer(plain, run_dir)
+            if cfg.init_from:
+                start_training_from(trainer, Path(str(cfg.init_from)))
         except Exception:
             _remove_if_only_setup_files(run_dir)
             raise
@@ -47,7 +50,7 @@ def main(cfg: DictConfig) -> float:
 
 #: Top-level keys of a run config besides the sections checked against their dataclasses.
 _TOP_KEYS = {"data", "body_model", "deformer", "densifier", "rasterizer", "render", "method_name", "subject",
-             "seed", "resume", "outputs"}  # fmt: skip
+             "seed", "resume", "outputs", "init_from"}  # fmt: skip
 
 
 def check_config(cfg: dict[str, Any]) -> None:

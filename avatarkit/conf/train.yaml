@@ -14,6 +14,7 @@ method_name: ${hydra:runtime.choices.method}
 subject: ${hydra:runtime.choices.data}
 seed: 0
 resume: null            # a run folder (or "last") to continue from its newest checkpoint
+init_from: null         # an avatar file (avatarkit export format=avatar) to start a new run from
 outputs: outputs
 
 train:
