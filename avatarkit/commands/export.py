@@ -1,32 +1,73 @@
-"""``avatarkit export run=DIR``: a posed frame as a world-space INRIA 3DGS PLY."""
+"""``avatarkit export run=DIR|FILE``: world-space splats of a pose, the posed mesh, the avatar file."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import hydra
-import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig
 
 from avatarkit.cli import reports_errors
-from avatarkit.engine.avatar import body_args, find_run, load_run
 from avatarkit.errors import AvatarkitError
+from avatarkit.export.mesh import MESH_FORMATS, write_mesh
+from avatarkit.export.bake import bake
 from avatarkit.export.ply import write_ply
+from avatarkit.export.source import open_source, save_avatar, select_pose
+from avatarkit.export.splat import write_splat
+
+FORMATS = ("ply", "splat", "mesh", "avatar")
+
+
+def formats_of(value) -> list[str]:
+    """The ``format`` setting as a list: one name or a list of them."""
+    names = list(value) if isinstance(value, (list, tuple, ListConfig)) else [str(value)]
+    bad = [n for n in names if n not in FORMATS]
+    if bad or not names:
+        raise AvatarkitError(f"format must be one of {list(FORMATS)} or a list of them, got {names}")
+    return names
+
+
+def out_path(fmt: str, cfg: DictConfig, default_dir: Path, stem: str, avatar_name: str, several: bool) -> Path:
+    """Where one format goes: ``out`` itself, ``out``'s stem with the format's suffix, or a default."""
+    suffix = {"ply": ".ply", "splat": ".splat", "mesh": f"_mesh.{cfg.mesh_format}", "avatar": ".avatar"}[fmt]
+    if cfg.out and not several:
+        return Path(cfg.out)
+    if cfg.out:
+        out = Path(cfg.out)
+        return out.with_name(out.stem + suffix)
+    return default_dir / (avatar_name + ".avatar" if fmt == "avatar" else stem + suffix)
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="export")
 @reports_errors
 def main(cfg: DictConfig) -> None:
-    run_dir = find_run(cfg.run, cfg.outputs)
-    run = load_run(run_dir)
-    timesteps = run.data.timesteps(cfg.split)
-    if not timesteps:
-        raise AvatarkitError(f"split '{cfg.split}' has no frames")
-    timestep = timesteps[0] if cfg.timestep is None else int(cfg.timestep)
-    if timestep not in timesteps:
-        raise AvatarkitError(f"timestep {timestep} is not in split '{cfg.split}' (has {timesteps[0]}..{timesteps[-1]})")
-    with torch.no_grad():
-        gs = run.avatar.pose(body_args(run.data.body_params(timestep), torch.float32))
-    out = Path(cfg.out) if cfg.out else run_dir / "export" / f"{cfg.split}_{timestep:05d}.ply"
-    n = write_ply(out, gs, run.avatar.sh_degree)
-    print(f"wrote {n} Gaussians of timestep {timestep} ({cfg.split}) to {out}")
+    formats = formats_of(cfg.format)
+    if cfg.mesh_format not in MESH_FORMATS:
+        raise AvatarkitError(f"mesh_format must be one of {list(MESH_FORMATS)}, got {cfg.mesh_format!r}")
+    source = open_source(str(cfg.run), cfg.outputs, body_model_path=cfg.body_model_path)
+    name = f"{source.cfg.get('method_name') or 'avatar'}_{source.cfg.get('subject') or 'subject'}"
+    default_dir = source.out_dir("export")
+    several = len(formats) > 1
+    posed = [f for f in formats if f != "avatar"]
+    if posed:
+        pose, notes = select_pose(source, cfg.split, cfg.timestep, cfg.pose_file, int(cfg.pose_index), cfg.canonical)
+        body_out, gs = source.posed(pose)
+        baked = bake(gs, source.sh_degree)
+        for note in notes + baked.notes:
+            print(f"note: {note}")
+        for fmt in posed:
+            out = out_path(fmt, cfg, default_dir, pose.label, name, several)
+            if fmt == "ply":
+                n = write_ply(out, baked.gaussians, baked.sh_degree)
+                print(f"wrote {n} Gaussians of {pose.label} (SH degree {baked.sh_degree}) to {out}")
+            elif fmt == "splat":
+                n = write_splat(out, baked.gaussians, baked.sh_degree)
+                print(f"wrote {n} Gaussians of {pose.label} (.splat, DC colour only) to {out}")
+            else:
+                faces = source.avatar.body.faces.cpu().numpy()
+                write_mesh(out, body_out.vertices[0].cpu().numpy(), faces)
+                print(f"wrote the body mesh of {pose.label} ({len(faces)} faces) to {out}")
+    if "avatar" in formats:
+        out = out_path("avatar", cfg, default_dir, "", name, several)
+        save_avatar(out, source)
+        print(f"wrote the avatar ({len(source.avatar.gaussians)} Gaussians, step {source.step}) to {out}")

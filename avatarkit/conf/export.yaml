@@ -1,9 +1,17 @@
-# avatarkit export run=DIR: a posed frame as a world-space INRIA 3DGS PLY.
-run: last
+# avatarkit export run=DIR|FILE: world-space splats of one pose (INRIA 3DGS PLY, .splat),
+# the posed body mesh, or the whole avatar as an avatarkit avatar file.
+run: last              # a run folder, last (the newest run under outputs) or an avatar file
 outputs: outputs
+format: ply            # ply | splat | mesh | avatar, or a list such as [ply,splat,mesh]
+mesh_format: obj       # obj | ply | glb
+# The pose: a timestep of a split, a frame of a pose file, or the canonical pose.
 split: test
 timestep: null         # null: the split's first timestep
-out: null              # null: <run>/export/<split>_<timestep>.ply
+pose_file: null        # npz of body-model arguments in smplx names, [T, D] each
+pose_index: 0          # which frame of pose_file
+canonical: false       # true: the rest pose with the subject's shape
+out: null              # one format: the file; several: a stem; null: <run>/export/<pose>.<ext>
+body_model_path: null  # an avatar file's body model file, if it moved
 defaults:
   - _self_
   - override hydra/job_logging: disabled

@@ -8,7 +8,12 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from avatarkit.errors import AvatarkitError
+from avatarkit.export.bake import bake
 from avatarkit.gaussians import Gaussians, inverse_sigmoid
+
+#: f_rest property counts of SH degrees 0..3, from which readers infer the degree.
+REST_COUNTS = {3 * ((d + 1) ** 2 - 1): d for d in range(4)}
 
 
 def property_names(sh_degree: int) -> list[str]:
@@ -25,24 +30,33 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     """Writes world-space Gaussians; returns how many were written.
 
     Opacity is stored as a logit, scale as a log, rotation as a wxyz quaternion, and the
-    SH rest coefficients channel-major (every R coefficient, then G, then B).
+    SH rest coefficients channel-major (every R coefficient, then G, then B). Covariances
+    and SH in per-Gaussian frames are baked first (:func:`avatarkit.export.bake.bake`).
+
+    Args:
+        path: target file.
+        gs: world-space Gaussians of one frame. [N, ·]
+        sh_degree: the SH degree to store (the avatar's).
     """
-    if gs.sh is None or gs.quats is None or gs.scales is None:
-        raise ValueError("PLY export needs SH colours and quaternion + scale shapes")
+    baked = bake(gs, sh_degree)
+    gs, sh_degree = baked.gaussians, baked.sh_degree
     k = (sh_degree + 1) ** 2
-    sh = gs.sh[:, :k].detach().cpu().double()  # [N, k, 3]
+    sh = gs.sh[:, :k].double()  # [N, k, 3]
     n = sh.shape[0]
-    opac = gs.opacities.detach().cpu().double().clamp(1e-6, 1 - 1e-6)
+    opac = gs.opacities.double().clamp(1e-6, 1 - 1e-6)
     cols = [
-        gs.means.detach().cpu().double(),
+        gs.means.double(),
         torch.zeros(n, 3, dtype=torch.float64),
         sh[:, 0],
         sh[:, 1:].transpose(1, 2).reshape(n, -1),  # [N, 3·(k-1)] channel-major
         inverse_sigmoid(opac)[:, None],
-        gs.scales.detach().cpu().double().clamp_min(1e-12).log(),
-        torch.nn.functional.normalize(gs.quats.detach().cpu().double(), dim=-1),
+        gs.scales.double().clamp_min(1e-12).log(),
+        gs.quats.double(),
     ]
     values = torch.cat(cols, dim=1).numpy().astype(np.float32)  # [N, P]
+    if not np.isfinite(values).all():
+        bad = int((~np.isfinite(values).all(1)).sum())
+        raise AvatarkitError(f"{path}: {bad} of {n} Gaussians have NaN/Inf attributes; nothing written")
     names = property_names(sh_degree)
     vertex = np.empty(n, dtype=[(name, "<f4") for name in names])
     for i, name in enumerate(names):
@@ -52,3 +66,34 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(tmp))
     tmp.replace(path)
     return n
+
+
+def read_ply(path: Path) -> tuple[Gaussians, int]:
+    """Reads an INRIA 3DGS PLY into activated world-space Gaussians and their SH degree."""
+    try:
+        vertex = PlyData.read(str(path))["vertex"]
+    except Exception as exc:  # plyfile raises several types for torn or foreign files
+        raise AvatarkitError(f"{path}: not a readable PLY with a 'vertex' element ({exc})") from exc
+    names = [p.name for p in vertex.properties]
+    rest = sum(1 for name in names if name.startswith("f_rest_"))
+    if rest not in REST_COUNTS:
+        raise AvatarkitError(f"{path}: {rest} f_rest properties; a 3DGS PLY has one of {sorted(REST_COUNTS)}")
+    degree = REST_COUNTS[rest]
+    missing = [name for name in property_names(degree) if name not in names and name not in ("nx", "ny", "nz")]
+    if missing:
+        raise AvatarkitError(f"{path}: not a 3DGS PLY, missing properties {missing[:6]}")
+
+    def cols(*keys: str) -> torch.Tensor:
+        return torch.from_numpy(np.stack([np.asarray(vertex[k], np.float32) for k in keys], -1))
+
+    n, k = len(vertex.data), (degree + 1) ** 2
+    dc = cols("f_dc_0", "f_dc_1", "f_dc_2")[:, None]  # [N, 1, 3]
+    rest_sh = cols(*[f"f_rest_{i}" for i in range(rest)]).reshape(n, 3, k - 1).transpose(1, 2)  # [N, k-1, 3]
+    gs = Gaussians(
+        means=cols("x", "y", "z"),
+        opacities=torch.sigmoid(cols("opacity")[:, 0]),
+        quats=torch.nn.functional.normalize(cols("rot_0", "rot_1", "rot_2", "rot_3"), dim=-1),
+        scales=cols("scale_0", "scale_1", "scale_2").exp(),
+        sh=torch.cat([dc, rest_sh], 1),
+    )
+    return gs, degree

@@ -1,0 +1,158 @@
+"""Bakes a posed frame into what splat files store: quaternion + scale shapes, world-space SH.
+
+Deformers may describe a Gaussian by a covariance (the blended LBS matrix pushed into Σ)
+and may express its SH in a per-Gaussian frame, with the colour computed outside the
+rasterizer (``Gaussians.sh_frames``). A file only holds quaternions, scales and SH seen
+along world directions, so both are converted here:
+
+- a covariance goes through a symmetric eigendecomposition: the eigenvectors (one
+  flipped where needed so det = +1) give the quaternion, the square roots of the
+  eigenvalues the scales. Σ = R·S²·Rᵀ holds exactly, whatever matrix made Σ.
+- SH in per-Gaussian frames are re-expanded in world directions by least squares over a
+  fixed set of directions. For orthonormal frames this is exact at every degree (each SH
+  band is closed under rotations and reflections, so the rotated colour function lies in
+  the span); for frames that are not orthonormal (an unnormalised LBS blend) the colour
+  ``SH(normalise(frameᵀ·d))`` is not a polynomial of that degree in d and the result is
+  its best fit: the worst residual is reported in :attr:`Baked.notes`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from avatarkit.gaussians import SH_C0, Gaussians
+from avatarkit.rasterizers.sh import sh_basis
+from avatarkit.rotations import rotmat_to_quat
+
+#: Directions over which SH are refitted; a Fibonacci sphere, far more than the 16 unknowns.
+FIT_DIRECTIONS = 256
+#: Frames whose |frameᵀ·frame − I| exceeds this are treated as not orthonormal.
+ORTHONORMAL_TOLERANCE = 1e-4
+#: Gaussians refitted at a time (bounds the [n, S, K] basis tensor).
+CHUNK = 8192
+
+
+@dataclass
+class Baked:
+    """World-space Gaussians ready for a file: quats + linear scales + SH.
+
+    Attributes:
+        gaussians: ``means``, ``quats`` (unit wxyz), ``scales`` (linear), ``opacities``
+            (activated) and ``sh`` [N, (degree+1)², 3] in world directions.
+        sh_degree: SH degree of ``gaussians.sh``.
+        notes: what was approximated, in words, for the command to print.
+    """
+
+    gaussians: Gaussians
+    sh_degree: int
+    notes: list[str] = field(default_factory=list)
+
+
+def bake(gs: Gaussians, sh_degree: int) -> Baked:
+    """Converts a deformer's output into quaternion/scale shapes and world-space SH.
+
+    Args:
+        gs: world-space Gaussians of one frame, as a deformer returns them. [N, ·]
+        sh_degree: the SH degree the avatar renders with (ignored for precomputed colours).
+
+    Returns:
+        The baked Gaussians, detached, float32, on the CPU.
+    """
+    notes: list[str] = []
+    means = gs.means.detach().cpu().double()  # [N, 3]
+    if gs.covars is not None:
+        quats, scales = covariance_to_quat_scale(gs.covars.detach().cpu().double())
+    elif gs.quats is not None and gs.scales is not None:
+        quats = torch.nn.functional.normalize(gs.quats.detach().cpu().double(), dim=-1)  # [N, 4]
+        scales = gs.scales.detach().cpu().double()  # [N, 3]
+    else:
+        raise ValueError("Gaussians need either covars or both quats and scales")
+    if gs.sh is not None:
+        k = (sh_degree + 1) ** 2
+        if gs.sh.shape[1] < k:
+            raise ValueError(f"sh_degree {sh_degree} needs {k} SH coefficients, the Gaussians have {gs.sh.shape[1]}")
+        sh = gs.sh[:, :k].detach().cpu().double()  # [N, K, 3]
+        degree = sh_degree
+        if gs.sh_frames is not None:
+            sh, residual, deviation = world_sh(sh, gs.sh_frames.detach().cpu().double(), degree)
+            if deviation > ORTHONORMAL_TOLERANCE:
+                notes.append(
+                    f"SH frames are not orthonormal (largest |FᵀF − I| {deviation:.3g}): view-dependent colour "
+                    f"refitted in world directions, worst colour error {residual:.3g}"
+                )
+    elif gs.colors is not None:
+        sh = ((gs.colors.detach().cpu().double() - 0.5) / SH_C0)[:, None, :]  # [N, 1, 3]
+        degree = 0
+    else:
+        raise ValueError("Gaussians need SH coefficients or precomputed colours")
+    baked = Gaussians(
+        means=means.float(),
+        opacities=gs.opacities.detach().cpu().float(),
+        quats=quats.float(),
+        scales=scales.float(),
+        sh=sh.float(),
+    )
+    return Baked(baked, degree, notes)
+
+
+def covariance_to_quat_scale(covars: Tensor) -> tuple[Tensor, Tensor]:
+    """Rotation and scales of covariances: Σ = R·diag(s²)·Rᵀ with det R = +1.
+
+    Args:
+        covars: symmetric positive semi-definite matrices (symmetrised here). [N, 3, 3]
+
+    Returns:
+        Unit quaternions, wxyz [N, 4], and scales (standard deviations) [N, 3].
+    """
+    sym = 0.5 * (covars + covars.transpose(-1, -2))  # [N, 3, 3]
+    evals, evecs = torch.linalg.eigh(sym)  # [N, 3], [N, 3, 3] (columns)
+    flip = torch.linalg.det(evecs) < 0  # [N]
+    evecs = torch.where(flip[:, None, None], evecs * evecs.new_tensor([1.0, 1.0, -1.0]), evecs)
+    return rotmat_to_quat(evecs), evals.clamp_min(0).sqrt()
+
+
+def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float64) -> Tensor:
+    """``n`` nearly uniform unit directions. [n, 3]"""
+    i = torch.arange(n, dtype=dtype) + 0.5
+    z = 1 - 2 * i / n
+    phi = math.pi * (3 - math.sqrt(5)) * i
+    r = (1 - z * z).clamp_min(0).sqrt()
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], -1)
+
+
+def world_sh(sh: Tensor, frames: Tensor, degree: int) -> tuple[Tensor, float, float]:
+    """SH coefficients in world directions for SH given in per-Gaussian frames.
+
+    The colour of a Gaussian along a world direction d is ``SH(normalise(frameᵀ·d))``;
+    the returned coefficients c' satisfy ``SH(d)·c' = SH(normalise(frameᵀ·d))·c`` at every
+    fitting direction (exactly for orthonormal frames).
+
+    Args:
+        sh: coefficients in the frames. [N, K, 3]
+        frames: the frames, columns = axes in world space. [N, 3, 3]
+        degree: SH degree, K = (degree + 1)².
+
+    Returns:
+        World coefficients [N, K, 3], the largest fitting residual of the colour, and the
+        largest deviation of a frame from orthonormality.
+    """
+    eye = torch.eye(3, dtype=frames.dtype)
+    deviation = float((frames.transpose(-1, -2) @ frames - eye).abs().amax()) if len(frames) else 0.0
+    dirs = fibonacci_sphere(FIT_DIRECTIONS, sh.dtype)  # [S, 3]
+    basis = sh_basis(degree, dirs)  # [S, K]
+    solve = torch.linalg.pinv(basis)  # [K, S]
+    out, residual = torch.empty_like(sh), 0.0
+    for lo in range(0, sh.shape[0], CHUNK):
+        f, c = frames[lo : lo + CHUNK], sh[lo : lo + CHUNK]
+        local = torch.einsum("sj,njk->nsk", dirs, f)  # rows dᵀ·F = (Fᵀ·d)ᵀ  [n, S, 3]
+        local = local / local.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        target = sh_basis(degree, local) @ c  # colour − 0.5 at each direction [n, S, 3]
+        fit = solve @ target  # [n, K, 3]
+        out[lo : lo + CHUNK] = fit
+        if len(c):
+            residual = max(residual, float((basis @ fit - target).abs().amax()))
+    return out, residual, deviation
