@@ -8,6 +8,7 @@ from torch import Tensor
 
 from avatarkit.densifiers.adc import ADC
 from avatarkit.densifiers.base import DENSIFIERS
+from avatarkit.errors import AvatarkitError
 
 
 @DENSIFIERS.register("binding_aware")
@@ -15,6 +16,8 @@ class BindingAware(ADC):
     # Children copy every attribute of their parent, the binding included (see ADC).
 
     def protect(self, gaussians, drop: Tensor) -> Tensor:
+        if "binding" not in gaussians.attrs:
+            raise AvatarkitError("densifier 'binding_aware' needs Gaussians bound to faces (deformer=triangle_binding)")
         binding = gaussians["binding"]  # [N]
         faces = int(binding.max()) + 1
         left = torch.bincount(binding[~drop], minlength=faces)  # [F]
