@@ -13,6 +13,17 @@ from omegaconf import OmegaConf, open_dict
 #: Overrides that make any run small and fast on CPU, on the small procedural subjects.
 FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_frames=4", "data.n_cameras=4"]
 
+#: Per-method shrinking of the parts whose paper sizes dominate a tiny run's time.
+METHOD_FAST = {
+    "gart": ["deformer.voxel_resolution=16", "deformer.voxel_smoothing=2"],
+    "hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
+}
+
+
+def fast(method: str) -> list[str]:
+    """FAST plus the method's own shrinking overrides."""
+    return [*FAST, *METHOD_FAST.get(method, [])]
+
 
 def compose_run(overrides: list[str]) -> dict[str, Any]:
     """The resolved ``avatarkit train`` config for ``overrides``, as plain dicts."""

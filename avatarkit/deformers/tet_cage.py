@@ -84,7 +84,11 @@ class TetCage(LBS):
     def containing(self, x: Tensor) -> Tensor:
         """The kept tetrahedron containing each point, else the one with the nearest centroid. [N]"""
         pts = x.detach().double().cpu().numpy()
-        found = self.cage_delaunay.find_simplex(pts)
+        # scipy's walk starts where the previous point ended, so a point on a shared face can
+        # land in either neighbour depending on its predecessor: query in a canonical order.
+        order = np.lexsort(pts.T)
+        found = np.empty(len(pts), dtype=np.int64)
+        found[order] = self.cage_delaunay.find_simplex(pts[order])
         tet = np.where(found >= 0, self.simplex_to_tet[np.maximum(found, 0)], -1)
         outside = tet < 0
         if outside.any():

@@ -10,12 +10,12 @@ import pytest
 from avatarkit.engine.avatar import load_run
 from avatarkit.engine.trainer import Trainer
 from avatarkit.eval.evaluate import evaluate
-from builders import FAST, compose_run, method_names
+from builders import FAST, compose_run, fast, method_names
 
 
 @pytest.mark.parametrize("method", method_names())
 def test_method_composes_and_trains_two_steps(method, tmp_path):
-    cfg = compose_run([f"method={method}", *FAST, "train.iterations=2"])
+    cfg = compose_run([f"method={method}", *fast(method), "train.iterations=2"])
     assert cfg["method_name"] == method
     trainer = Trainer(cfg, tmp_path)
     stats = trainer.fit()

@@ -5,34 +5,8 @@
 defaults:
   - override /data: synth_body
   - override /body_model: smpl
-  - override /deformer: lbs
-  - override /densifier: adc
-
-deformer:
-  weights: voxel
-  canonical_pose: da
-  shape_output: covariance
-  sh_in_frame: true
-  init_scale: area
-  init_rotation: normal
-  init_opacity: 0.99
-  init_color: grey
-  voxel_resolution: 64
-  voxel_knn: 30
-  voxel_smoothing: 30
-  voxel_tv: 0.3
-  voxel_correction: 0.3
-  latent_bones: 4
-  latent_tv: 0.5
-  knn_std: 0.001
-  knn_std_k: 3
-  small_scale: 0.05
-
-densifier:
-  grad_threshold: 1.0e-4
-  prune_opacity: 0.1
-  max_screen_size: 0.0   # screen-size pruning disabled
-  max_world_size: 0.0
+  - override /deformer: gart
+  - override /densifier: gart
 
 schedule:
   paper_iterations: 3000

@@ -5,23 +5,8 @@
 defaults:
   - override /data: synth_body
   - override /body_model: smpl
-  - override /deformer: lbs
-  - override /densifier: adc
-
-deformer:
-  weights: nearest
-  weight_offsets: true
-  pose_refiner: true
-  canonical_pose: big
-  shape_output: covariance
-  init_scale: knn
-  init_rotation: identity
-  init_opacity: 0.1
-  init_color: random
-
-densifier:
-  grad_threshold: 2.0e-4
-  prune_opacity: 0.005
+  - override /deformer: gauhuman
+  - override /densifier: gauhuman
 
 schedule:
   paper_iterations: 1200

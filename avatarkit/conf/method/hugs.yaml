@@ -5,29 +5,8 @@
 defaults:
   - override /data: synth_body
   - override /body_model: smpl
-  - override /deformer: lbs
-  - override /densifier: adc
-
-deformer:
-  weights: triplane
-  canonical_pose: star
-  shape_output: quaternion
-  subdivisions: 2
-  init_scale: edge
-  init_rotation: normal
-  init_opacity: 0.1
-  init_color: grey
-  triplane_resolution: 256
-  triplane_channels: 32
-  lbs_knn: 6
-  lbs_loss: 1000.0
-
-densifier:
-  grad_threshold: 2.0e-4
-  prune_opacity: 0.005
-  max_screen_size: 20.0
-  max_world_size: 0.1
-  max_gaussians: 524288
+  - override /deformer: hugs
+  - override /densifier: hugs
 
 schedule:
   paper_iterations: 15000

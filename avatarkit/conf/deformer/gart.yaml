@@ -1,0 +1,20 @@
+# GART's deformer (Lei et al., CVPR 2024); conf/method/gart.yaml composes it.
+name: lbs
+weights: voxel
+canonical_pose: da
+shape_output: covariance
+sh_in_frame: true
+init_scale: area
+init_rotation: normal
+init_opacity: 0.99
+init_color: grey
+voxel_resolution: 64
+voxel_knn: 30
+voxel_smoothing: 30
+voxel_tv: 0.3
+voxel_correction: 0.3
+latent_bones: 4
+latent_tv: 0.5
+knn_std: 0.001
+knn_std_k: 3
+small_scale: 0.05

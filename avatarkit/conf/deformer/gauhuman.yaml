@@ -1,0 +1,11 @@
+# GauHuman's deformer (Hu & Liu, CVPR 2024); conf/method/gauhuman.yaml composes it.
+name: lbs
+weights: nearest
+weight_offsets: true
+pose_refiner: true
+canonical_pose: big
+shape_output: covariance
+init_scale: knn
+init_rotation: identity
+init_opacity: 0.1
+init_color: random

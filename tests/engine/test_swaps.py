@@ -1,0 +1,46 @@
+"""Every method composes with every deformer and every densifier preset, one part swapped at
+a time, and trains two steps; the combinations that cannot work say why in one line."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from avatarkit.engine.trainer import Trainer
+from avatarkit.errors import AvatarkitError
+from builders import FAST, compose_run, fast, method_names
+
+CONF = Path(__file__).resolve().parents[2] / "avatarkit" / "conf"
+PRESETS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml")) for group in ("deformer", "densifier")}
+SMALL = {"hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
+         "gart": ["deformer.voxel_resolution=16", "deformer.voxel_smoothing=2"]}  # fmt: skip
+
+#: (method, group, preset) → what the error must say.
+INCOMPATIBLE = {
+    **{(m, "densifier", "binding_aware"): "deformer=triangle_binding" for m in ("gart", "hugs", "gauhuman")},
+    ("gaussianavatars", "deformer", "gart"): "SMPL pose",  # Da-pose on a FLAME head
+    ("gaussianavatars", "deformer", "gauhuman"): "SMPL pose",  # big pose on a FLAME head
+}
+
+CASES = [(m, g, p) for m in method_names() for g, presets in PRESETS.items() for p in presets]
+
+
+@pytest.mark.parametrize("method,group,preset", CASES, ids=["-".join(c) for c in CASES])
+def test_method_with_one_part_swapped_trains_two_steps(method, group, preset, tmp_path):
+    # The method's own size overrides apply while its deformer is kept; a swapped-in
+    # deformer preset brings its own sizes (shrunk here where they dominate the time).
+    own = fast(method) if group == "densifier" or preset == method else FAST
+    overrides = [f"method={method}", f"{group}={preset}", *own, *(SMALL.get(preset, []) if group == "deformer" else []),
+                 "train.iterations=2"]  # fmt: skip
+    cfg = compose_run(list(dict.fromkeys(overrides)))
+    assert cfg[group]["name"] == compose_run([f"{group}={preset}", *FAST])[group]["name"]
+    expected_error = INCOMPATIBLE.get((method, group, preset))
+    if expected_error:
+        with pytest.raises(AvatarkitError, match=expected_error):
+            Trainer(cfg, tmp_path).fit()
+        return
+    trainer = Trainer(cfg, tmp_path)
+    stats = trainer.fit()
+    assert trainer.step == 2 and math.isfinite(stats["loss"])
