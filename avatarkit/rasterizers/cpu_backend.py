@@ -1,93 +1,290 @@
-"""The ``cpu`` backend, default without CUDA: numba pixel stage with a hand-written backward.
+"""The ``cpu`` backend, default without CUDA: numba kernels with hand-written backward passes.
 
-The projection stays in PyTorch (shared with every backend); binning, compositing and
-its gradient run in the kernels of ``cpu_kernels``. Inputs on another device are
-rendered on the CPU and the results moved back.
+Two autograd functions do all the work, so a render is a handful of PyTorch ops:
+``Project`` (``cpu_projection``: camera transform, EWA covariance, conic, screen box,
+antialiasing compensation, SH colours, tile rectangles) and ``PixelStage``
+(``cpu_kernels``: front-to-back compositing over depth-sorted tile lists). The 2D
+means pass between them as a tensor, so ``meta["means2d"].retain_grad()`` reads their
+gradient as with gsplat. Binning sits in between, without gradient. Inputs on another
+device are rendered on the CPU and the results moved back.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional
+from dataclasses import dataclass, field
+from typing import Any, Optional
 
-import numba
 import numpy as np
 import torch
 from torch import Tensor
 
 from avatarkit.errors import AvatarkitError
 from avatarkit.rasterizers import cpu_kernels as K
-from avatarkit.rasterizers.base import RASTERIZERS, TwoStageRasterizer
-from avatarkit.rasterizers.binning import TileBins, tile_grid
-from avatarkit.rasterizers.projection import Projection
+from avatarkit.rasterizers import cpu_projection as P
+from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, build_meta, check_inputs
+from avatarkit.rasterizers.binning import TileBins, tile_grid, tile_ranges
+from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
+from avatarkit.rasterizers.projection import Projection, campos_from_viewmats
+
+#: Below this many (camera, Gaussian) pairs or tile intersections one thread does the
+#: work: waking another costs more than it saves.
+MIN_PARALLEL_WORK = 4096
+
+
+@dataclass
+class Setup:
+    """Everything about one render that is not a differentiable tensor."""
+
+    width: int
+    height: int
+    near: float
+    far: float
+    eps2d: float
+    antialiased: bool
+    depth_channel: bool
+    sh_degree: int  # -1: precomputed colours
+    tile_size: int
+    threads: int
+    dtype: Any  # numpy float type of the kernels
+    # Filled by Project.forward for the binning and the pixel stage:
+    rects: Optional[np.ndarray] = None  # [C*N, 4] int32
+    keys: Optional[np.ndarray] = None  # [C*N] int64
+    pack: Optional[np.ndarray] = None  # [C*N, K]
+    radii: Optional[np.ndarray] = None  # [C, N, 2] int32
 
 
 @dataclass
 class Plan:
-    """Tile bins as numpy arrays, shared by the forward and backward kernels."""
+    """Sorted tile intersections as kernel arrays, shared by the forward and backward pixel kernels."""
 
     width: int
     height: int
     tile_size: int
     tile_width: int
     tile_height: int
-    radii: np.ndarray  # [C*N, 2] int32
     offsets: np.ndarray  # [C*TH*TW + 1] int64
     flat_ids: np.ndarray  # [M] int32
+    radii_y: np.ndarray  # [C*N] int32, box half heights
+    threads: int = 1
+    pack: Optional[np.ndarray] = field(default=None, repr=False)  # rows prepared by Project, if any
 
 
 @RASTERIZERS.register("cpu")
-class CpuRasterizer(TwoStageRasterizer):
+class CpuRasterizer(Rasterizer):
     """numba rasterizer for CPUs: tile-parallel, vectorised over tile rows, float32 or float64."""
 
     @dataclass(frozen=True)
     class Config:
-        pass
+        #: Worker threads; 0 uses every core the process may run on.
+        threads: int = 0
 
-    def rasterize_to_pixels(
-        self, proj: Projection, colors: Tensor, backgrounds: Optional[Tensor], width: int, height: int, tile_size: int
-    ) -> tuple[Tensor, Tensor, TileBins]:
+    def __call__(
+        self,
+        means: Tensor,
+        quats: Optional[Tensor],
+        scales: Optional[Tensor],
+        opacities: Tensor,
+        colors: Tensor,
+        viewmats: Tensor,
+        Ks: Tensor,
+        width: int,
+        height: int,
+        near_plane: float = 0.01,
+        far_plane: float = 1e10,
+        eps2d: float = 0.3,
+        sh_degree: Optional[int] = None,
+        backgrounds: Optional[Tensor] = None,
+        render_mode: str = "RGB",
+        rasterize_mode: str = "classic",
+        covars: Optional[Tensor] = None,
+        tile_size: int = 16,
+    ) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Renders C images; see :func:`avatarkit.rasterizers.rasterize` for the arguments."""
+        check_inputs(means, quats, scales, opacities, viewmats, Ks, render_mode, rasterize_mode, covars)
         if not 1 <= tile_size <= K.MAX_TILE:
             raise AvatarkitError(f"rasterizer 'cpu' takes tile_size 1..{K.MAX_TILE}, got {tile_size}")
-        plan, bins = bin_tiles(proj, width, height, tile_size)
-        dtype = torch.float64 if proj.means2d.dtype == torch.float64 else torch.float32
-        if backgrounds is None:
-            backgrounds = torch.zeros(colors.shape[0], colors.shape[2], dtype=dtype)
-        render, alphas = PixelStage.apply(proj.means2d, proj.conics, colors, proj.opacities, backgrounds, plan)
-        return render, alphas, bins
+        C, N = viewmats.shape[0], means.shape[0]
+        depth_only = render_mode in ("D", "ED")
+        colors = None if depth_only else color_layout(colors, sh_degree, C, N)
+        use_sh = sh_degree is not None and not depth_only
+        setup = Setup(
+            width, height, near_plane, far_plane, eps2d, rasterize_mode == "antialiased", render_mode != "RGB",
+            sh_degree if use_sh else -1, tile_size, self.config.threads or usable_cores(),
+            np.float64 if means.dtype == torch.float64 else np.float32,
+        )  # fmt: skip
+        campos = campos_from_viewmats(viewmats) if use_sh else None
+        if covars is not None:
+            quats = scales = None
+        means2d, depths, conics, opac, feats, radii, comps = Project.apply(
+            setup, means, quats, scales, covars, opacities, colors, viewmats, Ks, campos
+        )
+        plan, bins = bin_projected(setup, C, N)
+        bgs = depth_backgrounds(render_mode, backgrounds, feats.shape[-1], C, feats.dtype)
+        render, alphas = PixelStage.apply(means2d, conics, feats, opac, bgs, plan)
+        if render_mode in ("ED", "RGB+ED"):
+            # Expected depth: accumulated depth over accumulated opacity.
+            render = torch.cat([render[..., :-1], render[..., -1:] / alphas.clamp_min(1e-10)], dim=-1)
+        proj = Projection(means2d, conics, depths, radii, opac, comps if setup.antialiased else None)
+        return render.to(means.dtype), alphas.to(means.dtype), build_meta(proj, bins, width, height, tile_size)
 
 
-def bin_tiles(proj: Projection, width: int, height: int, tile_size: int) -> tuple[Plan, TileBins]:
-    """Sorted tile intersections, as kernel arrays and as gsplat-style meta tensors."""
+def color_layout(colors: Tensor, sh_degree: Optional[int], C: int, N: int) -> Tensor:
+    """``colors`` with a leading camera axis (1 when shared), checked against ``sh_degree``.
+
+    Returns:
+        Features [1 or C, N, D], or SH coefficients [1 or C, N, K, 3].
+    """
+    if sh_degree is None:
+        if colors.dim() == 2 and colors.shape[0] == N:
+            return colors[None]
+        if colors.dim() == 3 and colors.shape[:2] == (C, N):
+            return colors
+        raise AvatarkitError(f"colors must be [{N}, D] or [{C}, {N}, D] without sh_degree, got {list(colors.shape)}")
+    if not 0 <= sh_degree <= 3:
+        raise AvatarkitError(f"sh_degree must be 0..3, got {sh_degree}")
+    if colors.dim() == 3 and colors.shape[0] == N and colors.shape[-1] == 3:
+        colors = colors[None]
+    elif not (colors.dim() == 4 and colors.shape[:2] == (C, N) and colors.shape[-1] == 3):
+        raise AvatarkitError(f"SH colors must be [{N}, K, 3] or [{C}, {N}, K, 3], got {list(colors.shape)}")
+    k = (sh_degree + 1) ** 2
+    if colors.shape[-2] < k:
+        raise AvatarkitError(f"sh_degree {sh_degree} needs {k} coefficients per channel, got {colors.shape[-2]}")
+    return colors
+
+
+def depth_backgrounds(render_mode: str, backgrounds: Optional[Tensor], D: int, C: int, dtype) -> Tensor:
+    """Backgrounds for the blended features: black by default, depth channel 0, as gsplat."""
+    if backgrounds is None:
+        return torch.zeros(C, D, dtype=dtype)
+    if render_mode == "RGB":
+        return backgrounds
+    zeros = backgrounds.new_zeros(C, 1)
+    return zeros if render_mode in ("D", "ED") else torch.cat([backgrounds, zeros], -1)
+
+
+def as_array(t: Optional[Tensor], dtype, empty_shape: tuple = ()) -> np.ndarray:
+    """A contiguous CPU numpy view (a copy only where needed) of ``t``; zeros of ``empty_shape`` for None."""
+    if t is None:
+        return np.zeros(empty_shape, dtype)
+    return np.ascontiguousarray(t.detach().to("cpu").numpy(), dtype)
+
+
+def worker_count(setup_threads: int, work: int) -> int:
+    return 1 if work < MIN_PARALLEL_WORK else setup_threads
+
+
+class Project(torch.autograd.Function):
+    """Projection of every (camera, Gaussian) pair with ``cpu_projection``, forward and backward."""
+
+    @staticmethod
+    def forward(ctx, setup: Setup, means, quats, scales, covars, opacities, colors, viewmats, Ks, campos):
+        dt = setup.dtype
+        C, N = viewmats.shape[0], means.shape[0]
+        use_covars = covars is not None
+        arrays = dict(
+            means=as_array(means, dt), quats=as_array(quats, dt, (1, 4)), scales=as_array(scales, dt, (1, 3)),
+            covars=as_array(covars, dt, (1, 3, 3)), opacities=as_array(opacities, dt),
+            colors=as_array(colors if setup.sh_degree < 0 else None, dt, (1, 1, 0)),
+            sh=as_array(colors if setup.sh_degree >= 0 else None, dt, (1, 1, 1, 3)),
+            campos=as_array(campos, np.float64, (C, 3)), viewmats=as_array(viewmats, np.float64),
+            Ks=as_array(Ks, np.float64),
+        )  # fmt: skip
+        n_color = 0 if colors is None else (3 if setup.sh_degree >= 0 else colors.shape[-1])
+        D = n_color + int(setup.depth_channel)
+        out = dict(
+            means2d=np.empty((C, N, 2), dt), depths=np.empty((C, N), dt), conics=np.empty((C, N, 3), dt),
+            opac=np.empty((C, N), dt), comps=np.empty((C, N), dt), radii=np.empty((C, N, 2), np.int32),
+            feats=np.empty((C, N, D), dt),
+        )  # fmt: skip
+        setup.rects = np.empty((C * N, 4), np.int32)
+        setup.keys = np.empty(C * N, np.int64)
+        setup.pack = np.empty((C * N, -(-(K.G_COLOR + D) // 16) * 16), dt)
+        setup.radii = out["radii"]
+        tw, th = tile_grid(setup.width, setup.height, setup.tile_size)
+        a = arrays
+        run_workers(
+            P.project_forward,
+            (a["means"], a["quats"], a["scales"], a["covars"], use_covars, a["opacities"], a["colors"], a["sh"],
+             setup.sh_degree, a["campos"], a["viewmats"], a["Ks"], setup.width, setup.height, setup.near, setup.far,
+             setup.eps2d, setup.antialiased, setup.depth_channel, setup.tile_size, tw, th, out["means2d"],
+             out["depths"], out["conics"], out["opac"], out["comps"], out["radii"], out["feats"], setup.rects,
+             setup.keys, setup.pack, True),
+            worker_count(setup.threads, C * N),
+        )  # fmt: skip
+        ctx.setup, ctx.arrays, ctx.use_covars = setup, arrays, use_covars
+        ctx.inputs = [None if t is None else (t.shape, t.device, t.dtype) for t in
+                      (means, quats, scales, covars, opacities, colors, viewmats, Ks, campos)]  # fmt: skip
+        device = means.device
+        names = ("means2d", "depths", "conics", "opac", "feats", "radii", "comps")
+        results = [torch.from_numpy(out[k]).to(device) for k in names]
+        ctx.mark_non_differentiable(results[5], results[6])
+        return tuple(results)
+
+    @staticmethod
+    def backward(ctx, g_means2d, g_depths, g_conics, g_opac, g_feats, _g_radii, _g_comps):
+        setup, a = ctx.setup, ctx.arrays
+        dt = setup.dtype
+        C, N = a["viewmats"].shape[0], a["means"].shape[0]
+        n_chunks = -(-N // P.CHUNK)
+        grads = dict(
+            means=np.empty((N, 3), dt), quats=np.empty_like(a["quats"]), scales=np.empty_like(a["scales"]),
+            covars=np.empty_like(a["covars"]), opacities=np.empty(N, dt), colors=np.zeros_like(a["colors"]),
+            sh=np.zeros_like(a["sh"]), view=np.empty((n_chunks, C, 4, 4)), campos=np.empty((n_chunks, C, 3)),
+        )  # fmt: skip
+        g = grads
+        run_workers(
+            P.project_backward,
+            (a["means"], a["quats"], a["scales"], a["covars"], ctx.use_covars, a["opacities"], a["colors"], a["sh"],
+             setup.sh_degree, a["campos"], a["viewmats"], a["Ks"], setup.width, setup.height, setup.eps2d,
+             setup.antialiased, setup.depth_channel, setup.radii, as_array(g_means2d, dt), as_array(g_depths, dt),
+             as_array(g_conics, dt), as_array(g_opac, dt), as_array(g_feats, dt), g["means"], g["quats"],
+             g["scales"], g["covars"], g["opacities"], g["colors"], g["sh"], g["view"], g["campos"]),
+            worker_count(setup.threads, C * N),
+        )  # fmt: skip
+        colors = g["sh"] if setup.sh_degree >= 0 else g["colors"]
+        order = (g["means"], g["quats"], g["scales"], g["covars"], g["opacities"], colors,
+                 g["view"].sum(0), None, g["campos"].sum(0))  # fmt: skip
+        out = [None]
+        for grad, spec, needed in zip(order, ctx.inputs, ctx.needs_input_grad[1:]):
+            if spec is None or grad is None or not needed:
+                out.append(None)
+                continue
+            shape, device, dtype = spec
+            out.append(torch.from_numpy(np.ascontiguousarray(grad)).reshape(shape).to(device=device, dtype=dtype))
+        return tuple(out)
+
+
+def bin_projected(setup: Setup, C: int, N: int) -> tuple[Plan, TileBins]:
+    """Sorted tile intersections of the Gaussians ``Project`` placed, as kernel arrays and meta tensors."""
+    tw, th = tile_grid(setup.width, setup.height, setup.tile_size)
+    keys = np.sort(setup.keys)  # depth order; culled Gaussians last
+    n_listed = int(np.searchsorted(keys, np.int64(0x7FFFFFFF) << 32))
+    offsets, flat_ids, isect_ids = K.bin_intersections(setup.rects, keys, n_listed, max(N, 1), tw, th, C)
+    rects = setup.rects
+    counts = (rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])  # [C*N]
+    bins = TileBins(
+        tiles_per_gauss=torch.from_numpy(counts).reshape(C, N),
+        isect_ids=torch.from_numpy(isect_ids),
+        flatten_ids=torch.from_numpy(flat_ids),
+        isect_offsets=torch.from_numpy(offsets[:-1].astype(np.int32)).reshape(C, th, tw),
+    )
+    radii_y = setup.radii.reshape(C * N, 2)[:, 1]
+    plan = Plan(setup.width, setup.height, setup.tile_size, tw, th, offsets, flat_ids, radii_y, setup.threads, setup.pack)
+    return plan, bins
+
+
+def bin_tiles(proj: Projection, width: int, height: int, tile_size: int, threads: int = 1) -> tuple[Plan, TileBins]:
+    """Plan and meta bins for any screen-space Gaussians (tests and benchmarks feed the torch projection)."""
     C, N = proj.depths.shape
     tw, th = tile_grid(width, height, tile_size)
-    dtype = np.float64 if proj.means2d.dtype == torch.float64 else np.float32
-    means2d = np.ascontiguousarray(proj.means2d.detach().cpu().reshape(C * N, 2).numpy(), dtype)
-    radii = np.ascontiguousarray(proj.radii.cpu().reshape(C * N, 2).numpy())
-    depths = proj.depths.detach().cpu().reshape(C * N).float().numpy()
-    rects = np.empty((C * N, 4), np.int32)
-    counts = K.tile_rects(means2d, radii, tile_size, tw, th, rects)  # [C*N]
-    depth_bits = depths.view(np.int32).astype(np.int64)  # positive floats: bits sort like values
-    listed = np.flatnonzero(counts)
-    # Visiting Gaussians nearest first makes the counting sort leave every tile front to
-    # back. Sorting (depth bits, index) keys breaks ties by index, as the torch binning
-    # does, and an int64 sort is several times faster than numpy's stable argsort.
-    order = np.sort((depth_bits[listed] << 32) | listed) & 0xFFFFFFFF  # [V]
-    offsets = K.count_bins(rects, max(N, 1), tw, th, C)
-    flat_ids, isect_ids = K.fill_bins(rects, order, depth_bits, offsets, max(N, 1), tw, th)
-    device = proj.depths.device
-    bins = TileBins(
-        tiles_per_gauss=torch.from_numpy(counts.astype(np.int32)).reshape(C, N).to(device),
-        isect_ids=torch.from_numpy(isect_ids).to(device),
-        flatten_ids=torch.from_numpy(flat_ids).to(device),
-        isect_offsets=torch.from_numpy(offsets[:-1].astype(np.int32)).reshape(C, th, tw).to(device),
-    )
-    return Plan(width, height, tile_size, tw, th, radii, offsets, flat_ids), bins
-
-
-def as_array(t: Tensor, dtype: torch.dtype) -> np.ndarray:
-    """A contiguous CPU numpy view (copy only where needed) of ``t`` in ``dtype``."""
-    return t.detach().to(device="cpu", dtype=dtype).contiguous().numpy()
+    rects = tile_ranges(proj.means2d.detach(), proj.radii, tile_size, tw, th).reshape(C * N, 4).to(torch.int32)
+    bits = proj.depths.detach().float().reshape(-1).view(torch.int32).long()  # [C*N]
+    listed = (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
+    keys = torch.where(listed, bits, 0x7FFFFFFF) << 32 | torch.arange(C * N)
+    setup = Setup(width, height, 0.0, 0.0, 0.0, False, False, -1, tile_size, threads,
+                  np.float64 if proj.means2d.dtype == torch.float64 else np.float32,
+                  rects=rects.numpy(), keys=keys.numpy(), radii=proj.radii.cpu().numpy())  # fmt: skip
+    return bin_projected(setup, C, N)
 
 
 def pack_gaussians(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, plan: Plan, dtype) -> np.ndarray:
@@ -97,12 +294,11 @@ def pack_gaussians(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: T
         Packed rows, padded to a multiple of 16 columns (a 64-byte line in float32). [C*N, K]
     """
     C, N, D = colors.shape
-    width = -(-(K.G_COLOR + D) // 16) * 16
-    pack = np.zeros((C * N, width), np.float64 if dtype == torch.float64 else np.float32)
+    pack = np.zeros((C * N, -(-(K.G_COLOR + D) // 16) * 16), dtype)
     pack[:, K.G_MX : K.G_MY + 1] = as_array(means2d.reshape(C * N, 2), dtype)
     pack[:, K.G_A : K.G_C + 1] = as_array(conics.reshape(C * N, 3), dtype)
     pack[:, K.G_O] = as_array(opacities.reshape(C * N), dtype)
-    pack[:, K.G_RY] = plan.radii[:, 1]
+    pack[:, K.G_RY] = plan.radii_y
     pack[:, K.G_COLOR : K.G_COLOR + D] = as_array(colors.reshape(C * N, D), dtype)
     return pack
 
@@ -118,10 +314,13 @@ def forward_kernels(pack: np.ndarray, bg: np.ndarray, plan: Plan) -> tuple[np.nd
     out_color = np.empty((C, plan.height, plan.width, D), pack.dtype)
     out_T = np.empty((C, plan.height, plan.width), pack.dtype)
     out_last = np.empty((C, plan.height, plan.width), np.int32)
-    work, starts = K.schedule(np.diff(plan.offsets), numba.get_num_threads())
-    deepest = K.rasterize_forward(
-        pack, plan.offsets, plan.flat_ids, bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
-        plan.tile_height, work, starts, out_color, out_T, out_last,
+    deepest = np.empty(plan.offsets.size - 1, np.int64)
+    work = K.heaviest_first(np.diff(plan.offsets))
+    run_workers(
+        K.forward_worker,
+        (work, pack, plan.offsets, plan.flat_ids, bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
+         plan.tile_height, out_color, out_T, out_last, deepest),
+        worker_count(plan.threads, plan.flat_ids.size + work.size * 16),
     )  # fmt: skip
     return out_color, out_T, out_last, deepest
 
@@ -131,30 +330,33 @@ class PixelStage(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, backgrounds, plan: Plan):
-        dtype = torch.float64 if means2d.dtype == torch.float64 else torch.float32
-        pack = pack_gaussians(means2d, conics, colors, opacities, plan, dtype)
-        bg = as_array(backgrounds, dtype)
+        dtype = np.float64 if means2d.dtype == torch.float64 else np.float32
+        pack = plan.pack if plan.pack is not None else pack_gaussians(means2d, conics, colors, opacities, plan, dtype)
+        bg = as_array(backgrounds, pack.dtype)
         out_color, out_T, out_last, deepest = forward_kernels(pack, bg, plan)
-        T = torch.from_numpy(out_T)
-        ctx.plan, ctx.pack, ctx.bg, ctx.last, ctx.deepest = plan, pack, bg, out_last, deepest
+        ctx.plan, ctx.pack, ctx.bg, ctx.last, ctx.deepest, ctx.T = plan, pack, bg, out_last, deepest, out_T
         ctx.shapes = [(t.shape, t.device, t.dtype) for t in (means2d, conics, colors, opacities, backgrounds)]
-        ctx.save_for_backward(T)
-        device, out_dtype = means2d.device, means2d.dtype
-        render = torch.from_numpy(out_color).to(device=device, dtype=out_dtype)
-        return render, (1 - T[..., None]).to(device=device, dtype=out_dtype)
+        device = means2d.device
+        T = torch.from_numpy(out_T)
+        return torch.from_numpy(out_color).to(device), (1 - T[..., None]).to(device)
 
     @staticmethod
     def backward(ctx, g_render, g_alphas):
-        (T,) = ctx.saved_tensors
-        plan, pack = ctx.plan, ctx.pack
-        work, starts = K.schedule(ctx.deepest, numba.get_num_threads())
-        g_color = as_array(g_render, T.dtype)
-        buf = K.rasterize_backward(
-            pack, plan.offsets, plan.flat_ids, ctx.bg, plan.width, plan.height, plan.tile_size, plan.tile_width,
-            plan.tile_height, work, starts, g_color, as_array(g_alphas[..., 0], T.dtype), T.numpy(), ctx.last,
+        plan, pack, T = ctx.plan, ctx.pack, ctx.T
+        G, D = pack.shape[0], ctx.bg.shape[1]
+        g_color = as_array(g_render, pack.dtype)
+        buf = np.empty((plan.flat_ids.size, 6 + D), pack.dtype)
+        work = K.heaviest_first(ctx.deepest)
+        run_workers(
+            K.backward_worker,
+            (work, pack, plan.offsets, plan.flat_ids, ctx.bg, plan.width, plan.height, plan.tile_size,
+             plan.tile_width, plan.tile_height, g_color, as_array(g_alphas[..., 0], pack.dtype), T, ctx.last, buf),
+            worker_count(plan.threads, plan.flat_ids.size + work.size * 16),
         )  # fmt: skip
-        grads = torch.from_numpy(K.gather_grads(buf, plan.flat_ids, pack.shape[0]))  # [C*N, 6 + D]
-        g_bg = (torch.from_numpy(g_color) * T[..., None]).sum((1, 2))  # [C, D]
-        parts = (grads[:, 0:2], grads[:, 2:5], grads[:, 6:], grads[:, 5], g_bg)
-        out = [g.reshape(shape).to(device=device, dtype=dtype) for g, (shape, device, dtype) in zip(parts, ctx.shapes)]
+        grads = (np.empty((G, 2), pack.dtype), np.empty((G, 3), pack.dtype), np.empty((G, D), pack.dtype),
+                 np.empty(G, pack.dtype))  # fmt: skip
+        K.gather_grads(buf, plan.flat_ids, grads[0], grads[1], grads[3], grads[2])
+        g_bg = np.einsum("chwd,chw->cd", g_color, T)  # [C, D]
+        out = [torch.from_numpy(g).reshape(shape).to(device=device, dtype=dtype)
+               for g, (shape, device, dtype) in zip((*grads, g_bg), ctx.shapes)]  # fmt: skip
         return (*out, None)

@@ -4,7 +4,8 @@ Every kernel is generic over float32 and float64 (the latter for gradient checks
 Per-tile pixel state lives in one flat array of fields × tile pixels; the pixel loops
 are written branch-free over whole tile rows so that LLVM vectorises them, and the
 exponential is a polynomial (``exp_neg``) because libm's ``exp`` does not vectorise.
-Tiles are shared among threads by a longest-first greedy schedule (``schedule``).
+Workers pull tiles, heaviest first, from a shared atomic counter (``next_item``); the
+threads that run them are ``cpu_pool``'s, not numba's (OpenMP) thread pool.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ if not os.environ.get("NUMBA_CACHE_DIR"):
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from llvmlite import ir  # noqa: E402
-from numba import prange, types  # noqa: E402
+from numba import types  # noqa: E402
 from numba.extending import intrinsic, overload  # noqa: E402
 
 if not numba.config.CACHE_DIR:  # numba was imported by someone else before the line above
@@ -115,128 +116,95 @@ def _exp_neg(s):
     return impl
 
 
+@intrinsic
+def f32_bits(typingctx, value):
+    """The bits of a float32 as an int32 (what ``ndarray.view`` does, for a scalar)."""
+    if value != types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return types.int32(types.float32), codegen
+
+
+@intrinsic
+def _fetch_add(typingctx, counter, value):
+    """Atomically adds ``value`` to ``counter[0]`` (int64) and returns the old value."""
+    if not (isinstance(counter, types.Array) and counter.dtype == types.int64 and value == types.int64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.atomic_rmw("add", ary.data, args[1], "monotonic")
+
+    return types.int64(counter, types.int64), codegen
+
+
+@numba.njit(inline="always", **JIT)
+def next_item(counter, n_items):
+    """Claims the next of ``n_items`` work items from a counter shared by all workers; -1 when done.
+
+    Workers that each pull the next item (heaviest first) finish together however the
+    operating system schedules them: a static split waits for the slowest worker.
+    """
+    i = _fetch_add(counter, np.int64(1))
+    return i if i < n_items else -1
+
+
 # ---------------------------------------------------------------------------- binning
 
 
 @numba.njit(**JIT)
-def tile_rects(means2d, radii, tile_size, tile_width, tile_height, rects):
-    """Tile rectangle [x0, y0, x1, y1) each screen box covers (gsplat's rule).
+def bin_intersections(rects, keys, n_listed, n_gauss, tile_width, tile_height, n_images):
+    """Counting sort of (tile, Gaussian) pairs into gsplat's layout, every tile front to back.
+
+    Binning is serial on purpose: a few ms at 100k Gaussians, where another barrier
+    would cost a scheduler time slice whenever other processes hold the cores.
 
     Args:
-        means2d: pixel-space centres. [G, 2]
-        radii: box half extents, 0 where culled. [G, 2] int32
-        tile_size: tile side in pixels.
-        tile_width: tiles across.
-        tile_height: tiles down.
-        rects: output rectangles. [G, 4] int32
-
-    Returns:
-        Tiles per Gaussian. [G] int64
-    """
-    counts = np.zeros(means2d.shape[0], np.int64)
-    ts = like(means2d, tile_size)
-    for g in range(means2d.shape[0]):
-        if radii[g, 0] <= 0 and radii[g, 1] <= 0:
-            rects[g, :] = 0
-            continue
-        rx, ry = like(means2d, radii[g, 0]), like(means2d, radii[g, 1])
-        mx, my = means2d[g, 0], means2d[g, 1]
-        rects[g, 0] = min(max(math.floor((mx - rx) / ts), 0), tile_width)
-        rects[g, 1] = min(max(math.floor((my - ry) / ts), 0), tile_height)
-        rects[g, 2] = min(max(math.ceil((mx + rx) / ts), 0), tile_width)
-        rects[g, 3] = min(max(math.ceil((my + ry) / ts), 0), tile_height)
-        counts[g] = (rects[g, 2] - rects[g, 0]) * (rects[g, 3] - rects[g, 1])
-    return counts
-
-
-# Binning is serial on purpose: it is a few ms at 100k Gaussians, and every parallel
-# region is a barrier that costs a scheduler time slice whenever other processes hold
-# the cores.
-
-
-@numba.njit(**JIT)
-def count_bins(rects, n_gauss, tile_width, tile_height, n_images):
-    """Intersections per tile, as run starts.
-
-    Args:
-        rects: tile rectangles of every Gaussian. [C*N, 4] int32
+        rects: tile rectangle [x0, y0, x1, y1) of every Gaussian. [C*N, 4] int32
+        keys: ascending (float32 depth bits) << 32 | flat index; the first ``n_listed`` are on screen. [C*N] int64
+        n_listed: Gaussians with at least one tile.
         n_gauss: Gaussians per image, N.
         tile_width: tiles across.
         tile_height: tiles down.
         n_images: cameras, C.
 
     Returns:
-        Tile run starts with the total appended. [C*TH*TW + 1] int64
+        Tile run starts with the total appended [C*TH*TW + 1] int64, flatten_ids [M] int32
+        and isect_ids [M] int64.
     """
     per_image = tile_width * tile_height
-    counts = np.zeros(n_images * per_image + 1, np.int64)
+    offsets = np.zeros(n_images * per_image + 1, np.int64)
     for g in range(rects.shape[0]):
         base = (g // n_gauss) * per_image + 1
         for ty in range(rects[g, 1], rects[g, 3]):
             for tx in range(rects[g, 0], rects[g, 2]):
-                counts[base + ty * tile_width + tx] += 1
-    return np.cumsum(counts)
-
-
-@numba.njit(**JIT)
-def fill_bins(rects, order, depth_bits, offsets, n_gauss, tile_width, tile_height):
-    """Counting sort of (tile, Gaussian) pairs: ``order`` is front to back, so every tile is.
-
-    Args:
-        rects: tile rectangles of every Gaussian. [C*N, 4] int32
-        order: the listed Gaussians' flat indices (camera · N + Gaussian), ascending depth. [V] int64
-        depth_bits: float32 depth bits, the low half of the sort keys. [C*N] int64
-        offsets: tile run starts from ``count_bins``. [C*TH*TW + 1] int64
-        n_gauss: Gaussians per image, N.
-        tile_width: tiles across.
-        tile_height: tiles down.
-
-    Returns:
-        flatten_ids [M] int32 and isect_ids [M] int64, gsplat's layout.
-    """
-    per_image = tile_width * tile_height
+                offsets[base + ty * tile_width + tx] += 1
+    for t in range(1, offsets.size):
+        offsets[t] += offsets[t - 1]
     flat_ids = np.empty(offsets[-1], np.int32)
     isect_ids = np.empty(offsets[-1], np.int64)
     cursor = offsets[:-1].copy()
-    for g in order:
+    for i in range(n_listed):
+        g = keys[i] & 0xFFFFFFFF
+        bits = keys[i] >> 32
         base = (g // n_gauss) * per_image
         for ty in range(rects[g, 1], rects[g, 3]):
             for tx in range(rects[g, 0], rects[g, 2]):
                 t = base + ty * tile_width + tx
                 k = cursor[t]
                 flat_ids[k] = g
-                isect_ids[k] = (t << 32) | depth_bits[g]
+                isect_ids[k] = (t << 32) | bits
                 cursor[t] = k + 1
-    return flat_ids, isect_ids
+    return offsets, flat_ids, isect_ids
 
 
 @numba.njit(**JIT)
-def schedule(costs, n_workers):
-    """Longest-first greedy split of tiles among workers (LPT), so no core idles at the end.
-
-    Args:
-        costs: estimated work per tile. [T] int64
-        n_workers: threads to feed.
-
-    Returns:
-        Tiles grouped by worker, heaviest first within each [T], and group starts [n_workers + 1].
-    """
-    order = np.argsort(-costs)
-    loads = np.zeros(n_workers, np.int64)
-    owner = np.empty(costs.size, np.int64)
-    sizes = np.zeros(n_workers + 1, np.int64)
-    for t in order:
-        w = np.argmin(loads)
-        owner[t] = w
-        loads[w] += costs[t] + 1  # +1: even an empty tile is written out
-        sizes[w + 1] += 1
-    starts = np.cumsum(sizes)
-    cursor = starts[:-1].copy()
-    work = np.empty(costs.size, np.int64)
-    for t in order:
-        work[cursor[owner[t]]] = t
-        cursor[owner[t]] += 1
-    return work, starts
+def heaviest_first(costs):
+    """Work items in order of decreasing cost (ties by index), for ``next_item``. [T] int64"""
+    return np.argsort(-costs, kind="mergesort")
 
 
 @numba.njit(inline="always", **JIT)
@@ -353,12 +321,14 @@ def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, t
     return deepest
 
 
-@numba.njit(parallel=True, **JIT)
-def rasterize_forward(pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height, work,
-                      work_starts, out_color, out_T, out_last):  # fmt: skip
-    """Forward pass over all tiles, one prange iteration per worker of ``schedule``.
+@numba.njit(**JIT)
+def forward_worker(counter, work, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                   out_color, out_T, out_last, deepest):  # fmt: skip
+    """One worker of the forward pass: composites tiles of ``work`` until none is left.
 
     Args:
+        counter: shared work counter (``next_item``). [1] int64
+        work: tiles, heaviest first. [T] int64
         pack: per Gaussian: centre, conic, opacity, box half height, features (columns G_*). [G, K]
         offsets: tile run starts, total appended. [T + 1] int64
         flat_ids: sorted Gaussian ids per tile. [M] int32
@@ -368,23 +338,18 @@ def rasterize_forward(pack, offsets, flat_ids, bg, width, height, tile_size, til
         tile_size: tile side.
         tile_width: tiles across.
         tile_height: tiles down.
-        work: tiles grouped by worker. [T] int64
-        work_starts: group starts. [n_workers + 1] int64
         out_color: composited features, background included. [C, H, W, D]
         out_T: final transmittance. [C, H, W]
         out_last: per pixel, 1 + the tile-list rank of the last blended Gaussian (0: none). [C, H, W] int32
-
-    Returns:
-        Per tile, the deepest rank any of its pixels blended: the backward pass's work. [T] int64
+        deepest: per tile, the deepest rank any of its pixels blended: the backward pass's work. [T] int64
     """
-    n_fields = N_FORWARD_FIELDS + bg.shape[1]
-    deepest = np.zeros(work.size, np.int64)
-    for w in prange(work_starts.size - 1):
-        st = np.empty(n_fields * S, pack.dtype)
-        for i in range(work_starts[w], work_starts[w + 1]):
-            deepest[work[i]] = forward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size,
-                                            tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
-    return deepest
+    st = np.empty((N_FORWARD_FIELDS + bg.shape[1]) * S, pack.dtype)
+    while True:
+        i = next_item(counter, work.size)
+        if i < 0:
+            break
+        deepest[work[i]] = forward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size,
+                                        tile_width, tile_height, out_color, out_T, out_last)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- backward
@@ -512,46 +477,53 @@ def backward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, 
         )
 
 
-@numba.njit(parallel=True, **JIT)
-def rasterize_backward(pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height, work,
-                       work_starts, g_color, g_alpha, out_T, out_last):  # fmt: skip
-    """Backward pass over all tiles; arguments as ``rasterize_forward`` plus the upstream gradients.
+@numba.njit(**JIT)
+def backward_worker(counter, work, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                    g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
+    """One worker of the backward pass; arguments as ``forward_worker`` plus the upstream gradients.
 
     Args:
         g_color: d L / d rendered features. [C, H, W, D]
         g_alpha: d L / d rendered alpha. [C, H, W]
-
-    Returns:
-        One gradient row per intersection, d L / d (mean x, mean y, a, b, c, opacity, features). [M, 6 + D]
+        buf: out: one gradient row per intersection, d L / d (mean x, mean y, a, b, c,
+            opacity, features). [M, 6 + D]
     """
-    D = bg.shape[1]
-    buf = np.empty((flat_ids.size, 6 + D), pack.dtype)
-    for w in prange(work_starts.size - 1):
-        st = np.empty((N_BACKWARD_FIELDS + D) * S, pack.dtype)
-        for i in range(work_starts[w], work_starts[w + 1]):
-            backward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width,
-                          tile_height, g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
-    return buf
+    st = np.empty((N_BACKWARD_FIELDS + bg.shape[1]) * S, pack.dtype)
+    while True:
+        i = next_item(counter, work.size)
+        if i < 0:
+            break
+        backward_tile(work[i], st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                      g_color, g_alpha, out_T, out_last, buf)  # fmt: skip
 
 
 @numba.njit(**JIT)
-def gather_grads(buf, flat_ids, n_gauss):
+def gather_grads(buf, flat_ids, g_means2d, g_conics, g_opac, g_feats):
     """Sums intersection rows per Gaussian, in intersection order (so deterministic).
 
-    Serial: about a millisecond at 200k intersections, less than a parallel region's
-    launch and a second pass over the rows would cost on two cores.
+    Serial: about a millisecond at 200k intersections, less than a parallel pass costs
+    on two cores.
 
     Args:
-        buf: per-intersection gradients. [M, K]
+        buf: per-intersection gradients. [M, 6 + D]
         flat_ids: Gaussian of each intersection. [M] int32
-        n_gauss: Gaussians in all, C * N.
-
-    Returns:
-        Per-Gaussian gradients. [C * N, K]
+        g_means2d: out, zeroed here. [C*N, 2]
+        g_conics: out. [C*N, 3]
+        g_opac: out. [C*N]
+        g_feats: out. [C*N, D]
     """
-    out = np.zeros((n_gauss, buf.shape[1]), buf.dtype)
+    g_means2d[:] = 0
+    g_conics[:] = 0
+    g_opac[:] = 0
+    g_feats[:] = 0
+    D = g_feats.shape[1]
     for j in range(flat_ids.size):
         g = flat_ids[j]
-        for k in range(buf.shape[1]):
-            out[g, k] += buf[j, k]
-    return out
+        g_means2d[g, 0] += buf[j, 0]
+        g_means2d[g, 1] += buf[j, 1]
+        g_conics[g, 0] += buf[j, 2]
+        g_conics[g, 1] += buf[j, 3]
+        g_conics[g, 2] += buf[j, 4]
+        g_opac[g] += buf[j, 5]
+        for d in range(D):
+            g_feats[g, d] += buf[j, 6 + d]

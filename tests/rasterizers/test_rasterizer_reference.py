@@ -134,8 +134,13 @@ def test_backends_bin_identically():
     scene = random_scene(seed=10)
     _, _, a = rasterize(**scene, backend="torch")
     _, _, b = rasterize(**scene, backend="cpu")
-    for key in ("tiles_per_gauss", "isect_ids", "flatten_ids", "isect_offsets"):
+    for key in ("tiles_per_gauss", "flatten_ids", "isect_offsets"):
         assert torch.equal(a[key], b[key]), key
+    # Keys are (tile << 32) | float32 depth bits. The cpu projection rounds a float64 depth
+    # once where torch rounds every float32 step, so the depths may differ in the last bits.
+    assert torch.equal(a["isect_ids"] >> 32, b["isect_ids"] >> 32)
+    depth = lambda ids: (ids & 0xFFFFFFFF).to(torch.int32).view(torch.float32)  # noqa: E731
+    torch.testing.assert_close(depth(b["isect_ids"]), depth(a["isect_ids"]), rtol=1e-6, atol=0)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
