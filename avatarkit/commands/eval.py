@@ -1,29 +1,95 @@
-"""``avatarkit eval run=DIR``: PSNR/SSIM on the novel-view (val) and novel-pose (test) splits."""
+"""``avatarkit eval``: measure one run, or evaluate a set of runs and tabulate them.
+
+- ``avatarkit eval run=DIR|last [protocol=gart]``: renders the val (novel view) and test
+  (novel pose) splits, prints the metrics, writes the protocol's results file and
+  predictions into the run folder.
+- ``avatarkit eval runs='outputs/**' table=DIR``: evaluates every run below the matched
+  folders whose results are missing or stale (another checkpoint, protocol, splits or
+  frame count), then writes methods × subjects tables and plots into ``DIR``.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Any
+
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
 from avatarkit.cli import reports_errors
+from avatarkit.engine import checkpoint
 from avatarkit.engine.avatar import find_run, load_run
-from avatarkit.eval.evaluate import evaluate
+from avatarkit.errors import AvatarkitError
+from avatarkit.eval import table as tables
+from avatarkit.eval.evaluate import evaluate, results_path
+from avatarkit.eval.protocol import Protocol
 
-SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "train": "train"}
+SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "test_tto": "novel pose + TTO", "train": "train"}
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="eval")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    protocol = Protocol.from_dict(plain["protocol"])
+    if plain.get("runs"):
+        aggregate(plain, protocol)
+        return
     run_dir = find_run(cfg.run, cfg.outputs)
-    results = evaluate(load_run(run_dir), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images)
-    table = Table(title=f"{results['method']} on {results['subject']} (step {results['checkpoint_step']})")
-    for col in ("split", "frames", "PSNR ↑", "SSIM ↑", "render FPS", "Gaussians"):
+    results = evaluate(load_run(run_dir), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol,
+                       plain["lpips"])  # fmt: skip
+    print_results(results)
+    print(f"results: {results_path(run_dir, protocol.name)}")
+
+
+def print_results(results: dict[str, Any]) -> None:
+    proto = results["protocol"]
+    table = Table(title=f"{results['method']} on {results['subject']} (step {results['checkpoint_step']}), "
+                        f"protocol {proto['name']}")  # fmt: skip
+    first = next(iter(results["splits"].values()))
+    metrics = [k for k in first if k.split("_")[0] in ("psnr", "ssim", "lpips") and not k.endswith("_std")]
+    for col in ("split", "frames", *[m.replace("_", " ").upper() for m in metrics], "render FPS", "Gaussians"):
         table.add_column(col, justify="right")
     for split, r in results["splits"].items():
-        table.add_row(SPLIT_NAMES.get(split, split), str(r["frames"]), f"{r['psnr']:.2f}", f"{r['ssim']:.4f}",
-                      f"{r['render_fps']:.1f}", str(results["num_gaussians"]))  # fmt: skip
+        cells = ["–" if r.get(m) is None else f"{r[m]:.4f}" if not m.startswith("psnr") else f"{r[m]:.2f}" for m in metrics]
+        fps = "–" if r["render_fps"] is None else f"{r['render_fps']:.1f}"
+        table.add_row(SPLIT_NAMES.get(split, split), str(r["frames"]), *cells, fps, str(results["num_gaussians"]))
     Console().print(table)
-    print(f"results: {run_dir / 'results.json'}")
+
+
+def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames: int) -> bool:
+    """Whether the run's results file for ``protocol`` matches its newest checkpoint and these settings."""
+    path = results_path(run_dir, protocol.name)
+    if not path.is_file():
+        return False
+    saved = json.loads(path.read_text())
+    ckpt = checkpoint.latest(run_dir)
+    return (saved.get("checkpoint") == str(ckpt.relative_to(run_dir)) and saved.get("protocol") == protocol.to_dict()
+            and set(splits) <= set(saved.get("splits", {})) and saved.get("max_frames") == max_frames)  # fmt: skip
+
+
+def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
+    """Evaluates the runs below ``cfg['runs']`` that need it, then writes or prints the tables."""
+    run_dirs = tables.find_runs(cfg["runs"])
+    if not run_dirs:
+        raise AvatarkitError(f"runs={cfg['runs']}: no run folder (with config.yaml) below the matched paths")
+    usable = []
+    for run_dir in run_dirs:
+        try:
+            if not (cfg["reuse"] and is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"])):
+                print(f"evaluating {run_dir} (protocol {protocol.name})")
+                evaluate(load_run(run_dir), run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"],
+                         protocol, cfg["lpips"])  # fmt: skip
+            usable.append(run_dir)
+        except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
+            print(f"skipped {run_dir}: {exc}")
+    results = tables.load_results(usable)
+    if cfg.get("table"):
+        files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
+        print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))
+        print("tables: " + ", ".join(str(p) for p in files.values()))
+    else:
+        print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))

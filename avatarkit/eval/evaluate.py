@@ -1,8 +1,10 @@
-"""Renders a run's held-out splits and measures them against the ground truth."""
+"""Renders a run's held-out splits and measures them against the ground truth under a protocol."""
 
 from __future__ import annotations
 
+import datetime
 import json
+import resource
 import time
 from pathlib import Path
 from typing import Any
@@ -11,82 +13,266 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from avatarkit.data.images import write_rgba
+from avatarkit.data.base import Frame
+from avatarkit.data.images import read_rgb, write_mask, write_rgba
+from avatarkit.engine import checkpoint
 from avatarkit.engine.avatar import LoadedRun, body_args
+from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
+from avatarkit.eval.lpips import LPIPS, load_lpips
+from avatarkit.eval.protocol import Protocol
+from avatarkit.eval.tto import refine_pose
 
-#: What the default protocol does, recorded in every results.json.
-PROTOCOL = {
-    "name": "full-image",
-    "background": "dataset",
-    "quantize": "uint8 (both images, as saved PNGs)",
-    "ssim": "skimage structural_similarity, gaussian σ=1.5, population covariance, data_range 1",
-    "mirrors": "GaussianAvatars (full image on the dataset background)",
-}
+RESULTS_FORMAT = "avatarkit-results-1"
+DEFAULT_PROTOCOL = "nerfbaselines"
+TTO_SUFFIX = "_tto"
+
+
+def results_path(run_dir: Path, protocol: str) -> Path:
+    """``results.json`` for the default protocol, ``results-<protocol>.json`` for the others."""
+    return run_dir / ("results.json" if protocol == DEFAULT_PROTOCOL else f"results-{protocol}.json")
+
+
+def predictions_dir(run_dir: Path, protocol: str) -> Path:
+    return run_dir / ("predictions" if protocol == DEFAULT_PROTOCOL else f"predictions-{protocol}")
 
 
 def _rgba(rgb: np.ndarray) -> np.ndarray:
     return np.concatenate([rgb, np.ones_like(rgb[..., :1])], -1)
 
 
-def evaluate_split(run: LoadedRun, split: str, max_frames: int, pred_dir: Path | None) -> dict[str, Any]:
-    """PSNR and SSIM of every frame of ``split`` (the first ``max_frames`` when > 0)."""
-    frames = run.data.frames(split)
-    if max_frames > 0:
-        frames = frames[:max_frames]
-    background = torch.tensor(run.data.background, dtype=torch.float32)
+def protocol_background(run: LoadedRun, protocol: Protocol) -> np.ndarray:
+    bg = run.data.background if protocol.background == "dataset" else protocol.background
+    return np.asarray(bg, np.float64)
+
+
+def ground_truth(run: LoadedRun, frame: Frame, background: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The frame's image on ``background`` and its foreground mask.
+
+    RGBA images are recomposited from their alpha; RGB images with a mask get the
+    background outside it (``rgb·m + bg·(1−m)``, as GauHuman prepares ZJU-MoCap).
+
+    Returns:
+        rgb in 0..1 [H, W, 3] float64, mask [H, W] float64 or None.
+    """
+    rgb, mask = run.data.load(frame)
+    mask = None if mask is None else np.asarray(mask, np.float64)
+    if np.allclose(background, run.data.background):
+        return np.asarray(rgb, np.float64), mask
+    recomposited, alpha = read_rgb(frame.image_path, tuple(background))
+    if alpha is not None:
+        return np.asarray(recomposited, np.float64), mask
+    if mask is not None:
+        return rgb * mask[..., None] + background * (1.0 - mask[..., None]), mask
+    raise AvatarkitError(f"{frame.image_path}: the protocol's background {background.tolist()} differs from the "
+                         f"dataset's {list(run.data.background)}, and the image has neither alpha nor a mask to "
+                         f"recomposite it; use protocol.background=dataset")  # fmt: skip
+
+
+def region_pair(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, region: str, protocol: Protocol,
+                where: str) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The pixels a region compares: the full images, both times the mask, or both cropped to its box."""
+    if region == "full":
+        return pred, gt
+    if mask is None:
+        raise AvatarkitError(f"{where}: protocol '{protocol.name}' region '{region}' needs a foreground mask; the frame has none")
+    if region == "mask":
+        return pred * mask[..., None], gt * mask[..., None]
+    box = metrics.mask_bbox(mask > 0, protocol.bbox_inclusive)
+    if box is None:
+        raise AvatarkitError(f"{where}: protocol '{protocol.name}' region 'bbox': the foreground mask is empty")
+    r0, r1, c0, c1 = box
+    return pred[r0:r1, c0:c1], gt[r0:r1, c0:c1]
+
+
+def measure(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, protocol: Protocol,
+            lpips: LPIPS | None, where: str = "image") -> dict[str, float | None]:  # fmt: skip
+    """PSNR, SSIM and LPIPS of one image pair under ``protocol``, for every region it reports.
+
+    Keys of the main region are ``psnr``, ``ssim``, ``lpips``; extra regions add a suffix
+    (``psnr_bbox``). LPIPS is None when no weights were given or the region is smaller
+    than the trunk accepts.
+
+    Args:
+        pred, gt: images in 0..1, already on the protocol's background (and quantised). [H, W, 3]
+        mask: foreground coverage, or None. [H, W]
+    """
+    out: dict[str, float | None] = {}
+    for region in protocol.regions:
+        suffix = "" if region == protocol.region else f"_{region}"
+        p, g = region_pair(pred, gt, mask, region, protocol, where)
+        out[f"psnr{suffix}"] = metrics.psnr(p, g, protocol.psnr)
+        out[f"ssim{suffix}"] = metrics.ssim(p, g, protocol.ssim)
+        if lpips is not None:
+            out[f"lpips{suffix}"] = lpips_value(lpips, p, g, protocol.lpips.rescale)
+    return out
+
+
+def lpips_value(model: LPIPS, pred: np.ndarray, gt: np.ndarray, rescale: bool) -> float | None:
+    if min(pred.shape[:2]) < model.min_side:
+        return None
+    x, y = (torch.as_tensor(a, dtype=torch.float32).permute(2, 0, 1)[None] for a in (pred, gt))  # [1, 3, H, W]
+    if rescale:
+        x, y = x * 2 - 1, y * 2 - 1
+    with torch.no_grad():
+        return float(model(x, y)[0])
+
+
+def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Protocol, lpips: LPIPS | None,
+                   pred_dir: Path | None, tto: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Metrics of every frame of a split, their means and stds, and the render speed."""
+    background = protocol_background(run, protocol)
+    bg_t = torch.tensor(background, dtype=torch.float32)
     render_cfg = dict(run.cfg["render"])
+    label = split + (TTO_SUFFIX if tto else "")
     per_image: list[dict[str, Any]] = []
-    render_s = 0.0
-    posed = {}
-    for frame in tqdm(frames, desc=f"eval {split}", dynamic_ncols=True, leave=False):
-        with torch.no_grad():
-            if frame.timestep not in posed:
-                params = body_args(run.data.body_params(frame.timestep), torch.float32)
-                posed[frame.timestep] = run.avatar.pose(params)
-            t0 = time.perf_counter()
-            out = run.avatar.render(run.rasterizer, posed[frame.timestep], frame, background,
-                                    run.avatar.sh_degree, render_cfg)  # fmt: skip
-            render_s += time.perf_counter() - t0
-        pred = metrics.quantize(out.rgb.clamp(0, 1).numpy())
-        gt = metrics.quantize(run.data.load(frame)[0])
+    seconds = 0.0
+    for frame in tqdm(frames, desc=f"eval {label}", dynamic_ncols=True, leave=False):
         name = f"{frame.timestep:05d}_{frame.camera:02d}"
-        per_image.append({"image": name, "psnr": metrics.psnr(pred, gt), "ssim": metrics.ssim(pred, gt)})
+        gt, mask = ground_truth(run, frame, background)
+        params = body_args(run.data.body_params(frame.timestep), torch.float32)
+        entry: dict[str, Any] = {"image": name, "timestep": frame.timestep, "camera": frame.camera}
+        if tto:
+            params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32), bg_t, protocol.tto)
+            entry["tto_loss"] = [curve[0], curve[-1]] if curve else []
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            body_out = run.avatar.body(**params)
+            out = run.avatar.render(run.rasterizer, run.avatar.deform(body_out), frame, bg_t, run.avatar.sh_degree,
+                                    render_cfg)  # fmt: skip
+            seconds += time.perf_counter() - t0
+        pred = out.rgb.clamp(0, 1).double().numpy()
+        if protocol.fill_outside_box:
+            box = metrics.box_mask(body_out.vertices[0].double().numpy(), frame.K, frame.w2c, pred.shape[1],
+                                   pred.shape[0], protocol.box_margin)  # fmt: skip
+            pred[~box] = background
+        if protocol.quantize:
+            pred, gt = metrics.quantize(pred), metrics.quantize(gt)
+        entry |= measure(pred, gt, mask, protocol, lpips, where=str(frame.image_path))
+        per_image.append(entry)
         if pred_dir is not None:
-            write_rgba(pred_dir / split / "color" / f"{name}.png", _rgba(pred))
-            write_rgba(pred_dir / split / "gt-color" / f"{name}.png", _rgba(gt))
+            write_rgba(pred_dir / label / "color" / f"{name}.png", _rgba(pred))
+            write_rgba(pred_dir / label / "gt-color" / f"{name}.png", _rgba(gt))
             err = np.abs(pred - gt).mean(-1, keepdims=True).repeat(3, -1) * 4
-            write_rgba(pred_dir / split / "error" / f"{name}.png", _rgba(err))
-    summary: dict[str, Any] = {"frames": len(per_image), "per_image": per_image}
-    for key in ("psnr", "ssim"):
-        values = np.array([p[key] for p in per_image])
-        summary[key], summary[f"{key}_std"] = float(values.mean()), float(values.std())
-    summary["render_fps"] = len(per_image) / render_s if render_s else float("nan")
+            write_rgba(pred_dir / label / "error" / f"{name}.png", _rgba(err))
+            if mask is not None:
+                write_mask(pred_dir / label / "mask" / f"{name}.png", mask)
+    summary: dict[str, Any] = {"frames": len(per_image)}
+    keys = [k for k in per_image[0] if k.split("_")[0] in ("psnr", "ssim", "lpips")] if per_image else []
+    for key in keys:
+        values = [p[key] for p in per_image]
+        if any(v is None for v in values):
+            summary[key] = summary[f"{key}_std"] = None
+            continue
+        summary[key], summary[f"{key}_std"] = float(np.mean(values)), float(np.std(values))
+    summary["render_s"] = seconds  # pose + rasterize, no I/O
+    summary["render_fps"] = len(per_image) / seconds if seconds else None
+    if tto:
+        summary["tto"] = protocol.to_dict()["tto"]
+    summary["per_image"] = per_image
     return summary
 
 
-def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, write_images: bool) -> dict[str, Any]:
-    """Evaluates ``splits`` and writes ``results.json`` (+ predictions) into the run folder."""
-    pred_dir = run_dir / "predictions" if write_images else None
+def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, write_images: bool,
+             protocol: Protocol | None = None, lpips_weights: dict[str, str | None] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Evaluates ``splits`` and writes the protocol's results file (+ predictions) into the run folder.
+
+    Args:
+        run: the loaded run.
+        run_dir: its folder.
+        splits: e.g. ["val", "test"]; with test-time refinement its splits are also reported
+            refined, as ``<split>_tto``.
+        max_frames: the first this many frames of each split (0: all).
+        write_images: also write ``predictions[-<protocol>]/<split>/{color,gt-color,error,mask}/``.
+        protocol: how to measure (None: nerfbaselines' default protocol).
+        lpips_weights: paths ``alex``, ``vgg`` (trunks) and ``heads``; None entries are looked
+            up in the environment (see :func:`avatarkit.eval.lpips.load_lpips`).
+
+    Returns:
+        What results.json holds.
+    """
+    protocol = protocol or Protocol()
+    weights = lpips_weights or {}
+    lpips, lpips_record = None, {"net": None, "skipped": "the protocol has no LPIPS"}
+    if protocol.lpips.net is not None:
+        lpips, lpips_record = load_lpips(protocol.lpips.net, weights.get(protocol.lpips.net), weights.get("heads"))
+        if lpips is None:
+            print(lpips_record["skipped"])
+    pred_dir = predictions_dir(run_dir, protocol.name) if write_images else None
+    _warm_up(run, splits)
+    results_splits: dict[str, Any] = {}
+    for split in splits:
+        frames = run.data.frames(split)
+        frames = frames[:max_frames] if max_frames > 0 else frames
+        results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir)
+        if protocol.tto.enabled and split in protocol.tto.splits:
+            results_splits[split + TTO_SUFFIX] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, tto=True)
+    timed = [s for s in results_splits.values() if s["render_s"]]
+    ckpt = checkpoint.latest(run_dir)
     results = {
+        "format": RESULTS_FORMAT,
         "method": run.cfg.get("method_name"),
         "subject": run.cfg.get("subject"),
+        "seed": run.cfg.get("seed"),
         "run": str(run_dir),
+        "checkpoint": str(ckpt.relative_to(run_dir)) if ckpt.is_relative_to(run_dir) else str(ckpt),
         "checkpoint_step": run.step,
-        "protocol": PROTOCOL,
+        "max_frames": max_frames,
+        "protocol": protocol.to_dict(),
+        "lpips": lpips_record,
         "num_gaussians": len(run.avatar.gaussians),
-        "train_time_s": _train_time(run_dir),
-        "splits": {s: evaluate_split(run, s, max_frames, pred_dir) for s in splits},
+        "timing": {
+            **_train_stats(run_dir),
+            "render_fps": sum(s["frames"] for s in timed) / sum(s["render_s"] for s in timed) if timed else None,
+            "eval_peak_memory_mb": _peak_memory_mb(),
+            "device": str(next(run.avatar.gaussians.parameters()).device),
+        },
+        "created": datetime.datetime.now().isoformat(timespec="seconds"),
+        "versions": _versions(),
+        "splits": results_splits,
     }
-    tmp = run_dir / "results.json.tmp"
+    path = results_path(run_dir, protocol.name)
+    tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(run_dir / "results.json")
+    tmp.replace(path)
+    if pred_dir is not None:
+        info = {k: results[k] for k in ("method", "subject", "run", "checkpoint", "protocol")}
+        (pred_dir / "info.json").write_text(json.dumps(info, indent=2))
     return results
 
 
-def _train_time(run_dir: Path) -> float | None:
+def _warm_up(run: LoadedRun, splits: list[str]) -> None:
+    """Renders one frame untimed, so kernel compilation and caches stay out of the FPS."""
+    frames = next((run.data.frames(s) for s in splits if run.data.frames(s)), [])
+    if frames:
+        with torch.no_grad():
+            params = body_args(run.data.body_params(frames[0].timestep), torch.float32)
+            bg = torch.tensor(run.data.background, dtype=torch.float32)
+            run.avatar.render(run.rasterizer, run.avatar.pose(params), frames[0], bg, run.avatar.sh_degree,
+                              dict(run.cfg["render"]))  # fmt: skip
+
+
+def _train_stats(run_dir: Path) -> dict[str, float | None]:
+    """Training time (and peak memory, where the trainer logged it) from ``metrics.jsonl``."""
     log = run_dir / "metrics.jsonl"
-    if not log.is_file():
-        return None
-    lines = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    return lines[-1].get("elapsed_s") if lines else None
+    last: dict[str, Any] = {}
+    if log.is_file():
+        lines = [line for line in log.read_text().splitlines() if line.strip()]
+        last = json.loads(lines[-1]) if lines else {}
+    memory = next((last[k] for k in ("peak_memory_mb", "max_memory_mb") if k in last), None)
+    return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": memory}
+
+
+def _peak_memory_mb() -> float:
+    """Peak memory of this process: CUDA's allocator peak where CUDA ran, else the resident set's."""
+    if torch.cuda.is_available() and torch.cuda.max_memory_allocated() > 0:
+        return torch.cuda.max_memory_allocated() / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def _versions() -> dict[str, str]:
+    import skimage
+
+    from avatarkit import __version__
+
+    return {"avatarkit": __version__, "torch": torch.__version__, "scikit-image": skimage.__version__}

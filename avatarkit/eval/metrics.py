@@ -1,14 +1,40 @@
-"""Image metrics on sRGB images in 0..1, following the conventions the papers use.
+"""Image metrics on sRGB images in 0..1, in the variants the papers' evaluation code uses.
 
-SSIM is scikit-image's ``structural_similarity`` with the Gaussian-window settings of
-Wang et al. (σ = 1.5, population covariances), the variant 3DGS-family evaluation code
-reimplements; both images are quantised to 8 bits first, as images saved to PNG are.
+Every function takes ``[H, W, 3]`` float arrays (or tensors) and works in float64.
+
+PSNR comes in two reductions:
+
+- ``image``: one MSE over every pixel and channel (nerfbaselines, torchmetrics, 3DGS's
+  ``metrics.py`` on a batched ``[1, 3, H, W]`` tensor).
+- ``channel_mean``: the mean of the three per-channel PSNRs, what 3DGS's ``psnr`` returns
+  for an unbatched ``[3, H, W]`` tensor followed by ``.mean()`` (HUGS, GauHuman).
+
+SSIM (Wang et al. 2004, K1 = 0.01, K2 = 0.03, data range 1) comes in three variants:
+
+- ``skimage``: scikit-image's ``structural_similarity(gaussian_weights=True, sigma=1.5,
+  use_sample_covariance=False, data_range=1, channel_axis=-1)``: an 11-tap Gaussian
+  window, averaged over the pixels whose window lies inside the image. torchmetrics'
+  SSIM and nerfbaselines' dm_pix port give the same number (they also average only the
+  valid region).
+- ``3dgs``: the 3DGS ``ssim`` (GaussianAvatars, HUGS, GauHuman): the same window applied
+  with zero padding, averaged over the whole image, borders included.
+- ``skimage_uniform``: scikit-image's defaults (7×7 uniform window, sample covariance), as
+  InstantNVR-style evaluation calls ``structural_similarity(pred, gt, channel_axis=2)``.
 """
 
 from __future__ import annotations
 
+import functools
+
+import cv2
 import numpy as np
-from skimage.metrics import structural_similarity
+import torch
+from torch import Tensor
+
+from avatarkit.errors import AvatarkitError
+
+PSNR_VARIANTS = ("image", "channel_mean")
+SSIM_VARIANTS = ("skimage", "3dgs", "skimage_uniform")
 
 
 def quantize(img: np.ndarray) -> np.ndarray:
@@ -16,22 +42,116 @@ def quantize(img: np.ndarray) -> np.ndarray:
     return np.round(np.clip(img, 0.0, 1.0) * 255.0) / 255.0
 
 
-def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    """PSNR in dB for images in 0..1. [H, W, 3]"""
-    mse = float(np.mean((pred.astype(np.float64) - gt.astype(np.float64)) ** 2))
-    return float("inf") if mse == 0 else -10.0 * np.log10(mse)
+def _as64(img) -> Tensor:
+    return torch.as_tensor(np.asarray(img), dtype=torch.float64)
 
 
-def ssim(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Mean SSIM over channels, Gaussian window σ = 1.5, data range 1. [H, W, 3]"""
-    return float(
-        structural_similarity(
-            pred.astype(np.float64),
-            gt.astype(np.float64),
-            channel_axis=-1,
-            data_range=1.0,
-            gaussian_weights=True,
-            sigma=1.5,
-            use_sample_covariance=False,
-        )
-    )
+def psnr(pred: np.ndarray, gt: np.ndarray, variant: str = "image") -> float:
+    """PSNR in dB for images in 0..1 (inf for identical images).
+
+    Args:
+        pred, gt: images. [H, W, C]
+        variant: "image" (one MSE) or "channel_mean" (mean of per-channel PSNRs).
+    """
+    diff2 = (_as64(pred) - _as64(gt)) ** 2  # [H, W, C]
+    if variant == "image":
+        mses = diff2.mean().reshape(1)
+    elif variant == "channel_mean":
+        mses = diff2.reshape(-1, diff2.shape[-1]).mean(0)  # [C]
+    else:
+        raise AvatarkitError(f"psnr variant '{variant}': expected one of {list(PSNR_VARIANTS)}")
+    if bool((mses == 0).any()):
+        return float("inf")
+    return float((-10.0 * torch.log10(mses)).mean())
+
+
+@functools.lru_cache(maxsize=32)
+def _filter_matrix(n: int, kind: str, mode: str) -> Tensor:
+    """1-D window filtering of length-``n`` signals as a matrix. [n_out, n]
+
+    ``kind`` "gaussian" is the 11-tap σ = 1.5 window (scikit-image's truncate 3.5),
+    "uniform7" the 7-tap box. ``mode`` "valid" keeps outputs whose window lies inside the
+    signal; "zero" keeps all n, treating samples outside as zeros.
+    """
+    if kind == "gaussian":
+        x = torch.arange(-5, 6, dtype=torch.float64)
+        taps = torch.exp(-0.5 * (x / 1.5) ** 2)
+        taps = taps / taps.sum()
+    else:
+        taps = torch.full((7,), 1.0 / 7.0, dtype=torch.float64)
+    size, half = len(taps), len(taps) // 2
+    if n < size:
+        raise AvatarkitError(f"SSIM needs images at least {size} pixels wide and high, got a side of {n}")
+    centres = torch.arange(half, n - half) if mode == "valid" else torch.arange(n)  # [n_out]
+    offset = torch.arange(n)[None, :] - centres[:, None] + half  # [n_out, n] tap index
+    inside = (offset >= 0) & (offset < size)
+    return torch.where(inside, taps[offset.clamp(0, size - 1)], torch.zeros((), dtype=torch.float64))
+
+
+def ssim(pred: np.ndarray, gt: np.ndarray, variant: str = "skimage") -> float:
+    """Mean SSIM over pixels and channels, data range 1.
+
+    Args:
+        pred, gt: images in 0..1. [H, W, C]
+        variant: "skimage", "3dgs" or "skimage_uniform" (see the module docstring).
+    """
+    if variant not in SSIM_VARIANTS:
+        raise AvatarkitError(f"ssim variant '{variant}': expected one of {list(SSIM_VARIANTS)}")
+    x, y = _as64(pred).permute(2, 0, 1), _as64(gt).permute(2, 0, 1)  # [C, H, W]
+    H, W = x.shape[1:]
+    kind = "uniform7" if variant == "skimage_uniform" else "gaussian"
+    mode = "zero" if variant == "3dgs" else "valid"
+    Gh, Gw = _filter_matrix(H, kind, mode), _filter_matrix(W, kind, mode)  # [H', H], [W', W]
+    stack = torch.cat([x, y, x * x, y * y, x * y])  # [5C, H, W]
+    mu_x, mu_y, xx, yy, xy = (Gh @ stack @ Gw.T).chunk(5)  # [C, H', W'] each
+    cov_norm = 49.0 / 48.0 if variant == "skimage_uniform" else 1.0  # sample covariance
+    vx, vy, vxy = cov_norm * (xx - mu_x**2), cov_norm * (yy - mu_y**2), cov_norm * (xy - mu_x * mu_y)
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * vxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (vx + vy + c2))
+    return float(s.mean())
+
+
+def mask_bbox(mask: np.ndarray, inclusive: bool = True) -> tuple[int, int, int, int] | None:
+    """Row and column bounds ``(r0, r1, c0, c1)`` of a mask's nonzero pixels, for ``[r0:r1, c0:c1]``.
+
+    Args:
+        mask: coverage in 0..1. [H, W]
+        inclusive: True keeps the last foreground row and column; False drops them, as
+            HUGS's crop ``img[:, ymin:ymax, xmin:xmax]`` does.
+
+    Returns:
+        The bounds, or None for an empty mask.
+    """
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return None
+    end = 1 if inclusive else 0
+    return int(rows[0]), int(rows[-1]) + end, int(cols[0]), int(cols[-1]) + end
+
+
+def box_mask(vertices: np.ndarray, K: np.ndarray, w2c: np.ndarray, width: int, height: int,
+             margin: float) -> np.ndarray:  # fmt: skip
+    """Pixels inside the projection of the vertices' axis-aligned box grown by ``margin``.
+
+    The projection of a box is the convex hull of its eight projected corners; GauHuman
+    fills the box's projected faces, which covers the same pixels.
+
+    Args:
+        vertices: posed body vertices in world space. [V, 3]
+        K: intrinsics, pixel (i, j) spanning [j, j+1] x [i, i+1]. [3, 3]
+        w2c: world-to-camera transform. [4, 4]
+        width, height: image size.
+        margin: metres added on every side of the box.
+
+    Returns:
+        Boolean mask. [H, W]
+    """
+    lo, hi = vertices.min(0) - margin, vertices.max(0) + margin  # [3]
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])  # [8, 3]
+    cam = corners @ w2c[:3, :3].T + w2c[:3, 3]  # [8, 3]
+    uv = cam @ K.T  # [8, 3]
+    uv = uv[:, :2] / np.maximum(uv[:, 2:], 1e-9) - 0.5  # pixel centres at integers
+    hull = cv2.convexHull(np.round(uv).astype(np.int32))
+    out = np.zeros((height, width), np.uint8)
+    cv2.fillConvexPoly(out, hull, 1)
+    return out.astype(bool)
