@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from avatarkit.rotations import quat_to_rotmat
-
-# Rows of a chunked distance matrix, so that [rows, M] stays near 64 MiB of float32.
-_CHUNK_ENTRIES = 1 << 24
-
 
 def sample_in(gaussians: dict[str, Tensor]) -> Tensor:
     """One point drawn from each Gaussian N(means, R·diag(exp(scales))²·Rᵀ). [M, 3]
@@ -85,6 +83,10 @@ def gaussian_kl(mu0: Tensor, q0: Tensor, s0: Tensor, mu1: Tensor, q1: Tensor, s1
 def nearest_other(points: Tensor, groups: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Each point's nearest other point, optionally only among points of its own group.
 
+    A k-d tree (scipy) on the CPU. Groups become a fourth coordinate spaced farther apart
+    than any two points, so a point's nearest neighbour lies in its own group whenever the
+    group has another point.
+
     Args:
         points: positions. [N, 3]
         groups: group label of each point (e.g. the parent face); None: one group. [N]
@@ -93,35 +95,34 @@ def nearest_other(points: Tensor, groups: Tensor | None = None) -> tuple[Tensor,
         (index, distance); index -1 and distance inf where a point has no other point. [N]
     """
     n = points.shape[0]
-    index = torch.full((n,), -1, dtype=torch.long, device=points.device)
-    dist = torch.full((n,), math.inf, dtype=points.dtype, device=points.device)
-    rows = max(1, _CHUNK_ENTRIES // max(n, 1))
-    for start in range(0, n, rows):
-        stop = min(start + rows, n)
-        d = torch.cdist(points[start:stop], points, compute_mode="donot_use_mm_for_euclid_dist")  # [r, N]
-        r = torch.arange(stop - start, device=points.device)
-        d[r, r + start] = math.inf
-        if groups is not None:
-            d = d.masked_fill(groups[start:stop, None] != groups[None], math.inf)
-        dist[start:stop], index[start:stop] = d.min(1)
-    index[torch.isinf(dist)] = -1
-    return index, dist
+    index = torch.full((n,), -1, dtype=torch.long)
+    dist = torch.full((n,), math.inf, dtype=points.dtype)
+    if n < 2:
+        return index.to(points.device), dist.to(points.device)
+    p = points.detach().cpu().double().numpy()
+    gap = 2.0 * (float(np.linalg.norm(np.ptp(p, axis=0))) + 1.0)  # more than any in-group distance
+    if groups is not None:
+        p = np.hstack([p, groups.detach().cpu().double().numpy()[:, None] * gap])
+    d, i = cKDTree(p).query(p, k=2, distance_upper_bound=gap / 2)  # [N, 2]; self is usually first
+    first_is_self = i[:, 0] == np.arange(n)
+    d = np.where(first_is_self, d[:, 1], d[:, 0])  # an exact duplicate may come before self
+    i = np.where(first_is_self, i[:, 1], i[:, 0])
+    found = np.isfinite(d)
+    index[torch.from_numpy(found)] = torch.from_numpy(i[found]).long()
+    dist[torch.from_numpy(found)] = torch.from_numpy(d[found]).to(points.dtype)
+    return index.to(points.device), dist.to(points.device)
 
 
 def nearest_distance(points: Tensor, targets: Tensor) -> Tensor:
-    """Distance from each point to its nearest target (e.g. a body vertex). [N]
+    """Distance from each point to its nearest target (e.g. a body vertex), by a k-d tree. [N]
 
     Args:
         points: positions. [N, 3]
         targets: positions, V ≥ 1. [V, 3]
     """
-    out = torch.empty(points.shape[0], dtype=points.dtype, device=points.device)
-    rows = max(1, _CHUNK_ENTRIES // max(targets.shape[0], 1))
-    for start in range(0, points.shape[0], rows):
-        stop = min(start + rows, points.shape[0])
-        d = torch.cdist(points[start:stop], targets.to(points), compute_mode="donot_use_mm_for_euclid_dist")
-        out[start:stop] = d.min(1).values
-    return out
+    tree = cKDTree(targets.detach().cpu().double().numpy())
+    d, _ = tree.query(points.detach().cpu().double().numpy(), k=1)
+    return torch.from_numpy(d).to(device=points.device, dtype=points.dtype)
 
 
 def within_budget(priority: Tensor, clone: Tensor, split: Tensor, room: int, split_cost: int) -> tuple[Tensor, Tensor]:

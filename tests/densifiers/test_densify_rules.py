@@ -53,6 +53,9 @@ def test_nearest_other_and_nearest_distance_match_brute_force():
         assert abs(dist[i] - min(d)) < 1e-5
     idx_all, _ = nearest_other(pts)
     assert all(int(idx_all[i]) != i for i in range(40))
+    twins = torch.tensor([[0.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0], [5.0, 0, 0]])
+    idx, dist = nearest_other(twins)
+    assert all(int(idx[i]) != i and int(idx[i]) < 3 for i in range(3)) and (dist[:3] == 0).all() and idx[3] < 3
     targets = torch.randn(7, 3, generator=g)
     ref = torch.stack([min((p - t).norm() for t in targets) for p in pts])
     assert torch.allclose(nearest_distance(pts, targets), ref, atol=1e-6)
