@@ -101,7 +101,7 @@ class ADC(Densifier):
         parents = g.tensors()
         merged, merged_away = self._merges(ctx, parents, grads, big, clone | split)
         g.extend(self._clones(parents, clone))
-        g.extend(split_children(parents, split, self.cfg.split_children, self.cfg.split_shrink))
+        g.extend(self._split_children(parents, split))
         if merged is not None:
             g.extend(merged)
         grown = len(g) - n0
@@ -131,6 +131,10 @@ class ADC(Densifier):
     def _clones(self, parents: dict[str, Tensor], mask: Tensor) -> dict[str, Tensor]:
         """The copies made for masked parents (3DGS: exact copies). [M, ...]"""
         return {k: v[mask] for k, v in parents.items()}
+
+    def _split_children(self, parents: dict[str, Tensor], mask: Tensor) -> dict[str, Tensor]:
+        """``split_children`` children per masked parent, drawn from it, scale ÷ ``split_shrink``. [n·M, ...]"""
+        return split_children(parents, mask, self.cfg.split_children, self.cfg.split_shrink)
 
     def _merges(
         self, ctx: StepContext, parents: dict[str, Tensor], grads: Tensor, big: Tensor, busy: Tensor
