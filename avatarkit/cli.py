@@ -19,6 +19,7 @@ COMMANDS = {
     "eval": ("avatarkit.commands.eval", "render the val/test splits of a run and print PSNR/SSIM"),
     "export": ("avatarkit.commands.export", "write a posed frame of a run as an INRIA 3DGS PLY"),
     "synth": ("avatarkit.commands.synth", "write a synthetic subject (kind=head|body) to disk"),
+    "preprocess": ("avatarkit.commands.preprocess", "raw videos/images to a dataset: frames, masks, calibration"),
     "list": ("avatarkit.commands.list", "print every registry and its entries"),
 }
 

@@ -1,0 +1,9 @@
+# PeopleSnapshot as preprocessed by InstantAvatar (cameras.npz, images/, masks/*.npy, poses).
+# Splits: the subject's published frame ranges (subject: auto reads the root folder's name).
+name: peoplesnapshot
+root: ???
+subject: auto
+splits: {}              # e.g. +data.splits.train=[0,100,2]  ([start, stop, step], stop exclusive)
+refined_poses: true     # poses/anim_nerf_{split}.npz where present
+background: [1.0, 1.0, 1.0]
+cache_mb: 512

@@ -1,0 +1,12 @@
+# ZJU-MoCap (original or InstantNVR's refined release): annots.npy, images, masks, SMPL per frame.
+name: zjumocap
+root: ???
+protocol: refine        # refine (InstantNVR: camera 4, 100 frames at step 5) | arah (camera 1, 570 frames)
+splits: {}              # e.g. +data.splits.train={cameras:[0],frames:[0,100,1]}
+smpl_model: ${oc.select:body_model.model_path,null}   # for the Rh/Th conversion; null: <root>/body_model/
+params_dir: auto        # smpl_params | params
+mask_dir: auto          # mask | mask_cihp | masks
+param_offset: 0         # CoreView_313/315 name images by a 1-based count: 1
+undistort: true
+background: [1.0, 1.0, 1.0]
+cache_mb: 512
