@@ -17,7 +17,9 @@ from typing import Any, Callable
 COMMANDS = {
     "train": ("avatarkit.commands.train", "train an avatar (method=..., data=..., any override)"),
     "eval": ("avatarkit.commands.eval", "render the val/test splits of a run and print PSNR/SSIM"),
-    "export": ("avatarkit.commands.export", "write a posed frame of a run as an INRIA 3DGS PLY"),
+    "export": ("avatarkit.commands.export", "write a pose as 3DGS PLY / .splat, the posed mesh, or the avatar file"),
+    "render": ("avatarkit.commands.render", "render a motion, a turntable or a split beside ground truth (MP4/PNG/EXR)"),
+    "view": ("avatarkit.commands.view", "serve a web viewer that plays and poses the avatar (viser)"),
     "synth": ("avatarkit.commands.synth", "write a synthetic subject (kind=head|body) to disk"),
     "preprocess": ("avatarkit.commands.preprocess", "raw videos/images to a dataset: frames, masks, calibration"),
     "list": ("avatarkit.commands.list", "print every registry and its entries"),

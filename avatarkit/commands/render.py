@@ -1,0 +1,128 @@
+"""``avatarkit render run=DIR|FILE``: videos, PNG frames and EXR depth/alpha passes of an avatar."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import hydra
+import numpy as np
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from avatarkit.cli import reports_errors
+from avatarkit.data.base import Frame
+from avatarkit.data.images import write_rgba
+from avatarkit.errors import AvatarkitError
+from avatarkit.export.exr import write_depth_exr
+from avatarkit.export.render import VideoWriter, render_view, turntable, world_up
+from avatarkit.export.source import AvatarSource, Pose, dataset_pose, open_source, select_pose, sequence
+
+MODES = ("motion", "turntable", "compare")
+
+
+def camera_frame(source: AvatarSource, split: str, camera: int | None) -> Frame:
+    """A camera of ``split`` (its first, or the one with index ``camera``, from any split)."""
+    frames = source.frames(split)
+    if camera is None:
+        if not frames:
+            raise AvatarkitError(f"split '{split}' has no cameras")
+        return frames[0]
+    for f in frames + source.frames("all"):
+        if f.camera == int(camera):
+            return f
+    cameras = sorted({f.camera for f in source.frames("all")})
+    raise AvatarkitError(f"camera {camera} is not a camera of this avatar's dataset (has {cameras})")
+
+
+def shots(source: AvatarSource, cfg: DictConfig) -> tuple[str, list[tuple[Pose | None, Frame]], list[str]]:
+    """What to render: a name and (pose, camera) pairs; pose None means the frame's own timestep."""
+    if cfg.mode == "motion":
+        poses, notes = sequence(source, cfg.split, cfg.pose_file)
+        frame = camera_frame(source, cfg.split, cfg.camera)
+        name = Path(cfg.pose_file).stem if cfg.pose_file else cfg.split
+        return f"motion_{name}_cam{frame.camera:02d}", [(p, frame) for p in poses], notes
+    if cfg.mode == "turntable":
+        pose, notes = select_pose(source, cfg.split, cfg.timestep, cfg.pose_file, int(cfg.pose_index), cfg.canonical)
+        frame = camera_frame(source, cfg.split if cfg.split != "all" else "train", cfg.camera)
+        _, gs = source.posed(pose)
+        weights = gs.opacities.detach().double().numpy()
+        centre = (gs.means.detach().double().numpy() * weights[:, None]).sum(0) / max(weights.sum(), 1e-12)
+        if int(cfg.frames) < 1:
+            raise AvatarkitError(f"frames must be ≥ 1, got {cfg.frames}")
+        cams = turntable(frame, centre, world_up(source.frames("all")), int(cfg.frames))
+        return f"turntable_{pose.label}", [(pose, c) for c in cams], notes
+    frames = source.frames(cfg.split)
+    if not frames:
+        raise AvatarkitError(f"split '{cfg.split}' has no frames")
+    return f"compare_{cfg.split}", [(None, f) for f in frames], []
+
+
+@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
+@reports_errors
+def main(cfg: DictConfig) -> None:
+    if cfg.mode not in MODES:
+        raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
+    if not (cfg.video or cfg.png or cfg.exr):
+        raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
+    if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
+        raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
+    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
+    name, todo, notes = shots(source, cfg)
+    for note in notes:
+        print(f"note: {note}")
+    if cfg.max_frames and int(cfg.max_frames) > 0:
+        todo = todo[: int(cfg.max_frames)]
+    out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
+    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+    posed: dict[int, object] = {}
+    psnrs = []
+    for i, (pose, frame) in enumerate(tqdm(todo, desc="render", dynamic_ncols=True, leave=False)):
+        if pose is None:  # compare: the frame's own timestep, posed once per timestep
+            if frame.timestep not in posed:
+                posed[frame.timestep] = source.posed(dataset_pose(source, frame.split, frame.timestep))[1]
+            gs = posed[frame.timestep]
+        else:
+            key = id(pose)
+            if key not in posed:
+                posed[key] = source.posed(pose)[1]
+            gs = posed[key]
+        view = render_view(source, gs, frame, float(cfg.scale))
+        image = view.rgb
+        if cfg.mode == "compare":
+            gt = _ground_truth(source, frame, view.rgb.shape[:2])
+            psnrs.append(-10 * np.log10(max(float(((np.clip(view.rgb, 0, 1) - gt) ** 2).mean()), 1e-12)))
+            image = np.concatenate([gt, view.rgb], 1)  # [H, 2W, 3]: ground truth | render
+        if video is not None:
+            video.write(image)
+        if cfg.png:
+            alpha = np.ones_like(image[..., :1]) if cfg.mode == "compare" else view.alpha[..., None]
+            write_rgba(out / "png" / f"{i:05d}.png", np.concatenate([np.clip(image, 0, 1), alpha], -1))
+        if cfg.exr:
+            write_depth_exr(out / "exr" / f"{i:05d}.exr", view.depth, view.alpha, view.K, view.w2c)
+    if video is not None:
+        video.close()
+        print(f"wrote {video.frames} frames at {cfg.fps:g} fps to {video.path}")
+    written = [kind for kind in ("png", "exr") if cfg[kind]]
+    if written:
+        print(f"wrote {len(todo)} frames as {' and '.join(written)} to {out}")
+    if psnrs:
+        print(f"PSNR against ground truth: {np.mean(psnrs):.2f} dB over {len(psnrs)} frames")
+
+
+def _ground_truth(source: AvatarSource, frame: Frame, size: tuple[int, int]) -> np.ndarray:
+    """The frame's image on the avatar's background, resized to the render's size. [H, W, 3]"""
+    rgb = np.asarray(source.data().load(_dataset_frame(source, frame))[0])
+    if rgb.shape[:2] != size:
+        rgb = cv2.resize(rgb, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    return rgb
+
+
+def _dataset_frame(source: AvatarSource, frame: Frame) -> Frame:
+    """The dataset's own record of a frame (an avatar file's cameras carry no image paths)."""
+    if frame.image_path.is_file():
+        return frame
+    for f in source.data().frames(frame.split):
+        if f.camera == frame.camera and f.timestep == frame.timestep:
+            return f
+    raise AvatarkitError(f"the dataset has no image of {frame.split} camera {frame.camera} timestep {frame.timestep}")

@@ -1,0 +1,1 @@
+"""The web viewer: server-side rendering behind a viser page."""
