@@ -1,4 +1,4 @@
-"""``avatarkit synth kind=head|body out=DIR``: write a synthetic subject to disk."""
+"""``avatarkit synth kind=head|body [layout=...] out=DIR``: write a synthetic subject to disk."""
 
 from __future__ import annotations
 
@@ -12,4 +12,4 @@ from avatarkit.data.synth import synth_main
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="synth")
 @reports_errors
 def main(cfg: DictConfig) -> None:
-    synth_main(cfg.kind, cfg.out, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant)
+    synth_main(cfg.kind, cfg.out, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant, cfg.layout)

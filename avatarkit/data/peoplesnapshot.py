@@ -116,7 +116,8 @@ class PeopleSnapshotFormat(CapturedFormat):
         for split, value in (cfg.splits or {}).items():
             if split not in SPLIT_NAMES:
                 raise AvatarkitError(f"data.splits: unknown split '{split}'; expected {list(SPLIT_NAMES)}")
-            ranges[split] = list(value) if value is not None else []
+            if value is not None:  # null: the subject's range
+                ranges[split] = value
         return ranges
 
     def _split_params(self, split: str, indices: list[int], spec: Any) -> tuple[list[dict], str]:

@@ -51,6 +51,8 @@ def merge_splits(preset: Mapping[str, Any], overrides: Mapping[str, Any] | None,
     """
     out = {name: dict(preset.get(name, {"cameras": [], "frames": []})) for name in SPLIT_NAMES}
     for name, entry in (overrides or {}).items():
+        if entry is None:
+            continue
         if name not in SPLIT_NAMES:
             raise AvatarkitError(f"{where}: unknown split '{name}'; expected {list(SPLIT_NAMES)}")
         if not isinstance(entry, Mapping):
@@ -58,7 +60,7 @@ def merge_splits(preset: Mapping[str, Any], overrides: Mapping[str, Any] | None,
         unknown = sorted(set(entry) - {"cameras", "frames"})
         if unknown:
             raise AvatarkitError(f"{where}.{name}: unknown key(s) {unknown}; expected 'cameras' and 'frames'")
-        out[name].update(entry)
+        out[name].update({k: v for k, v in entry.items() if v is not None})  # null: keep the preset's
     return out
 
 

@@ -3,7 +3,10 @@
 name: peoplesnapshot
 root: ???
 subject: auto
-splits: {}              # e.g. +data.splits.train=[0,100,2]  ([start, stop, step], stop exclusive)
+splits:                 # null: the subject's; [start, stop, step], stop exclusive, e.g. data.splits.train=[0,100,2]
+  train: null
+  val: null
+  test: null
 refined_poses: true     # poses/anim_nerf_{split}.npz where present
 background: [1.0, 1.0, 1.0]
 cache_mb: 512

@@ -2,7 +2,10 @@
 name: zjumocap
 root: ???
 protocol: refine        # refine (InstantNVR: camera 4, 100 frames at step 5) | arah (camera 1, 570 frames)
-splits: {}              # e.g. +data.splits.train={cameras:[0],frames:[0,100,1]}
+splits:                 # null: the protocol's; e.g. data.splits.train.cameras=[0,6,12,18]
+  train: {cameras: null, frames: null}
+  val: {cameras: null, frames: null}
+  test: {cameras: null, frames: null}
 smpl_model: ${oc.select:body_model.model_path,null}   # for the Rh/Th conversion; null: <root>/body_model/
 params_dir: auto        # smpl_params | params
 mask_dir: auto          # mask | mask_cihp | masks

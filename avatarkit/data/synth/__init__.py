@@ -1,7 +1,9 @@
 """Synthetic subjects: body models posed, textured and rendered by a mesh rasterizer.
 
-``make_subject`` writes one in the nersemble layout; the ``synth`` dataset format
-makes one into the cache on first use. ``synth_main`` backs ``avatarkit synth``.
+``make_subject`` writes one in the nersemble layout, ``write_layout`` a body in the
+peoplesnapshot, zjumocap or colmap layout (or a raw ``capture`` for preprocessing); the
+``synth`` dataset format makes one into the cache on first use. ``synth_main`` backs
+``avatarkit synth``.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from pathlib import Path
 
 from avatarkit.data.synth.format import SynthFormat, SynthSpec, cached_subject
 from avatarkit.data.synth.subject import make_subject
+from avatarkit.errors import AvatarkitError
 
 
 def synth_main(
@@ -21,6 +24,7 @@ def synth_main(
     n_cameras: int | None = None,
     n_frames: int | None = None,
     variant: str = "default",
+    layout: str = "nersemble",
 ) -> Path:
     """Generates a subject into ``out`` (or into the cache when None) and says where.
 
@@ -32,11 +36,25 @@ def synth_main(
         n_cameras: cameras in the ring (None: per-kind default).
         n_frames: timesteps (None: 32).
         variant: "default" or "procedural" body model.
+        layout: "nersemble" (heads or bodies), or for bodies "peoplesnapshot",
+            "zjumocap", "colmap" or "capture" (raw footage for ``avatarkit preprocess``).
 
     Returns:
         The subject folder.
     """
     start = time.perf_counter()
+    if layout != "nersemble":
+        from avatarkit.data.synth.layouts import LAYOUTS, write_layout
+
+        if layout not in LAYOUTS:
+            raise AvatarkitError(f"synth layout '{layout}': expected one of {list(LAYOUTS)}")
+        if kind != "body":
+            raise AvatarkitError(f"synth layout '{layout}' holds SMPL bodies; use kind=body (heads: layout=nersemble)")
+        if out is None:
+            raise AvatarkitError(f"synth layout '{layout}' needs out=DIR")
+        path = write_layout(out, layout, seed, resolution, n_cameras, n_frames, variant)
+        print(f"synthetic body in the {layout} layout in {path} ({time.perf_counter() - start:.1f} s)")
+        return path
     if out is None:
         path = cached_subject(SynthSpec(kind, seed, resolution, n_cameras, n_frames, variant))
     else:

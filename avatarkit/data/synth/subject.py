@@ -245,6 +245,27 @@ def _write_params(out: Path, kind: str, posed: Posed) -> list[str]:
     return paths
 
 
+def rig_and_texture(kind: str, posed: Posed, regions: np.ndarray, seed: int, resolution: int,
+                    n_cameras: int) -> tuple[Rig, Texture]:
+    """The camera ring framing the whole sequence, and the subject's texture.
+
+    Args:
+        kind: "head" or "body".
+        posed: the sequence and canonical surface.
+        regions: appearance region code per vertex. [V]
+        seed: appearance seed.
+        resolution: image width and height.
+        n_cameras: number of cameras.
+    """
+    centre = 0.5 * (posed.vertices.reshape(-1, 3).min(0) + posed.vertices.reshape(-1, 3).max(0))
+    radius = float(np.linalg.norm(posed.vertices - centre, axis=-1).max())
+    rig = make_rig(kind, centre, radius, n_cameras, resolution)
+    eye_centres, eye_radius = eye_geometry(posed.canonical, regions)
+    extent = float((posed.canonical.max(0) - posed.canonical.min(0)).max())
+    app = appearance.make_appearance(seed, extent / TEXEL_RESOLUTION, eye_centres, eye_radius)
+    return rig, Texture(posed, regions, app)
+
+
 def write_subject(out: Path, kind: str, posed: Posed, regions: np.ndarray, seed: int, resolution: int, n_cameras: int) -> Path:
     """Renders and writes every split of a posed subject into ``out``.
 
@@ -263,13 +284,7 @@ def write_subject(out: Path, kind: str, posed: Posed, regions: np.ndarray, seed:
     """
     T = len(posed.vertices)
     n_test = max(1, T // 4) if T >= 2 else 0
-    centre = 0.5 * (posed.vertices.reshape(-1, 3).min(0) + posed.vertices.reshape(-1, 3).max(0))
-    radius = float(np.linalg.norm(posed.vertices - centre, axis=-1).max())
-    rig = make_rig(kind, centre, radius, n_cameras, resolution)
-    eye_centres, eye_radius = eye_geometry(posed.canonical, regions)
-    extent = float((posed.canonical.max(0) - posed.canonical.min(0)).max())
-    app = appearance.make_appearance(seed, extent / TEXEL_RESOLUTION, eye_centres, eye_radius)
-    texture = Texture(posed, regions, app)
+    rig, texture = rig_and_texture(kind, posed, regions, seed, resolution, n_cameras)
     param_paths = _write_params(out, kind, posed)
     train_t, test_t = range(T - n_test), range(T - n_test, T)
     splits = {
