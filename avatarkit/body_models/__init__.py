@@ -6,10 +6,11 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput
 from avatarkit.body_models import anny, cage, flame, smpl  # noqa: F401  (register the entries)
+from avatarkit.errors import AvatarkitError
 
 
 def build(name: str, **kwargs: Any) -> BodyModel:
@@ -22,4 +23,21 @@ def build(name: str, **kwargs: Any) -> BodyModel:
     return BODY_MODELS.build({"name": name, **kwargs})
 
 
-__all__ = ["BODY_MODELS", "BodyModel", "BodyModelOutput", "build"]
+def resolve_body_config(cfg: Mapping[str, Any], data: Any) -> dict[str, Any]:
+    """A run's ``body_model`` config made concrete for its dataset.
+
+    Each entry decides (``BodyModel.for_dataset``): ``model_path`` defaults to the file
+    the dataset ships, ``anny``'s ``params: auto`` and the ``cage``'s ``source: auto``
+    become the dataset's kind (``flame`` or ``smpl``).
+
+    Args:
+        cfg: the ``body_model`` config (with ``name``).
+        data: the dataset; its ``body_kind`` and ``body_model_path`` are read.
+    """
+    cfg = dict(cfg)
+    if "name" not in cfg:
+        raise AvatarkitError(f"body_model config has no 'name'; registered: {', '.join(BODY_MODELS.names())}")
+    return BODY_MODELS.get(cfg["name"]).for_dataset(cfg, data.body_kind, data.body_model_path)
+
+
+__all__ = ["BODY_MODELS", "BodyModel", "BodyModelOutput", "build", "resolve_body_config"]

@@ -12,7 +12,7 @@ body (13,718 vertices, 104 bones) an SMPL-layout body:
   changes) around the default person, scaled so a coefficient of 1 is one standard
   deviation; components past the rank of that space are zero.
 * FLAME expression blendshapes: Anny's ARKit-style facial actions, one per component in
-  ``EXPRESSIONS`` order (coefficient 1 = the full action), the rest zero. Eye-gaze actions
+  ``expression_actions`` order (coefficient 1 = the full action), the rest zero. Eye-gaze actions
   are left out: eyeball rotation is FLAME's eye pose.
 * ``posedirs`` are zero: Anny has no pose correctives.
 
@@ -22,6 +22,7 @@ towards +z), metres, the subject's left at +x.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from functools import lru_cache
 from typing import Any
@@ -86,28 +87,42 @@ def configure_cache() -> None:
 
     Anny's first instantiation builds ~0.8 GB of derived data in about a minute; keeping
     it in one place reuses it across runs, fresh clones and test sessions.
+
+    ``anny.paths`` reads ``ANNY_CACHE_DIR`` once, when ``anny`` is first imported, so
+    setting the variable after any import of ``anny`` (a test's ``importorskip``, a
+    caller's own import) went unnoticed and Anny cached to ``~/.cache/anny``. The
+    folder is therefore also handed to the imported package. Warp reads
+    ``WARP_CACHE_PATH`` when Anny first initialises it (its first model), which comes
+    after this call.
     """
     os.environ.setdefault("ANNY_CACHE_DIR", str(cache_dir("anny")))
     os.environ.setdefault("WARP_CACHE_PATH", str(cache_dir("warp")))
+    try:
+        from anny import paths
+    except ImportError:
+        return
+    paths.set_anny_cache_path(os.environ["ANNY_CACHE_DIR"])
 
 
 def anny_available() -> bool:
-    """Whether the optional ``anny`` package is installed."""
-    try:
-        import anny  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether the optional ``anny`` package is installed (without importing it)."""
+    return importlib.util.find_spec("anny") is not None
+
+
+def import_anny() -> Any:
+    """The ``anny`` package, its cache configured (see ``configure_cache``)."""
+    if not anny_available():
+        raise AvatarkitError("the 'anny' body model needs the optional package: pip install 'avatarkit[anny]'")
+    configure_cache()
+    import anny
+
+    return anny
 
 
 @lru_cache(maxsize=2)
 def load_anny(kind: str) -> Any:
     """An Anny model: ``head`` (head topology, facial actions) or ``body`` (full body)."""
-    configure_cache()
-    try:
-        import anny
-    except ImportError as exc:
-        raise AvatarkitError("the 'anny' body model needs the optional package: pip install 'avatarkit[anny]'") from exc
+    anny = import_anny()
     if kind == "head":
         return anny.Anny(rig="makehuman-head", topology="head", facial_actions="all", local_changes="default")
     return anny.Anny(local_changes="default")
@@ -198,13 +213,19 @@ def fit_regressor(verts: np.ndarray, targets: np.ndarray, k: int = 48, ridge: fl
     return R
 
 
-def group_weights(model: Any, groups: list[tuple[list[str], list[str]]], rest_group: int) -> np.ndarray:
-    """Sums Anny's bone weights per joint group; unlisted bones go to ``rest_group``. [V, J]"""
-    W = dense_weights(model)
+def bone_owners(model: Any, groups: list[tuple[list[str], list[str]]], rest_group: int) -> np.ndarray:
+    """The joint group of every Anny bone; unlisted bones go to ``rest_group``. [bones]"""
     owner = np.full(model.bone_count, rest_group)
     for j, (bones, _) in enumerate(groups):
         for bone in bones:
             owner[model.bone_labels.index(bone)] = j
+    return owner
+
+
+def group_weights(model: Any, groups: list[tuple[list[str], list[str]]], rest_group: int) -> np.ndarray:
+    """Sums Anny's bone weights per joint group; unlisted bones go to ``rest_group``. [V, J]"""
+    W = dense_weights(model)
+    owner = bone_owners(model, groups, rest_group)
     out = np.zeros((W.shape[0], len(groups)))
     np.add.at(out.T, owner, W.T)
     return out
@@ -224,6 +245,53 @@ def _jaw_subtree(model: Any) -> list[str]:
         if parents[b] in inside:
             inside.append(b)
     return [model.bone_labels[b] for b in inside]
+
+
+def flame_groups(model: Any) -> list[tuple[list[str], list[str]]]:
+    """``FLAME_GROUPS`` with the jaw taking its whole Anny subtree (tongue, teeth, chin)."""
+    groups = list(FLAME_GROUPS.values())
+    groups[2] = (_jaw_subtree(model), ["jaw"])
+    return groups
+
+
+def flame_weights(model: Any) -> np.ndarray:
+    """Skinning weights of the Anny-derived FLAME head over its five joints. [V, 5]
+
+    The FLAME groups' summed bone weights, except that each eyeball turns rigidly with its
+    eye joint, as in FLAME (Anny gives eyeball vertices up to 3 % eyelid weight).
+    """
+    weights = group_weights(model, flame_groups(model), rest_group=1)
+    parts = mesh_parts(model)
+    for part in np.unique(parts):
+        ids = parts == part
+        for joint in (3, 4):
+            if weights[ids, joint].mean() > 0.5:
+                weights[ids] = np.eye(5)[joint]
+    return weights
+
+
+def smpl_weights(model: Any) -> np.ndarray:
+    """Skinning weights of the Anny-derived SMPL body over its 24 joints. [V, 24]"""
+    return group_weights(model, SMPL_GROUPS, rest_group=15)
+
+
+def expression_actions(model: Any) -> list[str]:
+    """Anny's facial actions in the order of the Anny-derived FLAME expression components.
+
+    Every action but the eye-gaze ones (``eyeLook*``: eyeball rotation is FLAME's eye
+    pose), in Anny's order; component ``i`` is the full action ``i``.
+    """
+    return [a for a in model.facial_action_labels if not a.startswith("eyeLook")]
+
+
+def head_labels(model: Any, rest: np.ndarray) -> np.ndarray:
+    """Region labels of the head topology (as the Anny-derived FLAME file stores them). [V]
+
+    Args:
+        model: the Anny head model.
+        rest: its rest vertices in the SMPL/FLAME frame (any origin). [V, 3]
+    """
+    return head_regions(model, rest, flame_weights(model), mesh_parts(model))
 
 
 def head_regions(model: Any, verts: np.ndarray, weights: np.ndarray, parts: np.ndarray) -> np.ndarray:
@@ -264,18 +332,10 @@ def flame_arrays_from_anny(num_betas: int, num_expression: int, seed: int) -> di
     verts, heads = shape_samples(model, np.random.default_rng(seed), None)
     origin = heads[0, model.bone_labels.index("head")]
     verts, heads = verts - origin, heads - origin
-    groups = list(FLAME_GROUPS.values())
-    groups[2] = (_jaw_subtree(model), ["jaw"])
-    weights = group_weights(model, groups, rest_group=1)
-    parts = mesh_parts(model)
-    for part in np.unique(parts):  # eyeballs turn rigidly with their eye joint, as in FLAME
-        ids = parts == part
-        for joint in (3, 4):
-            if weights[ids, joint].mean() > 0.5:
-                weights[ids] = np.eye(5)[joint]
+    groups = flame_groups(model)
+    weights = flame_weights(model)
     joints = group_heads(model, heads, groups)
-    actions = [i for i, label in enumerate(model.blendshape_labels)
-               if label.startswith("facial_action:") and not label.startswith("facial_action:eyeLook")]  # fmt: skip
+    actions = [list(model.blendshape_labels).index(f"facial_action:{a}") for a in expression_actions(model)]
     expr = np.zeros((verts.shape[1], 3, num_expression))
     use = actions[:num_expression]
     expr[..., : len(use)] = (model.blendshapes[use].cpu().numpy() @ FRAME.T).transpose(1, 2, 0)
@@ -286,7 +346,7 @@ def flame_arrays_from_anny(num_betas: int, num_expression: int, seed: int) -> di
         "posedirs": np.zeros((verts.shape[1], 3, 36)),
         "J_regressor": fit_regressor(verts[:64], joints[:64]),
         "weights": weights,
-        "avatarkit_regions": head_regions(model, verts[0], weights, parts),
+        "avatarkit_regions": head_regions(model, verts[0], weights, mesh_parts(model)),
     }
 
 
@@ -299,7 +359,7 @@ def smpl_arrays_from_anny(num_betas: int, gender: str, seed: int) -> dict[str, n
     verts, heads = shape_samples(model, np.random.default_rng(seed), fixed)
     if fixed is not None:  # sample 0 is the template: give it the file's gender
         verts[0], heads[0] = _gendered_rest(model, fixed)
-    weights = group_weights(model, SMPL_GROUPS, rest_group=15)
+    weights = smpl_weights(model)
     joints = group_heads(model, heads, SMPL_GROUPS)
     return {
         "v_template": verts[0],

@@ -8,7 +8,7 @@ entry is the one exception, see there); every per-subject quantity comes in as a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import torch
@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from avatarkit.body_models import lbs
+from avatarkit.body_models.regions import REGIONS_KEY
 from avatarkit.errors import AvatarkitError
 from avatarkit.registry import Registry
 
@@ -44,11 +45,31 @@ class BodyModelOutput:
 class BodyModel(nn.Module):
     """Base of every body model.
 
-    Subclasses register ``faces`` [F,3] long, ``lbs_weights`` [V,J], ``parents`` [J] long
-    and ``v_template`` [V,3] as buffers and set ``joint_names``.
+    Subclasses register ``faces`` [F,3] long, ``lbs_weights`` [V,J], ``parents`` [J] long,
+    ``v_template`` [V,3] and ``vertex_regions`` ([V] long labels of ``regions.REGIONS``,
+    or None where the model has none) as buffers and set ``joint_names``.
     """
 
     joint_names: list[str]
+    vertex_regions: Optional[Tensor]
+
+    @classmethod
+    def for_dataset(cls, cfg: dict[str, Any], body_kind: str, model_path: Optional[str]) -> dict[str, Any]:
+        """The entry's config for a dataset: ``model_path`` defaults to the file it ships.
+
+        Args:
+            cfg: the ``body_model`` config (with ``name``).
+            body_kind: the dataset's ``flame`` or ``smpl``.
+            model_path: the model file the dataset ships, or None.
+        """
+        cfg = dict(cfg)
+        if not cfg.get("model_path"):
+            if model_path is None:
+                raise AvatarkitError(
+                    f"body_model '{cfg['name']}' needs body_model.model_path: the dataset ships no model file"
+                )
+            cfg["model_path"] = str(model_path)
+        return cfg
 
     @property
     def num_joints(self) -> int:
@@ -146,6 +167,9 @@ class LinearBlendModel(BodyModel):
         )
         self._levels = lbs.tree_levels(parents)
         self._order = lbs.level_order(self._levels)
+        regions = data.get(REGIONS_KEY)  # optional; its shape is checked where the file is loaded
+        regions = None if regions is None else torch.as_tensor(np.asarray(regions).astype(np.int64))
+        self.register_buffer("vertex_regions", regions, persistent=False)  # [V] or None
         # Files without pose correctives (zeros) skip the largest matmul of the forward pass.
         self.has_pose_correctives = bool(posedirs.abs().max() > 0)
 
@@ -172,17 +196,22 @@ class LinearBlendModel(BodyModel):
         self._order = self._order.to(device)
         return self
 
-    def _lbs(self, coeffs: Tensor, rot_mats: Tensor, transl: Tensor) -> BodyModelOutput:
+    def _lbs(self, coeffs: Tensor, rot_mats: Tensor, transl: Tensor, offset: Optional[Tensor] = None) -> BodyModelOutput:
         """Shape, pose and skin the mesh.
 
         Args:
             coeffs: blendshape coefficients, shape then expression. [B, C]
             rot_mats: local rotations of every joint. [B, J, 3, 3]
             transl: global translation. [B, 3]
+            offset: per-vertex rest offsets added with the blendshapes (the joints are
+                regressed from the offset mesh), or None. [B, V, 3]
         """
         B, J = rot_mats.shape[:2]
         v_shaped = self.v_template + (coeffs @ self.shapedirs).view(B, -1, 3)  # [B, V, 3]
         joints = self.J_template + (coeffs @ self.J_dirs).view(B, J, 3)  # [B, J, 3]
+        if offset is not None:
+            v_shaped = v_shaped + offset
+            joints = joints + torch.einsum("jv,bvk->bjk", self.J_regressor, offset)  # [B, J, 3]
         v_posed = v_shaped
         if self.has_pose_correctives:
             eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)

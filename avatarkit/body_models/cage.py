@@ -14,7 +14,7 @@ where its Gaussians need them while skinning stays the source body's.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
@@ -51,6 +51,24 @@ def cluster(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.nd
     return ids.reshape(-1), tri[np.sort(first)]
 
 
+def majority(labels: Optional[Tensor], ids: np.ndarray, count: int) -> Optional[Tensor]:
+    """The most common label of each cluster (the smallest on ties), None without labels.
+
+    Args:
+        labels: per source vertex, or None. [V]
+        ids: cluster of every source vertex. [V]
+        count: number of clusters.
+
+    Returns:
+        Per cluster. [count] long
+    """
+    if labels is None:
+        return None
+    votes = np.zeros((count, int(labels.max()) + 1), dtype=np.int64)
+    np.add.at(votes, (ids, labels.cpu().numpy()), 1)
+    return torch.as_tensor(votes.argmax(1), dtype=torch.long)
+
+
 @BODY_MODELS.register("cage")
 class Cage(BodyModel):
     """A coarse, skinned cage of a source body model with learned rest offsets."""
@@ -58,21 +76,40 @@ class Cage(BodyModel):
     @dataclass(frozen=True)
     class Config:
         """Args:
-        source: the body model the cage wraps (``flame``, ``smpl``, ``anny``).
+        source: the body model the cage wraps (``flame``, ``smpl``, ``anny``); ``auto``
+            is the dataset's kind (in a run).
         model_path: the source's model file.
         num_vertices: about how many cage vertices to make.
         source_options: further ``Config`` fields of the source.
         """
 
-        source: str = "flame"
-        model_path: str = ""
+        source: str = "auto"
+        model_path: Optional[str] = ""
         num_vertices: int = 512
         source_options: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def for_dataset(cls, cfg: dict[str, Any], body_kind: str, model_path: Optional[str]) -> dict[str, Any]:
+        """Resolves ``source: auto`` to the dataset's kind, then the source's own settings."""
+        cfg = dict(cfg)
+        if cfg.get("source", "auto") == "auto":
+            cfg["source"] = body_kind
+        if cfg["source"] == "cage":
+            raise AvatarkitError("cage: the source must be a body model other than 'cage'")
+        options = dict(cfg.get("source_options") or {})
+        inner = {"name": cfg["source"], **options, "model_path": cfg.get("model_path") or options.get("model_path")}
+        inner = BODY_MODELS.get(cfg["source"]).for_dataset(inner, body_kind, model_path)  # type: ignore[attr-defined]
+        del inner["name"]
+        cfg["model_path"] = inner.pop("model_path", None)
+        cfg["source_options"] = inner
+        return cfg
 
     def __init__(self, cfg: "Cage.Config"):
         super().__init__()
         if cfg.source == "cage":
             raise AvatarkitError("cage: the source must be a body model other than 'cage'")
+        if cfg.source == "auto":
+            raise AvatarkitError("cage: source 'auto' is the dataset's body model, known in a run; name it here (flame, smpl, anny)")
         options = dict(cfg.source_options)
         if cfg.model_path:
             options["model_path"] = cfg.model_path
@@ -88,6 +125,7 @@ class Cage(BodyModel):
         self.register_buffer("parents", self.source.parents.clone(), persistent=False)
         self.register_buffer("v_template", self.cluster_mean(self.source.v_template[None])[0], persistent=False)
         self.register_buffer("lbs_weights", self.cluster_mean(self.source.lbs_weights[None])[0], persistent=False)
+        self.register_buffer("vertex_regions", majority(self.source.vertex_regions, ids, len(counts)), persistent=False)
         self.offsets = nn.Parameter(torch.zeros(len(counts), 3))  # learned rest-shape correction [Vc, 3]
 
     def cluster_mean(self, values: Tensor) -> Tensor:

@@ -102,6 +102,7 @@ class Flame(LinearBlendModel):
         leye_pose: Optional[Tensor] = None,
         reye_pose: Optional[Tensor] = None,
         transl: Optional[Tensor] = None,
+        static_offset: Optional[Tensor] = None,
     ) -> BodyModelOutput:
         """Poses the head. Missing arguments are zeros; batch-1 arguments broadcast.
 
@@ -114,16 +115,31 @@ class Flame(LinearBlendModel):
             leye_pose: left eyeball rotation, like ``global_orient``.
             reye_pose: right eyeball rotation, like ``global_orient``.
             transl: translation. [B, 3]
+            static_offset: per-vertex offsets of the subject's rest shape (NeRSemble and
+                GaussianAvatars fits), added with the blendshapes before the joints are
+                regressed; files for the mesh without teeth are padded with zeros, as
+                GaussianAvatars does. [B, V', 3] or [B, 3V'], V' ≤ V
         """
         poses = (global_orient, neck_pose, jaw_pose, leye_pose, reye_pose)
-        B = batch_size_of(betas, expression, transl, *poses)
+        B = batch_size_of(betas, expression, transl, static_offset, *poses)
         t = self.v_template
         coeffs = torch.cat([like(t, B, betas, self.num_betas, "betas"),
                             like(t, B, expression, self.num_expression, "expression")], -1)  # fmt: skip
         names = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose")
         rot_mats = torch.cat([pose_rotmats(t, B, p, 1, n) for p, n in zip(poses, names)], 1)  # [B, 5, 3, 3]
-        out = self._lbs(coeffs, rot_mats, like(t, B, transl, 3, "transl"))
+        out = self._lbs(coeffs, rot_mats, like(t, B, transl, 3, "transl"), self._static_offset(static_offset, B))
         if self.lmk_faces is not None:
             tri = out.vertices[:, self.faces[self.lmk_faces]]  # [B, L, 3, 3]
             out.landmarks = (tri * self.lmk_bary[None, :, :, None]).sum(-2)  # [B, L, 3]
         return out
+
+    def _static_offset(self, offset: Optional[Tensor], B: int) -> Optional[Tensor]:
+        """``static_offset`` as [B, V, 3] (zero-padded over vertices it does not cover)."""
+        if offset is None:
+            return None
+        V = self.num_vertices
+        n = offset[0].numel() // 3 if offset.dim() >= 2 else 0
+        if offset.dim() not in (2, 3) or offset[0].numel() != 3 * n or n > V or (offset.dim() == 3 and offset.shape[2] != 3):
+            raise AvatarkitError(f"'static_offset' must be [B, V, 3] or [B, 3V] with V ≤ {V}, got {list(offset.shape)}")
+        offset = offset.to(self.v_template.dtype).reshape(-1, n, 3)
+        return torch.nn.functional.pad(offset, (0, 0, 0, V - n)).expand(B, V, 3)

@@ -9,6 +9,7 @@ import numpy as np
 import scipy.sparse
 
 from avatarkit.body_models.pickles import load_pickle
+from avatarkit.body_models.regions import REGIONS, REGIONS_KEY
 from avatarkit.errors import AvatarkitError
 
 #: Keys every SMPL-layout file holds, with their shapes. Letters are sizes that the file
@@ -94,7 +95,20 @@ def load_model_file(path: str | Path, num_joints: int) -> dict[str, Any]:
             raise AvatarkitError(f"{path}: key '{key}' holds {int((~np.isfinite(value)).sum())} NaN/Inf value(s)")
         data[key] = value.astype(np.float64) if value.dtype.kind == "f" else value
     _check_indices(data, path, num_joints)
+    _check_regions(data, path)
     return data
+
+
+def _check_regions(data: dict[str, Any], path: Path) -> None:
+    """The optional region labels: one integer of ``regions.REGIONS`` per vertex."""
+    if REGIONS_KEY not in data:
+        return
+    labels, V = np.asarray(data[REGIONS_KEY]), len(data["v_template"])
+    if labels.shape != (V,) or labels.dtype.kind not in "iu":
+        raise AvatarkitError(f"{path}: key '{REGIONS_KEY}' must be [{V}] integers, found {labels.dtype} {list(labels.shape)}")
+    known = sorted(REGIONS.values())
+    if labels.size and (labels.min() < known[0] or labels.max() > known[-1]):
+        raise AvatarkitError(f"{path}: key '{REGIONS_KEY}' holds labels {labels.min()}..{labels.max()}, expected {known[0]}..{known[-1]}")
 
 
 def _check_indices(data: dict[str, Any], path: Path, num_joints: int) -> None:
