@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from avatarkit.body_models import BODY_MODELS
+from avatarkit.body_models import BODY_MODELS, resolve_body_config
 from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
@@ -101,14 +101,7 @@ def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Def
     """Dataset, body model and deformer of a run config (plain dicts)."""
     data = DATASETS.build(cfg["data"])
     data.validate()
-    body_cfg = dict(cfg["body_model"])
-    if not body_cfg.get("model_path"):
-        if data.body_model_path is None:
-            raise AvatarkitError(
-                f"body_model '{body_cfg['name']}' needs body_model.model_path: the dataset ships no model file"
-            )
-        body_cfg["model_path"] = str(data.body_model_path)
-    body = BODY_MODELS.build(body_cfg)
+    body = BODY_MODELS.build(resolve_body_config(cfg["body_model"], data))
     deformer = DEFORMERS.build(cfg["deformer"], body=body)
     return data, body, deformer
 
