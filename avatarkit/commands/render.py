@@ -15,7 +15,7 @@ from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.exr import write_depth_exr
-from avatarkit.export.render import VideoWriter, render_view, turntable, world_up
+from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up
 from avatarkit.export.source import AvatarSource, Pose, dataset_pose, open_source, select_pose, sequence
 
 MODES = ("motion", "turntable", "compare")
@@ -69,6 +69,8 @@ def main(cfg: DictConfig) -> None:
         raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
     source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
     name, todo, notes = shots(source, cfg)
+    if cfg.mode == "compare":
+        source.data()  # fail before rendering when the ground truth is not there
     for note in notes:
         print(f"note: {note}")
     if cfg.max_frames and int(cfg.max_frames) > 0:
@@ -96,8 +98,8 @@ def main(cfg: DictConfig) -> None:
         if video is not None:
             video.write(image)
         if cfg.png:
-            alpha = np.ones_like(image[..., :1]) if cfg.mode == "compare" else view.alpha[..., None]
-            write_rgba(out / "png" / f"{i:05d}.png", np.concatenate([np.clip(image, 0, 1), alpha], -1))
+            opaque = np.concatenate([np.clip(image, 0, 1), np.ones_like(image[..., :1])], -1)
+            write_rgba(out / "png" / f"{i:05d}.png", opaque if cfg.mode == "compare" else straight_rgba(view, source.background))
         if cfg.exr:
             write_depth_exr(out / "exr" / f"{i:05d}.exr", view.depth, view.alpha, view.K, view.w2c)
     if video is not None:

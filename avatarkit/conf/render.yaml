@@ -15,7 +15,7 @@ fps: 25
 scale: 1.0             # image size relative to the dataset's
 max_frames: 0          # 0: every frame
 video: true            # <out>/<name>.mp4 (OpenCV mp4v)
-png: false             # <out>/png/NNNNN.png (RGBA; compare: ground truth | render)
+png: false             # <out>/png/NNNNN.png (straight RGBA; compare: ground truth | render, opaque)
 exr: false             # <out>/exr/NNNNN.exr: float channels Z (expected depth) and A, camera in the header
 out: null              # folder; null: <run>/render/<name>/
 backend: null          # a registered rasterizer instead of the run's (cpu, torch, gsplat)

@@ -48,6 +48,14 @@ def render_view(source: AvatarSource, gs: Gaussians, frame: Frame, scale: float 
     return View(image[..., :3], out.alpha[..., 0].float().cpu().numpy(), image[..., 3], K, w2c)
 
 
+def straight_rgba(view: View, background: tuple[float, float, float]) -> np.ndarray:
+    """The render as straight (not premultiplied) RGBA: compositing it on ``background`` gives ``view.rgb``. [H, W, 4]"""
+    alpha = view.alpha[..., None]
+    premultiplied = view.rgb - (1 - alpha) * np.asarray(background, np.float32)
+    rgb = np.where(alpha > 1e-6, premultiplied / np.maximum(alpha, 1e-6), 0.0)
+    return np.concatenate([np.clip(rgb, 0, 1), alpha], -1)
+
+
 def world_up(frames: list[Frame]) -> np.ndarray:
     """The scene's up direction as the cameras see it: minus their mean y axis (OpenCV y is down)."""
     ys = np.stack([f.w2c[1, :3] for f in frames])  # camera y axes in world coordinates [C, 3]
