@@ -103,8 +103,8 @@ def measure(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, protocol:
         p, g = region_pair(pred, gt, mask, region, protocol, where)
         out[f"psnr{suffix}"] = metrics.psnr(p, g, protocol.psnr)
         out[f"ssim{suffix}"] = metrics.ssim(p, g, protocol.ssim)
-        if lpips is not None:
-            out[f"lpips{suffix}"] = lpips_value(lpips, p, g, protocol.lpips.rescale)
+        if protocol.lpips.net is not None:  # None where no weights were given
+            out[f"lpips{suffix}"] = None if lpips is None else lpips_value(lpips, p, g, protocol.lpips.rescale)
     return out
 
 

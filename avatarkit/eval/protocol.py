@@ -99,7 +99,7 @@ class Protocol:
     """
 
     name: str = "nerfbaselines"
-    mirrors: str = ""
+    mirrors: str = "nerfbaselines default protocol (evaluation.py DefaultEvaluationProtocol, metrics.py)"
     background: str | tuple[float, float, float] = "dataset"
     quantize: bool = True
     region: str = "full"

@@ -45,7 +45,7 @@ def reference_lpips(net: str, state: dict, heads: dict, x: torch.Tensor, y: torc
     return total
 
 
-def _images(seed: int = 0, shape=(2, 3, 64, 48)) -> tuple[torch.Tensor, torch.Tensor]:
+def _images(seed: int = 0, shape=(2, 3, 40, 36)) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     x = torch.rand(shape, generator=g) * 2 - 1
     return x, (x + 0.3 * torch.randn(shape, generator=g)).clamp(-1, 1)
@@ -96,7 +96,7 @@ def test_lpips_matches_the_lpips_package_with_the_same_weights(net, lpips_weight
     ref = lpips.LPIPS(net=net, pnet_rand=True, verbose=False)  # heads: the package's weights/v0.1
     model, record = lp.load_lpips(net, str(lpips_weights[net]), None)  # heads found in the package folder
     assert Path(record["heads"]).parent.name == "v0.1" and Path(record["heads"]).name == f"{net}.pth"
-    x, y = _images(1, (2, 3, 64, 64))
+    x, y = _images(1, (2, 3, 40, 32))
     with torch.no_grad():
         expected = ref(x, y).flatten()
         expected_unscaled = ref(x * 0.5 + 0.5, y * 0.5 + 0.5, normalize=True).flatten()
