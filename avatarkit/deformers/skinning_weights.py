@@ -152,10 +152,15 @@ class VoxelWeights(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """Weights over the body's joints then the extra channels. [N, J + K]"""
-        vol = self.base + self.correction
+        u = self.bounds.normalise(x)
+        # Sampling is linear in the grid, so the frozen base is sampled without autograd and
+        # the full-grid sum base + correction is never formed.
+        with torch.no_grad():
+            base = sample_grid(self.base, u)
+        parts = [base + sample_grid(self.correction, u)]
         if self.extra is not None:
-            vol = torch.cat([vol, self.extra], 0)
-        w = sample_grid(vol, self.bounds.normalise(x)).clamp_min(0).to(x.dtype)
+            parts.append(sample_grid(self.extra, u))
+        w = torch.cat(parts, -1).clamp_min(0).to(x.dtype)
         return w / w.sum(-1, keepdim=True).clamp_min(1e-8)
 
 
