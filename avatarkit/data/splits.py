@@ -6,7 +6,8 @@ InstantAvatar-style inclusive ``[start, end, step]`` becomes ``[start, end + 1, 
 ``cameras`` is a list of camera indices (or names, for formats with named cameras),
 ``"all"``, or ``"others"`` (every camera the train split does not use). In the train
 split ``"all"`` leaves out the cameras that val names, so a held-out camera is never
-trained on.
+trained on; likewise train and val leave out the frames that test holds out (val is
+novel views of training poses, test novel poses).
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def select_cameras(splits: Mapping[str, Mapping], cameras: Sequence[Any], where:
 
 
 def select_frames(splits: Mapping[str, Mapping], n_frames: int, where: str) -> dict[str, list[int]]:
-    """Frame indices of each split; train never keeps a frame that test holds out.
+    """Frame indices of each split; train and val never keep a frame that test holds out.
 
     Args:
         splits: merged splits (see :func:`merge_splits`).
@@ -122,4 +123,5 @@ def select_frames(splits: Mapping[str, Mapping], n_frames: int, where: str) -> d
     out = {name: frame_slice(splits[name].get("frames"), n_frames, f"{where}.{name}.frames") for name in SPLIT_NAMES}
     held_out = set(out["test"])
     out["train"] = [t for t in out["train"] if t not in held_out]
+    out["val"] = [t for t in out["val"] if t not in held_out]  # val: novel views of training poses
     return out
