@@ -208,7 +208,7 @@ class Project(torch.autograd.Function):
              setup.sh_degree, a["campos"], a["viewmats"], a["Ks"], setup.width, setup.height, setup.near, setup.far,
              setup.eps2d, setup.antialiased, setup.depth_channel, setup.tile_size, tw, th, out["means2d"],
              out["depths"], out["conics"], out["opac"], out["comps"], out["radii"], out["feats"], setup.rects,
-             setup.keys, setup.pack, True),
+             setup.keys, setup.pack),
             worker_count(setup.threads, C * N),
         )  # fmt: skip
         ctx.setup, ctx.arrays, ctx.use_covars = setup, arrays, use_covars

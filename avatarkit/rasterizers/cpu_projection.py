@@ -20,7 +20,7 @@ import math
 import numba
 import numpy as np
 
-from avatarkit.rasterizers.cpu_kernels import JIT, f32_bits, next_item
+from avatarkit.rasterizers.cpu_kernels import G_A, G_B, G_C, G_COLOR, G_MX, G_MY, G_O, G_RY, JIT, f32_bits, next_item
 from avatarkit.rasterizers.projection import ALPHA_MIN, FOV_MARGIN, MAX_EXTENT
 
 #: Gaussians per work item; per-item partial camera gradients keep sums deterministic.
@@ -131,6 +131,83 @@ def sh_basis_vjp(degree, x, y, z, g):
 
 
 @numba.njit(inline="always", **JIT)
+def gaussian_shape(quats, scales, covars, use_covars, n):
+    """Per Gaussian: M = R(q) S (so Σ = M Mᵀ), or Σ itself with ``use_covars``, and R(q); row-major, float64."""
+    if use_covars:
+        c = covars
+        sigma = (np.float64(c[n, 0, 0]), np.float64(c[n, 0, 1]), np.float64(c[n, 0, 2]),
+                 np.float64(c[n, 1, 0]), np.float64(c[n, 1, 1]), np.float64(c[n, 1, 2]),
+                 np.float64(c[n, 2, 0]), np.float64(c[n, 2, 1]), np.float64(c[n, 2, 2]))  # fmt: skip
+        return sigma, (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    R = rotation_of(quats, n)
+    s0, s1, s2 = np.float64(scales[n, 0]), np.float64(scales[n, 1]), np.float64(scales[n, 2])
+    M = (R[0] * s0, R[1] * s1, R[2] * s2, R[3] * s0, R[4] * s1, R[5] * s2, R[6] * s0, R[7] * s1, R[8] * s2)
+    return M, R
+
+
+@numba.njit(inline="always", **JIT)
+def covariance_2d(t0, t1, shape, use_covars):
+    """xx, xy, yy of the screen covariance T Σ Tᵀ for T with rows ``t0``, ``t1``.
+
+    ``shape`` is Σ with ``use_covars``; otherwise M = R S, and T Σ Tᵀ = (T M)(T M)ᵀ.
+    """
+    a0, a1 = mat_t_vec(shape, t0), mat_t_vec(shape, t1)  # rows of T M, or of T Σ
+    if use_covars:
+        return dot3(a0, t0), dot3(a0, t1), dot3(a1, t1)
+    return dot3(a0, a0), dot3(a0, a1), dot3(a1, a1)
+
+
+@numba.njit(inline="always", **JIT)
+def dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@numba.njit(inline="always", **JIT)
+def mat_vec(S, v):
+    """S v for a row-major 3×3 tuple."""
+    return (S[0] * v[0] + S[1] * v[1] + S[2] * v[2], S[3] * v[0] + S[4] * v[1] + S[5] * v[2],
+            S[6] * v[0] + S[7] * v[1] + S[8] * v[2])  # fmt: skip
+
+
+@numba.njit(inline="always", **JIT)
+def mat_t_vec(S, v):
+    """Sᵀ v for a row-major 3×3 tuple."""
+    return (S[0] * v[0] + S[3] * v[1] + S[6] * v[2], S[1] * v[0] + S[4] * v[1] + S[7] * v[2],
+            S[2] * v[0] + S[5] * v[1] + S[8] * v[2])  # fmt: skip
+
+
+@numba.njit(inline="always", **JIT)
+def outer2(wa, a, b, wc, c, d):
+    """wa · a bᵀ + wc · c dᵀ, row-major."""
+    return (wa * a[0] * b[0] + wc * c[0] * d[0], wa * a[0] * b[1] + wc * c[0] * d[1], wa * a[0] * b[2] + wc * c[0] * d[2],
+            wa * a[1] * b[0] + wc * c[1] * d[0], wa * a[1] * b[1] + wc * c[1] * d[1], wa * a[1] * b[2] + wc * c[1] * d[2],
+            wa * a[2] * b[0] + wc * c[2] * d[0], wa * a[2] * b[1] + wc * c[2] * d[1],
+            wa * a[2] * b[2] + wc * c[2] * d[2])  # fmt: skip
+
+
+@numba.njit(inline="always", **JIT)
+def covariance_2d_vjp(t0, t1, shape, use_covars, g_xx, g_xy, g_yy):
+    """d L / d (t0, t1, shape) of ``covariance_2d``; tuples of 3, 3 and 9."""
+    if use_covars:  # xx = t0ᵀ Σ t0, xy = t0ᵀ Σ t1, yy = t1ᵀ Σ t1
+        S = shape
+        s_t0, st_t0, s_t1, st_t1 = mat_vec(S, t0), mat_t_vec(S, t0), mat_vec(S, t1), mat_t_vec(S, t1)
+        g_t0 = tuple_axpy(g_xx, (s_t0[0] + st_t0[0], s_t0[1] + st_t0[1], s_t0[2] + st_t0[2]), g_xy, s_t1)
+        g_t1 = tuple_axpy(g_yy, (s_t1[0] + st_t1[0], s_t1[1] + st_t1[1], s_t1[2] + st_t1[2]), g_xy, st_t0)
+        g_S = add9(outer2(g_xx, t0, t0, g_xy, t0, t1), outer2(g_yy, t1, t1, 0.0, t1, t1))
+        return g_t0, g_t1, g_S
+    a0, a1 = mat_t_vec(shape, t0), mat_t_vec(shape, t1)  # rows of A = T M
+    ga0 = tuple_axpy(2.0 * g_xx, a0, g_xy, a1)
+    ga1 = tuple_axpy(2.0 * g_yy, a1, g_xy, a0)
+    return mat_vec(shape, ga0), mat_vec(shape, ga1), outer2(1.0, t0, ga0, 1.0, t1, ga1)
+
+
+@numba.njit(inline="always", **JIT)
+def tuple_axpy(wa, a, wb, b):
+    """wa · a + wb · b for 3-tuples."""
+    return (wa * a[0] + wb * b[0], wa * a[1] + wb * b[1], wa * a[2] + wb * b[2])
+
+
+@numba.njit(inline="always", **JIT)
 def camera_point(viewmats, c, px, py, pz):
     """(x, y, z) of a world point in camera ``c``."""
     x = viewmats[c, 0, 0] * px + viewmats[c, 0, 1] * py + viewmats[c, 0, 2] * pz + viewmats[c, 0, 3]
@@ -140,42 +217,104 @@ def camera_point(viewmats, c, px, py, pz):
 
 
 @numba.njit(inline="always", **JIT)
-def view_rows(viewmats, c, x, y, rz, Ks, width, height):
-    """Pixel centre, clamped normalised coordinates and the two rows of T = J R (6 numbers)."""
+def clamp_bounds(Ks, c, width, height):
+    """Bounds of x/z and y/z at which the EWA Jacobian freezes (1.3× the field of view)."""
     fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
     lim_x, lim_y = FOV_MARGIN * 0.5 * width / fx, FOV_MARGIN * 0.5 * height / fy
-    u = min(max(x * rz, -cx / fx - lim_x), (width - cx) / fx + lim_x)
-    v = min(max(y * rz, -cy / fy - lim_y), (height - cy) / fy + lim_y)
+    return -cx / fx - lim_x, (width - cx) / fx + lim_x, -cy / fy - lim_y, (height - cy) / fy + lim_y
+
+
+@numba.njit(inline="always", **JIT)
+def view_rows(viewmats, Ks, c, x, y, rz, width, height):
+    """Pixel centre, clamped normalised coordinates u, v and the rows of T = J R_cam."""
+    fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
+    u0, u1, v0, v1 = clamp_bounds(Ks, c, width, height)
+    u = min(max(x * rz, u0), u1)
+    v = min(max(y * rz, v0), v1)
     ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
-    t0 = (ja * viewmats[c, 0, 0] + jb * viewmats[c, 2, 0], ja * viewmats[c, 0, 1] + jb * viewmats[c, 2, 1],
-          ja * viewmats[c, 0, 2] + jb * viewmats[c, 2, 2])  # fmt: skip
-    t1 = (jc * viewmats[c, 1, 0] + jd * viewmats[c, 2, 0], jc * viewmats[c, 1, 1] + jd * viewmats[c, 2, 1],
-          jc * viewmats[c, 1, 2] + jd * viewmats[c, 2, 2])  # fmt: skip
+    V = viewmats
+    t0 = (ja * V[c, 0, 0] + jb * V[c, 2, 0], ja * V[c, 0, 1] + jb * V[c, 2, 1], ja * V[c, 0, 2] + jb * V[c, 2, 2])
+    t1 = (jc * V[c, 1, 0] + jd * V[c, 2, 0], jc * V[c, 1, 1] + jd * V[c, 2, 1], jc * V[c, 1, 2] + jd * V[c, 2, 2])
     return fx * x * rz + cx, fy * y * rz + cy, u, v, t0, t1
 
 
 @numba.njit(inline="always", **JIT)
-def covariance_2d(n, t0, t1, quats, scales, covars, use_covars):
-    """xx, xy, yy of T Σ Tᵀ, Σ given as ``covars[n]`` or as R(q) S² R(q)ᵀ."""
-    if use_covars:
-        xx, xy, yy = 0.0, 0.0, 0.0
-        for k in range(3):  # column k of T Σ
-            s0 = t0[0] * covars[n, 0, k] + t0[1] * covars[n, 1, k] + t0[2] * covars[n, 2, k]
-            s1 = t1[0] * covars[n, 0, k] + t1[1] * covars[n, 1, k] + t1[2] * covars[n, 2, k]
-            xx += s0 * t0[k]
-            xy += s0 * t1[k]
-            yy += s1 * t1[k]
-        return xx, xy, yy
-    R = rotation_of(quats, n)
-    xx, xy, yy = 0.0, 0.0, 0.0
-    for k in range(3):  # column k of A = T R S
-        sk = np.float64(scales[n, k])
-        a0 = (t0[0] * R[k] + t0[1] * R[3 + k] + t0[2] * R[6 + k]) * sk
-        a1 = (t1[0] * R[k] + t1[1] * R[3 + k] + t1[2] * R[6 + k]) * sk
-        xx += a0 * a0
-        xy += a0 * a1
-        yy += a1 * a1
-    return xx, xy, yy
+def conic_opacity(xx, xy, yy, eps2d, opacity, antialiased):
+    """Filtered covariance, its conic and the (compensated) opacity.
+
+    Returns:
+        Conic (a, b, c), opacity, compensation, filtered variances and whether det > 0.
+    """
+    det_raw = xx * yy - xy * xy
+    xxe, yye = xx + eps2d, yy + eps2d
+    det = xxe * yye - xy * xy
+    inv = 1.0 / det if det > 0.0 else 1.0
+    comp = math.sqrt(max(det_raw * inv, 1e-20)) if antialiased else 1.0
+    return yye * inv, -xy * inv, xxe * inv, opacity * comp, comp, xxe, yye, det > 0.0
+
+
+@numba.njit(inline="always", **JIT)
+def conic_opacity_vjp(xx, xy, yy, eps2d, opacity, antialiased, g_o, ga, gb, gc):
+    """d L / d (opacity, xx, xy, yy) of ``conic_opacity`` for a pair with det > 0."""
+    det_raw = xx * yy - xy * xy
+    xxe, yye = xx + eps2d, yy + eps2d
+    inv = 1.0 / (xxe * yye - xy * xy)
+    g_opacity, g_inv, g_xx, g_xy, g_yy = g_o, 0.0, 0.0, 0.0, 0.0
+    if antialiased:
+        ratio = det_raw * inv
+        comp = math.sqrt(max(ratio, 1e-20))
+        g_opacity = g_o * comp
+        if ratio >= 1e-20:
+            g_ratio = g_o * opacity * 0.5 / comp
+            g_inv += g_ratio * det_raw
+            g_det_raw = g_ratio * inv
+            g_xx += g_det_raw * yy
+            g_yy += g_det_raw * xx
+            g_xy -= 2.0 * g_det_raw * xy
+    g_inv += ga * yye - gb * xy + gc * xxe
+    g_det = -g_inv * inv * inv
+    g_xx += gc * inv + g_det * yye
+    g_yy += ga * inv + g_det * xxe
+    g_xy -= gb * inv + 2.0 * g_det * xy
+    return g_opacity, g_xx, g_xy, g_yy
+
+
+@numba.njit(inline="always", **JIT)
+def camera_vjp(viewmats, Ks, c, width, height, px, py, pz, x, y, rz, u, v, g_t0, g_t1, gmx, gmy, g_depth):
+    """Reverse of camera point, pinhole and T = J R_cam.
+
+    Returns:
+        d L / d mean (3) and d L / d viewmats[c] rows 0..2 (12, row-major).
+    """
+    V = viewmats
+    fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
+    ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
+    g_ja = g_t0[0] * V[c, 0, 0] + g_t0[1] * V[c, 0, 1] + g_t0[2] * V[c, 0, 2]
+    g_jb = g_t0[0] * V[c, 2, 0] + g_t0[1] * V[c, 2, 1] + g_t0[2] * V[c, 2, 2]
+    g_jc = g_t1[0] * V[c, 1, 0] + g_t1[1] * V[c, 1, 1] + g_t1[2] * V[c, 1, 2]
+    g_jd = g_t1[0] * V[c, 2, 0] + g_t1[1] * V[c, 2, 1] + g_t1[2] * V[c, 2, 2]
+    g_rz = fx * g_ja - fx * u * g_jb + fy * g_jc - fy * v * g_jd + gmx * fx * x + gmy * fy * y
+    g_x, g_y = gmx * fx * rz, gmy * fy * rz
+    u0, u1, v0, v1 = clamp_bounds(Ks, c, width, height)
+    if u0 <= x * rz <= u1:  # the clamp passes the gradient on
+        g_u = -fx * rz * g_jb
+        g_x += g_u * rz
+        g_rz += g_u * x
+    if v0 <= y * rz <= v1:
+        g_v = -fy * rz * g_jd
+        g_y += g_v * rz
+        g_rz += g_v * y
+    g_z = g_depth - g_rz * rz * rz
+    gp = (V[c, 0, 0] * g_x + V[c, 1, 0] * g_y + V[c, 2, 0] * g_z,
+          V[c, 0, 1] * g_x + V[c, 1, 1] * g_y + V[c, 2, 1] * g_z,
+          V[c, 0, 2] * g_x + V[c, 1, 2] * g_y + V[c, 2, 2] * g_z)  # fmt: skip
+    g_view = (
+        g_x * px + ja * g_t0[0], g_x * py + ja * g_t0[1], g_x * pz + ja * g_t0[2], g_x,
+        g_y * px + jc * g_t1[0], g_y * py + jc * g_t1[1], g_y * pz + jc * g_t1[2], g_y,
+        g_z * px + jb * g_t0[0] + jd * g_t1[0], g_z * py + jb * g_t0[1] + jd * g_t1[1],
+        g_z * pz + jb * g_t0[2] + jd * g_t1[2], g_z,
+    )  # fmt: skip
+    return gp, g_view
 
 
 @numba.njit(inline="always", **JIT)
@@ -192,14 +331,101 @@ def screen_box(mx, my, var_x, var_y, opacity, valid, width, height):
     return int(rx), int(ry)
 
 
+@numba.njit(inline="always", **JIT)
+def write_tiles(rects, keys, g, mx, my, rx, ry, z, tile_size, tile_width, tile_height):
+    """Tile rectangle (gsplat's rule) and depth sort key of flattened Gaussian ``g``."""
+    if rx <= 0 and ry <= 0:
+        rects[g, 0], rects[g, 1], rects[g, 2], rects[g, 3] = 0, 0, 0, 0
+        keys[g] = (np.int64(0x7FFFFFFF) << 32) | g  # after every real depth
+        return
+    ts = np.float64(tile_size)
+    rects[g, 0] = min(max(math.floor((mx - rx) / ts), 0), tile_width)
+    rects[g, 1] = min(max(math.floor((my - ry) / ts), 0), tile_height)
+    rects[g, 2] = min(max(math.ceil((mx + rx) / ts), 0), tile_width)
+    rects[g, 3] = min(max(math.ceil((my + ry) / ts), 0), tile_height)
+    # Positive float32 depths sort like their bits; the index breaks ties, as torch's stable sort.
+    keys[g] = (np.int64(f32_bits(np.float32(z))) << 32) | g
+
+
+@numba.njit(inline="always", **JIT)
+def view_direction(means, campos, c, px, py, pz):
+    """Unit direction from camera ``c`` to a Gaussian, its length and 1 / max(length, 1e-12)."""
+    dx, dy, dz = px - campos[c, 0], py - campos[c, 1], pz - campos[c, 2]
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    inv_norm = 1.0 / max(norm, 1e-12)
+    return dx * inv_norm, dy * inv_norm, dz * inv_norm, norm, inv_norm
+
+
+@numba.njit(inline="always", **JIT)
+def write_features(feats, colors, sh, sh_degree, basis, c, cc, n, ux, uy, uz, z, depth_channel):
+    """Features of pair (c, n): colours as given, or max(SH · coefficients + 0.5, 0); depth last."""
+    D = feats.shape[2]
+    n_color = D - 1 if depth_channel else D
+    if sh_degree >= 0 and n_color > 0:
+        sh_basis(sh_degree, ux, uy, uz, basis)
+        for d in range(3):
+            rgb = 0.5
+            for b in range((sh_degree + 1) ** 2):
+                rgb += basis[b] * sh[cc, n, b, d]
+            feats[c, n, d] = max(rgb, 0.0)
+    else:
+        for d in range(n_color):
+            feats[c, n, d] = colors[cc, n, d]
+    if depth_channel:
+        feats[c, n, D - 1] = z
+
+
+@numba.njit(inline="always", **JIT)
+def features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c, cc, n, ux, uy, uz, norm, inv_norm,
+                 depth_channel):  # fmt: skip
+    """Reverse of ``write_features``: adds to ``g_colors`` / ``g_sh``.
+
+    Returns:
+        d L / d view direction (before normalisation, 3) and d L / d depth.
+    """
+    D = g_feats.shape[2]
+    n_color = D - 1 if depth_channel else D
+    g_depth = np.float64(g_feats[c, n, D - 1]) if depth_channel else 0.0
+    if not (sh_degree >= 0 and n_color > 0):
+        for d in range(n_color):
+            g_colors[cc, n, d] += g_feats[c, n, d]
+        return (0.0, 0.0, 0.0), g_depth
+    sh_basis(sh_degree, ux, uy, uz, basis)
+    K = (sh_degree + 1) ** 2
+    g_basis[:K] = 0.0
+    for d in range(3):
+        rgb = 0.5
+        for b in range(K):
+            rgb += basis[b] * sh[cc, n, b, d]
+        if rgb >= 0.0:  # clamp_min passes the gradient at and above 0
+            g_rgb = np.float64(g_feats[c, n, d])
+            for b in range(K):
+                g_sh[cc, n, b, d] += basis[b] * g_rgb
+                g_basis[b] += sh[cc, n, b, d] * g_rgb
+    gux, guy, guz = sh_basis_vjp(sh_degree, ux, uy, uz, g_basis)
+    if norm >= 1e-12:  # d (d / |d|) = (I - u uᵀ) / |d|
+        dot = ux * gux + uy * guy + uz * guz
+        return ((gux - ux * dot) * inv_norm, (guy - uy * dot) * inv_norm, (guz - uz * dot) * inv_norm), g_depth
+    return (gux * inv_norm, guy * inv_norm, guz * inv_norm), g_depth
+
+
+@numba.njit(inline="always", **JIT)
+def write_pack(pack, g, means2d, conics, opac, feats, c, n, ry):
+    """Row ``g`` of the pixel kernels' table: centre, conic, opacity, box half height, features."""
+    pack[g, G_MX], pack[g, G_MY] = means2d[c, n, 0], means2d[c, n, 1]
+    pack[g, G_A], pack[g, G_B], pack[g, G_C] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]
+    pack[g, G_O], pack[g, G_RY] = opac[c, n], ry
+    for d in range(feats.shape[2]):
+        pack[g, G_COLOR + d] = feats[c, n, d]
+
+
 # ---------------------------------------------------------------------------- forward
 
 
 @numba.njit(**JIT)
 def project_forward(counter, means, quats, scales, covars, use_covars, opacities, colors, sh, sh_degree, campos,
                     viewmats, Ks, width, height, near, far, eps2d, antialiased, depth_channel, tile_size, tile_width,
-                    tile_height, means2d, depths, conics, opac, comps, radii, feats, rects, keys, pack,
-                    pack_cols):  # fmt: skip
+                    tile_height, means2d, depths, conics, opac, comps, radii, feats, rects, keys, pack):  # fmt: skip
     """One worker of the forward projection: claims chunks of Gaussians until none is left.
 
     Args:
@@ -219,87 +445,41 @@ def project_forward(counter, means, quats, scales, covars, use_covars, opacities
             ([C, N, 2], [C, N], [C, N, 3], [C, N], [C, N], [C, N, 2] int32, [C, N, D]).
         rects: tile rectangle [x0, y0, x1, y1) per flattened Gaussian. [C*N, 4] int32
         keys: depth sort keys, (float32 depth bits) << 32 | index; culled ones sort last. [C*N] int64
-        pack: the pixel kernels' rows (``cpu_kernels.G_*`` columns). [C*N, K]
-        pack_cols: fill ``pack`` (False when only the projection is wanted).
+        pack: the rows the pixel kernels read (``cpu_kernels.G_*`` columns). [C*N, K]
     """
     C, N = depths.shape
-    n_chunks = (N + CHUNK - 1) // CHUNK
+    n_items = (N + CHUNK - 1) // CHUNK
+    per_camera = colors.shape[0] > 1 or sh.shape[0] > 1
     basis = np.empty(16)
     while True:
-        k = next_item(counter, n_chunks)
-        if k < 0:
+        item = next_item(counter, n_items)
+        if item < 0:
             break
-        for n in range(k * CHUNK, min((k + 1) * CHUNK, N)):
+        for n in range(item * CHUNK, min((item + 1) * CHUNK, N)):
+            px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
+            shape, _ = gaussian_shape(quats, scales, covars, use_covars, n)
             for c in range(C):
-                project_one(c, n, means, quats, scales, covars, use_covars, opacities, colors, sh, sh_degree,
-                            campos, viewmats, Ks, width, height, near, far, eps2d, antialiased, depth_channel,
-                            tile_size, tile_width, tile_height, means2d, depths, conics, opac, comps, radii, feats,
-                            rects, keys, pack, pack_cols, basis)  # fmt: skip
-
-
-@numba.njit(**JIT)
-def project_one(c, n, means, quats, scales, covars, use_covars, opacities, colors, sh, sh_degree, campos, viewmats,
-                Ks, width, height, near, far, eps2d, antialiased, depth_channel, tile_size, tile_width, tile_height,
-                means2d, depths, conics, opac, comps, radii, feats, rects, keys, pack, pack_cols, basis):  # fmt: skip
-    """Forward projection of Gaussian ``n`` into camera ``c`` (see ``project_forward``)."""
-    N = depths.shape[1]
-    px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
-    x, y, z = camera_point(viewmats, c, px, py, pz)
-    in_depth = z >= near and z <= far and z > 0.0
-    rz = 1.0 / z if in_depth else 1.0
-    mx, my, _, _, t0, t1 = view_rows(viewmats, c, x, y, rz, Ks, width, height)
-    xx, xy, yy = covariance_2d(n, t0, t1, quats, scales, covars, use_covars)
-    det_raw = xx * yy - xy * xy
-    xxe, yye = xx + eps2d, yy + eps2d
-    det = xxe * yye - xy * xy
-    inv = 1.0 / det if det > 0.0 else 1.0
-    o = np.float64(opacities[n])
-    comp = math.sqrt(max(det_raw * inv, 1e-20)) if antialiased else 1.0
-    o *= comp
-    means2d[c, n, 0], means2d[c, n, 1] = mx, my
-    depths[c, n] = z
-    conics[c, n, 0], conics[c, n, 1], conics[c, n, 2] = yye * inv, -xy * inv, xxe * inv
-    opac[c, n] = o
-    comps[c, n] = comp
-    # The box and tiles come from the stored (possibly float32) centre, as the torch binning sees it.
-    smx, smy = np.float64(means2d[c, n, 0]), np.float64(means2d[c, n, 1])
-    rx, ry = screen_box(smx, smy, xxe, yye, o, in_depth and det > 0.0, width, height)
-    radii[c, n, 0], radii[c, n, 1] = rx, ry
-    g = c * N + n
-    if rx > 0 or ry > 0:
-        ts = np.float64(tile_size)
-        rects[g, 0] = min(max(math.floor((smx - rx) / ts), 0), tile_width)
-        rects[g, 1] = min(max(math.floor((smy - ry) / ts), 0), tile_height)
-        rects[g, 2] = min(max(math.ceil((smx + rx) / ts), 0), tile_width)
-        rects[g, 3] = min(max(math.ceil((smy + ry) / ts), 0), tile_height)
-        bits = np.int64(f32_bits(np.float32(z)))
-        keys[g] = (bits << 32) | g
-    else:
-        rects[g, 0], rects[g, 1], rects[g, 2], rects[g, 3] = 0, 0, 0, 0
-        keys[g] = (np.int64(0x7FFFFFFF) << 32) | g
-    D = feats.shape[2]
-    n_color = D - 1 if depth_channel else D
-    cc = c if colors.shape[0] > 1 or sh.shape[0] > 1 else 0
-    if sh_degree >= 0 and n_color > 0:
-        dx, dy, dz = px - campos[c, 0], py - campos[c, 1], pz - campos[c, 2]
-        inv_norm = 1.0 / max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
-        sh_basis(sh_degree, dx * inv_norm, dy * inv_norm, dz * inv_norm, basis)
-        for d in range(3):
-            rgb = 0.5
-            for b in range((sh_degree + 1) ** 2):
-                rgb += basis[b] * sh[cc, n, b, d]
-            feats[c, n, d] = max(rgb, 0.0)
-    else:
-        for d in range(n_color):
-            feats[c, n, d] = colors[cc, n, d]
-    if depth_channel:
-        feats[c, n, D - 1] = z
-    if pack_cols:
-        pack[g, 0], pack[g, 1] = means2d[c, n, 0], means2d[c, n, 1]
-        pack[g, 2], pack[g, 3], pack[g, 4] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]
-        pack[g, 5], pack[g, 6] = opac[c, n], ry
-        for d in range(D):
-            pack[g, 8 + d] = feats[c, n, d]
+                x, y, z = camera_point(viewmats, c, px, py, pz)
+                in_depth = z >= near and z <= far and z > 0.0
+                rz = 1.0 / z if in_depth else 1.0
+                mx, my, _, _, t0, t1 = view_rows(viewmats, Ks, c, x, y, rz, width, height)
+                xx, xy, yy = covariance_2d(t0, t1, shape, use_covars)
+                a, b, cc, o, comp, xxe, yye, det_ok = conic_opacity(xx, xy, yy, eps2d, opacities[n], antialiased)
+                means2d[c, n, 0], means2d[c, n, 1] = mx, my
+                depths[c, n] = z
+                conics[c, n, 0], conics[c, n, 1], conics[c, n, 2] = a, b, cc
+                opac[c, n], comps[c, n] = o, comp
+                # Box and tiles from the stored (maybe float32) centre, as the torch binning sees it.
+                smx, smy = np.float64(means2d[c, n, 0]), np.float64(means2d[c, n, 1])
+                rx, ry = screen_box(smx, smy, xxe, yye, o, in_depth and det_ok, width, height)
+                radii[c, n, 0], radii[c, n, 1] = rx, ry
+                write_tiles(rects, keys, c * N + n, smx, smy, rx, ry, z, tile_size, tile_width, tile_height)
+                ux, uy, uz = 0.0, 0.0, 1.0
+                if sh_degree >= 0:
+                    ux, uy, uz, _, _ = view_direction(means, campos, c, px, py, pz)
+                write_features(feats, colors, sh, sh_degree, basis, c, c if per_camera else 0, n, ux, uy, uz, z,
+                               depth_channel)  # fmt: skip
+                write_pack(pack, c * N + n, means2d, conics, opac, feats, c, n, ry)
 
 
 # ---------------------------------------------------------------------------- backward
@@ -316,199 +496,73 @@ def project_backward(counter, means, quats, scales, covars, use_covars, opacitie
     inputs are summed over cameras; the cameras' own are summed per chunk into
     ``g_view_parts`` [n_chunks, C, 4, 4] and ``g_campos_parts`` [n_chunks, C, 3], which the
     caller adds up in chunk order (deterministic whatever the number of workers).
-    ``g_colors`` / ``g_sh`` have the layout of ``colors`` / ``sh``; ``g_covars`` is
-    written only with ``use_covars``, ``g_quats`` and ``g_scales`` only without.
+    ``g_colors`` / ``g_sh`` (zeroed by the caller) have the layout of ``colors`` / ``sh``;
+    ``g_covars`` is written only with ``use_covars``, ``g_quats`` and ``g_scales`` only without.
     """
     C, N = g_depths.shape
-    n_chunks = (N + CHUNK - 1) // CHUNK
-    basis = np.empty(16)
-    g_basis = np.empty(16)
-    scratch = np.empty(24)
+    n_items = (N + CHUNK - 1) // CHUNK
+    per_camera = colors.shape[0] > 1 or sh.shape[0] > 1
+    basis, g_basis = np.empty(16), np.empty(16)
     while True:
-        k = next_item(counter, n_chunks)
-        if k < 0:
+        item = next_item(counter, n_items)
+        if item < 0:
             break
-        g_view_parts[k] = 0.0
-        g_campos_parts[k] = 0.0
-        for n in range(k * CHUNK, min((k + 1) * CHUNK, N)):
-            backward_one(n, means, quats, scales, covars, use_covars, opacities, colors, sh, sh_degree, campos,
-                         viewmats, Ks, width, height, eps2d, antialiased, depth_channel, radii, g_means2d, g_depths,
-                         g_conics, g_opac, g_feats, g_means, g_quats, g_scales, g_covars, g_opacities, g_colors, g_sh,
-                         g_view_parts[k], g_campos_parts[k], basis, g_basis, scratch)  # fmt: skip
+        g_view_parts[item] = 0.0
+        g_campos_parts[item] = 0.0
+        for n in range(item * CHUNK, min((item + 1) * CHUNK, N)):
+            px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
+            shape, R = gaussian_shape(quats, scales, covars, use_covars, n)
+            o = np.float64(opacities[n])
+            gp = (0.0, 0.0, 0.0)
+            g_shape = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            g_opacity = 0.0
+            for c in range(C):
+                if radii[c, n, 0] <= 0 and radii[c, n, 1] <= 0:
+                    continue
+                x, y, z = camera_point(viewmats, c, px, py, pz)
+                rz = 1.0 / z
+                _, _, u, v, t0, t1 = view_rows(viewmats, Ks, c, x, y, rz, width, height)
+                xx, xy, yy = covariance_2d(t0, t1, shape, use_covars)
+                g_o, g_xx, g_xy, g_yy = conic_opacity_vjp(xx, xy, yy, eps2d, o, antialiased, g_opac[c, n],
+                                                          g_conics[c, n, 0], g_conics[c, n, 1], g_conics[c, n, 2])  # fmt: skip
+                g_t0, g_t1, d_shape = covariance_2d_vjp(t0, t1, shape, use_covars, g_xx, g_xy, g_yy)
+                ux, uy, uz, norm, inv_norm = 0.0, 0.0, 1.0, 1.0, 1.0
+                if sh_degree >= 0:
+                    ux, uy, uz, norm, inv_norm = view_direction(means, campos, c, px, py, pz)
+                g_dir, g_z = features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c,
+                                          c if per_camera else 0, n, ux, uy, uz, norm, inv_norm, depth_channel)  # fmt: skip
+                d_p, d_view = camera_vjp(viewmats, Ks, c, width, height, px, py, pz, x, y, rz, u, v, g_t0, g_t1,
+                                         g_means2d[c, n, 0], g_means2d[c, n, 1], g_depths[c, n] + g_z)  # fmt: skip
+                gp = (gp[0] + d_p[0] + g_dir[0], gp[1] + d_p[1] + g_dir[1], gp[2] + d_p[2] + g_dir[2])
+                g_shape = add9(g_shape, d_shape)
+                g_opacity += g_o
+                for i in range(3):
+                    for j in range(4):
+                        g_view_parts[item, c, i, j] += d_view[4 * i + j]
+                    g_campos_parts[item, c, i] -= g_dir[i]
+            g_means[n, 0], g_means[n, 1], g_means[n, 2] = gp
+            g_opacities[n] = g_opacity
+            write_shape_grads(quats, scales, g_quats, g_scales, g_covars, use_covars, n, R, g_shape)
 
 
-@numba.njit(**JIT)
-def backward_one(n, means, quats, scales, covars, use_covars, opacities, colors, sh, sh_degree, campos, viewmats, Ks,
-                 width, height, eps2d, antialiased, depth_channel, radii, g_means2d, g_depths, g_conics, g_opac,
-                 g_feats, g_means, g_quats, g_scales, g_covars, g_opacities, g_colors, g_sh, g_view, g_campos, basis,
-                 g_basis, scratch):  # fmt: skip
-    """All cameras' gradient contributions of Gaussian ``n`` (see ``project_backward``)."""
-    C = g_depths.shape[0]
-    D = g_feats.shape[2]
-    n_color = D - 1 if depth_channel else D
-    shared = colors.shape[0] == 1 and sh.shape[0] == 1
-    px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
-    # Scratch: d L / d R(q) or d L / d Σ [0:9], d L / d scales [9:12], d L / d mean [12:15],
-    # d L / d T rows [16:19] and [19:22].
-    scratch[:] = 0.0
-    g_R, g_s, gp, g_t0, g_t1 = scratch[0:9], scratch[9:12], scratch[12:15], scratch[16:19], scratch[19:22]
-    g_o_total = 0.0
-    R = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0) if use_covars else rotation_of(quats, n)
-    for c in range(C):
-        if radii[c, n, 0] <= 0 and radii[c, n, 1] <= 0:
-            continue
-        cc = 0 if shared else c
-        x, y, z = camera_point(viewmats, c, px, py, pz)
-        rz = 1.0 / z
-        mx, my, u, v, t0, t1 = view_rows(viewmats, c, x, y, rz, Ks, width, height)
-        fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
-        # ---- recompute the 2D covariance, keeping A = T R S for the quaternion path
-        if use_covars:
-            xx, xy, yy = covariance_2d(n, t0, t1, quats, scales, covars, use_covars)
-            a0 = (0.0, 0.0, 0.0)
-            a1 = (0.0, 0.0, 0.0)
-        else:
-            a0 = ((t0[0] * R[0] + t0[1] * R[3] + t0[2] * R[6]) * scales[n, 0],
-                  (t0[0] * R[1] + t0[1] * R[4] + t0[2] * R[7]) * scales[n, 1],
-                  (t0[0] * R[2] + t0[1] * R[5] + t0[2] * R[8]) * scales[n, 2])  # fmt: skip
-            a1 = ((t1[0] * R[0] + t1[1] * R[3] + t1[2] * R[6]) * scales[n, 0],
-                  (t1[0] * R[1] + t1[1] * R[4] + t1[2] * R[7]) * scales[n, 1],
-                  (t1[0] * R[2] + t1[1] * R[5] + t1[2] * R[8]) * scales[n, 2])  # fmt: skip
-            xx = a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2]
-            xy = a0[0] * a1[0] + a0[1] * a1[1] + a0[2] * a1[2]
-            yy = a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2]
-        det_raw = xx * yy - xy * xy
-        xxe, yye = xx + eps2d, yy + eps2d
-        inv = 1.0 / (xxe * yye - xy * xy)  # > 0: the pair is not culled
-        o = np.float64(opacities[n])
-        # ---- opacity and compensation
-        g_inv, g_xxe, g_yye, g_xy, g_xx, g_yy = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        g_oe = np.float64(g_opac[c, n])
-        if antialiased:
-            ratio = det_raw * inv
-            comp = math.sqrt(max(ratio, 1e-20))
-            g_o_total += g_oe * comp
-            if ratio >= 1e-20:
-                g_ratio = g_oe * o * 0.5 / comp
-                g_inv += g_ratio * det_raw
-                g_det_raw = g_ratio * inv
-                g_xx += g_det_raw * yy
-                g_yy += g_det_raw * xx
-                g_xy -= 2.0 * g_det_raw * xy
-        else:
-            g_o_total += g_oe
-        # ---- conic (yye, -xy, xxe) / det
-        ga, gb, gc = np.float64(g_conics[c, n, 0]), np.float64(g_conics[c, n, 1]), np.float64(g_conics[c, n, 2])
-        g_inv += ga * yye - gb * xy + gc * xxe
-        g_yye += ga * inv
-        g_xy -= gb * inv
-        g_xxe += gc * inv
-        g_det = -g_inv * inv * inv
-        g_xxe += g_det * yye
-        g_yye += g_det * xxe
-        g_xy -= 2.0 * g_det * xy
-        g_xx += g_xxe
-        g_yy += g_yye
-        # ---- 2D covariance to T (and to R(q), S or Σ)
-        g_t0[:] = 0.0
-        g_t1[:] = 0.0
-        if use_covars:
-            for j in range(3):
-                for k in range(3):
-                    sjk = covars[n, j, k]
-                    g_R[3 * j + k] += g_xx * t0[j] * t0[k] + g_xy * t0[j] * t1[k] + g_yy * t1[j] * t1[k]
-                    g_t0[j] += g_xx * sjk * t0[k] + g_xy * sjk * t1[k]
-                    g_t0[k] += g_xx * sjk * t0[j]
-                    g_t1[k] += g_xy * sjk * t0[j] + g_yy * sjk * t1[j]
-                    g_t1[j] += g_yy * sjk * t1[k]
-        else:
-            for k in range(3):
-                ga0 = 2.0 * g_xx * a0[k] + g_xy * a1[k]
-                ga1 = 2.0 * g_yy * a1[k] + g_xy * a0[k]
-                sk = np.float64(scales[n, k])
-                g_s[k] += ga0 * (t0[0] * R[k] + t0[1] * R[3 + k] + t0[2] * R[6 + k])
-                g_s[k] += ga1 * (t1[0] * R[k] + t1[1] * R[3 + k] + t1[2] * R[6 + k])
-                for j in range(3):
-                    g_R[3 * j + k] += sk * (ga0 * t0[j] + ga1 * t1[j])
-                    g_t0[j] += R[3 * j + k] * sk * ga0
-                    g_t1[j] += R[3 * j + k] * sk * ga1
-        # ---- T = J R_cam, J from (u, v) and 1/z
-        ja, jb, jc, jd = fx * rz, -fx * u * rz, fy * rz, -fy * v * rz
-        g_ja = g_t0[0] * viewmats[c, 0, 0] + g_t0[1] * viewmats[c, 0, 1] + g_t0[2] * viewmats[c, 0, 2]
-        g_jb = g_t0[0] * viewmats[c, 2, 0] + g_t0[1] * viewmats[c, 2, 1] + g_t0[2] * viewmats[c, 2, 2]
-        g_jc = g_t1[0] * viewmats[c, 1, 0] + g_t1[1] * viewmats[c, 1, 1] + g_t1[2] * viewmats[c, 1, 2]
-        g_jd = g_t1[0] * viewmats[c, 2, 0] + g_t1[1] * viewmats[c, 2, 1] + g_t1[2] * viewmats[c, 2, 2]
-        for j in range(3):
-            g_view[c, 0, j] += ja * g_t0[j]
-            g_view[c, 1, j] += jc * g_t1[j]
-            g_view[c, 2, j] += jb * g_t0[j] + jd * g_t1[j]
-        g_rz = fx * g_ja - fx * u * g_jb + fy * g_jc - fy * v * g_jd
-        g_u, g_v = -fx * rz * g_jb, -fy * rz * g_jd
-        gmx, gmy = np.float64(g_means2d[c, n, 0]), np.float64(g_means2d[c, n, 1])
-        g_x, g_y = gmx * fx * rz, gmy * fy * rz
-        g_rz += gmx * fx * x + gmy * fy * y
-        cx, cy = Ks[c, 0, 2], Ks[c, 1, 2]
-        lim_x, lim_y = FOV_MARGIN * 0.5 * width / fx, FOV_MARGIN * 0.5 * height / fy
-        if -cx / fx - lim_x <= x * rz <= (width - cx) / fx + lim_x:  # clamp passes the gradient
-            g_x += g_u * rz
-            g_rz += g_u * x
-        if -cy / fy - lim_y <= y * rz <= (height - cy) / fy + lim_y:
-            g_y += g_v * rz
-            g_rz += g_v * y
-        g_z = g_depths[c, n] - g_rz * rz * rz
-        if depth_channel:
-            g_z += g_feats[c, n, D - 1]
-        # ---- colours: copied, or SH along the view ray
-        if sh_degree >= 0 and n_color > 0:
-            dx, dy, dz = px - campos[c, 0], py - campos[c, 1], pz - campos[c, 2]
-            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            inv_norm = 1.0 / max(norm, 1e-12)
-            ux, uy, uz = dx * inv_norm, dy * inv_norm, dz * inv_norm
-            sh_basis(sh_degree, ux, uy, uz, basis)
-            K = (sh_degree + 1) ** 2
-            g_basis[:K] = 0.0
-            for d in range(3):
-                rgb = 0.5
-                for b in range(K):
-                    rgb += basis[b] * sh[cc, n, b, d]
-                if rgb >= 0.0:
-                    g_rgb = np.float64(g_feats[c, n, d])
-                    for b in range(K):
-                        g_sh[cc, n, b, d] += basis[b] * g_rgb
-                        g_basis[b] += sh[cc, n, b, d] * g_rgb
-            gux, guy, guz = sh_basis_vjp(sh_degree, ux, uy, uz, g_basis)
-            if norm >= 1e-12:
-                dot = ux * gux + uy * guy + uz * guz
-                gdx, gdy, gdz = (gux - ux * dot) * inv_norm, (guy - uy * dot) * inv_norm, (guz - uz * dot) * inv_norm
-            else:
-                gdx, gdy, gdz = gux * inv_norm, guy * inv_norm, guz * inv_norm
-            gp[0] += gdx
-            gp[1] += gdy
-            gp[2] += gdz
-            g_campos[c, 0] -= gdx
-            g_campos[c, 1] -= gdy
-            g_campos[c, 2] -= gdz
-        else:
-            for d in range(n_color):
-                g_colors[cc, n, d] += g_feats[c, n, d]
-        # ---- camera point (x, y, z) = R_cam p + t
-        gq = (g_x, g_y, g_z)
-        for i in range(3):
-            gp[0] += viewmats[c, i, 0] * gq[i]
-            gp[1] += viewmats[c, i, 1] * gq[i]
-            gp[2] += viewmats[c, i, 2] * gq[i]
-            g_view[c, i, 0] += gq[i] * px
-            g_view[c, i, 1] += gq[i] * py
-            g_view[c, i, 2] += gq[i] * pz
-            g_view[c, i, 3] += gq[i]
-    g_means[n, 0], g_means[n, 1], g_means[n, 2] = gp[0], gp[1], gp[2]
-    g_opacities[n] = g_o_total
+@numba.njit(inline="always", **JIT)
+def add9(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6], a[7] + b[7],
+            a[8] + b[8])  # fmt: skip
+
+
+@numba.njit(inline="always", **JIT)
+def write_shape_grads(quats, scales, g_quats, g_scales, g_covars, use_covars, n, R, g_shape):
+    """d L / d Σ as it is, or d L / d M = R S on to the scales and, through R, the quaternion."""
     if use_covars:
         for j in range(3):
             for k in range(3):
-                g_covars[n, j, k] = g_R[3 * j + k]
-    else:
-        g_scales[n, 0], g_scales[n, 1], g_scales[n, 2] = g_s[0], g_s[1], g_s[2]
-        gw, gx, gy, gz = quat_rotation_vjp(np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]),
-                                           np.float64(quats[n, 3]), g_R)  # fmt: skip
-        g_quats[n, 0], g_quats[n, 1], g_quats[n, 2], g_quats[n, 3] = gw, gx, gy, gz
+                g_covars[n, j, k] = g_shape[3 * j + k]
+        return
+    s = (np.float64(scales[n, 0]), np.float64(scales[n, 1]), np.float64(scales[n, 2]))
+    for k in range(3):
+        g_scales[n, k] = g_shape[k] * R[k] + g_shape[3 + k] * R[3 + k] + g_shape[6 + k] * R[6 + k]
+    g_R = (g_shape[0] * s[0], g_shape[1] * s[1], g_shape[2] * s[2], g_shape[3] * s[0], g_shape[4] * s[1],
+           g_shape[5] * s[2], g_shape[6] * s[0], g_shape[7] * s[1], g_shape[8] * s[2])  # fmt: skip
+    w, x, y, z = np.float64(quats[n, 0]), np.float64(quats[n, 1]), np.float64(quats[n, 2]), np.float64(quats[n, 3])
+    g_quats[n, 0], g_quats[n, 1], g_quats[n, 2], g_quats[n, 3] = quat_rotation_vjp(w, x, y, z, g_R)
