@@ -80,13 +80,22 @@ def screenshot(page, clip: dict | None = None) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
 
-def wait_for(predicate, timeout: float = 60.0, every: float = 0.25):
-    """Polls ``predicate()`` until it returns something truthy; returns that or raises."""
+def wait_for(predicate, timeout: float = 60.0, every: float = 0.25) -> None:
+    """Polls ``predicate()`` until it is true, or raises TimeoutError."""
     deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
+    while not predicate():
         if time.monotonic() > deadline:
             raise TimeoutError(f"condition not met in {timeout:.0f} s")
         time.sleep(every)
+
+
+def wait_for_screenshot(page, clip: dict, condition, timeout: float = 60.0) -> np.ndarray:
+    """Screenshots ``clip`` until ``condition(image)`` holds; returns that image."""
+    shot: list[np.ndarray] = []
+
+    def ok() -> bool:
+        shot[:] = [screenshot(page, clip)]
+        return bool(condition(shot[0]))
+
+    wait_for(ok, timeout)
+    return shot[0]
