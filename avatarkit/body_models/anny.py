@@ -8,17 +8,19 @@ assets under ``topology="smpl"/"smplx"`` are non-commercial downloads and are ne
 Two parameterisations (``params``):
 
 * ``native``: Anny's own. Phenotypes, local changes, facial actions and one rotation per
-  bone in the bone's rest frame; the joints are Anny's bones.
-* ``smpl`` / ``flame``: the smplx arguments of a dataset made for SMPL or FLAME. Each
-  SMPL/FLAME joint owns a group of Anny bones (``anny_files.SMPL_GROUPS``,
-  ``FLAME_GROUPS``), and the model takes that layout: its joints (24 or 5), kinematic
-  tree and the groups' summed skinning weights, as the Anny-derived model files hold
-  them. A joint's rotation R (smplx: about the joint, in world-aligned axes) becomes the
-  local-bone delta of each bone that starts its group, in that bone's rest frame:
-  ``D_b = P_b⁻¹ [R | (I - R) j] P_b`` with ``P_b = [B_b | h_b]`` the bone's rest pose
-  and j the joint (so ``D_b = B_bᵀ R B_b`` for a bone whose head is the joint); the
-  group's other bones keep identity deltas and follow. Anny's forward kinematics then
-  gives every bone of a group the group's transform.
+  bone relative to its rest pose, in the bone's rest frame (zero = the rest mesh); the
+  joints are Anny's bones.
+* ``smpl`` / ``flame`` (classes ``AnnySmpl``, ``AnnyFlame``): the smplx arguments of a
+  dataset made for SMPL or FLAME. Each SMPL/FLAME joint owns a group of Anny bones
+  (``anny_files.SMPL_GROUPS``, ``FLAME_GROUPS``), and the model takes that layout: its
+  joints (24 or 5), kinematic tree and the groups' summed skinning weights, as the
+  Anny-derived model files hold them. A joint's rotation R (smplx: about the joint, in
+  world-aligned axes) becomes the delta of each bone that starts its group, in that
+  bone's rest frame: ``D_b = P_b⁻¹ [R | (I - R) j] P_b`` with ``P_b = [B_b | h_b]`` the
+  bone's rest pose and j the joint (``D_b = B_bᵀ R B_b`` for a bone whose head is the
+  joint; the translation keeps groups with several first bones, toes and fingers,
+  turning about the joint); the group's other bones keep identity deltas and follow.
+  Anny's forward kinematics then gives every bone of a group the group's transform.
 
 What the mapped parameters mean for Anny:
 
@@ -57,13 +59,6 @@ _TOPOLOGIES = {"body": {}, "head": {"rig": "makehuman-head", "topology": "head"}
 _PARAMS = ("auto", "native", "smpl", "flame")
 #: Topology of each mapped parameterisation.
 _LAYOUT_TOPOLOGY = {"smpl": "body", "flame": "head"}
-#: Arguments each parameterisation takes (the others are refused, naming these).
-_ARGUMENTS = {
-    "native": ("phenotype", "local_changes", "expression", "global_orient", "body_pose", "transl"),
-    "smpl": ("betas", "global_orient", "body_pose", "transl", "phenotype", "local_changes"),
-    "flame": ("betas", "expression", "global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose",
-              "transl", "static_offset", "phenotype", "local_changes"),
-}  # fmt: skip
 
 
 @BODY_MODELS.register("anny")
@@ -99,6 +94,11 @@ class Anny(BodyModel):
         if not cfg.get("model_path") and model_path is not None:
             cfg["model_path"] = str(model_path)
         return cfg
+
+    def __new__(cls, cfg: "Anny.Config") -> "Anny":
+        # Each parameterisation has its own fixed, smplx-style forward signature.
+        layout = {"smpl": AnnySmpl, "flame": AnnyFlame}.get(cfg.params, cls) if cls is Anny else cls
+        return super().__new__(layout)
 
     def __init__(self, cfg: "Anny.Config"):
         super().__init__()
@@ -158,8 +158,13 @@ class Anny(BodyModel):
         owner = anny_files.bone_owners(m, groups, rest_group)  # [K]
         bone_parents = list(m.bone_parents)
         starts = np.array([b == 0 or owner[bone_parents[b]] != owner[b] for b in range(m.bone_count)])  # [K]
-        for b in np.flatnonzero(starts)[1:]:  # a group's first bones hang from its parent group
-            assert owner[bone_parents[b]] == parents[owner[b]], (m.bone_labels[b], owner[b])
+        for b in np.flatnonzero(starts)[1:]:  # a group's first bones must hang from its parent group
+            if owner[bone_parents[b]] != parents[owner[b]]:
+                raise AvatarkitError(
+                    f"anny {anny_files.import_anny().__version__}: bone {m.bone_labels[b]!r} of {params} joint "
+                    f"{names[owner[b]]!r} hangs from joint {names[owner[bone_parents[b]]]!r}, not from its parent "
+                    f"{names[parents[owner[b]]]!r}; this rig does not fit the {params} layout"
+                )
         G = len(groups)
         heads = np.zeros((G, m.bone_count))  # joint centre = mean of the group's named bone heads
         for g, (_, named) in enumerate(groups):
@@ -177,6 +182,7 @@ class Anny(BodyModel):
         if self.expression_labels:
             ids = [self.expression_labels.index(a) for a in anny_files.expression_actions(m)]
             self.register_buffer("expression_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)
+            self.num_expression = len(ids)
         self._file_blendshapes(params, model_path, G)
 
     def _file_blendshapes(self, params: str, model_path: str, joints: int) -> None:
@@ -186,6 +192,7 @@ class Anny(BodyModel):
         self.register_buffer("shapedirs", None, persistent=False)  # [C, V*3]
         self.register_buffer("J_regressor", None, persistent=False)  # [G, V]
         self.model_file = None
+        self.num_betas = 0  # shape components that mean something here
         if not model_path:
             return
         names = ["generic_model.pkl", "generic_model.npz"] if params == "flame" else ["SMPL_NEUTRAL.pkl", "SMPL_NEUTRAL.npz"]
@@ -197,68 +204,41 @@ class Anny(BodyModel):
         self.model_file = path
         self.shapedirs = torch.as_tensor(dirs.reshape(-1, dirs.shape[-1]).T.copy(), dtype=torch.float32)
         self.J_regressor = torch.as_tensor(data["J_regressor"], dtype=torch.float32)
+        self.num_betas = int(dirs.shape[-1])
 
     # -- posing ---------------------------------------------------------------------------------
 
     def forward(
         self,
-        betas: Optional[Tensor] = None,
+        phenotype: Optional[Tensor] = None,
+        local_changes: Optional[Tensor] = None,
         expression: Optional[Tensor] = None,
         global_orient: Optional[Tensor] = None,
         body_pose: Optional[Tensor] = None,
-        neck_pose: Optional[Tensor] = None,
-        jaw_pose: Optional[Tensor] = None,
-        leye_pose: Optional[Tensor] = None,
-        reye_pose: Optional[Tensor] = None,
         transl: Optional[Tensor] = None,
-        phenotype: Optional[Tensor] = None,
-        local_changes: Optional[Tensor] = None,
-        static_offset: Optional[Tensor] = None,
     ) -> BodyModelOutput:
-        """Poses Anny. Missing arguments are the defaults (phenotypes 0.5, the rest zero).
+        """Poses Anny (``params=native``). Missing arguments are Anny's defaults (phenotypes 0.5, the rest zero).
 
         Args:
-            betas: (smpl/flame) shape coefficients of the dataset's model file. [B, C]
-            expression: native: facial action strengths in [0, 1], ``expression_labels``
-                order [B, 52]; flame: FLAME expression coefficients. [B, E]
-            global_orient: native: root-bone rotation relative to its rest pose, in the
-                bone's own frame; smpl/flame: as smplx. Axis-angle [B, 3] or [B, 3, 3].
-            body_pose: native: the other bones' rotations, likewise [B, 3(J-1)] or
-                [B, J-1, 3, 3]; smpl: the 23 SMPL joints' as smplx [B, 69].
-            neck_pose: (flame) neck rotation, like ``global_orient``.
-            jaw_pose: (flame) jaw rotation, like ``global_orient``.
-            leye_pose: (flame) left eyeball rotation, like ``global_orient``.
-            reye_pose: (flame) right eyeball rotation, like ``global_orient``.
-            transl: translation in the SMPL frame. [B, 3]
             phenotype: ``phenotype_labels`` values in [0, 1]. [B, 6]
             local_changes: ``local_change_labels`` values in [-1, 1]. [B, L]
-            static_offset: (flame) per-vertex rest offsets. [B, V, 3] or [B, 3V]
+            expression: ``expression_labels`` (facial action) strengths in [0, 1]. [B, 52]
+            global_orient: root-bone rotation relative to its rest pose, in the bone's own
+                frame, axis-angle [B, 3] or [B, 3, 3].
+            body_pose: the other bones' rotations, likewise, axis-angle [B, 3(J-1)] or
+                [B, J-1, 3, 3].
+            transl: translation in the SMPL frame. [B, 3]
         """
-        args = dict(betas=betas, expression=expression, global_orient=global_orient, body_pose=body_pose,
-                    neck_pose=neck_pose, jaw_pose=jaw_pose, leye_pose=leye_pose, reye_pose=reye_pose, transl=transl,
-                    phenotype=phenotype, local_changes=local_changes, static_offset=static_offset)  # fmt: skip
-        given = {k: v for k, v in args.items() if v is not None}
-        refused = sorted(set(given) - set(_ARGUMENTS[self.params]))
-        if refused:
-            raise AvatarkitError(f"anny (params={self.params}) takes {list(_ARGUMENTS[self.params])}; got {refused}")
-        B = batch_size_of(*given.values())
-        t = self.v_template
-        n_pheno = len(self.phenotype_labels)
-        pheno = t.new_full((B, n_pheno), 0.5) if phenotype is None else like(t, B, phenotype, n_pheno, "phenotype")
-        local = like(t, B, local_changes, len(self.local_change_labels), "local_changes")
-        if self.params == "native":
-            return self._forward_native(pheno, local, like(t, B, expression, len(self.expression_labels), "expression"),
-                                        global_orient, body_pose, transl, B)  # fmt: skip
-        if self.params == "smpl":
-            rot = torch.cat([pose_rotmats(t, B, global_orient, 1, "global_orient"),
-                             pose_rotmats(t, B, body_pose, 23, "body_pose")], 1)  # [B, 24, 3, 3]  fmt: skip
-        else:
-            poses = (global_orient, neck_pose, jaw_pose, leye_pose, reye_pose)
-            names = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose")
-            rot = torch.cat([pose_rotmats(t, B, p, 1, n) for p, n in zip(poses, names)], 1)  # [B, 5, 3, 3]
-        facial = self._facial_actions(expression, B)
-        offset = self._rest_offset(betas, static_offset, B)
-        return self._forward_mapped(rot, pheno, local, facial, offset, like(t, B, transl, 3, "transl"))
+        B = batch_size_of(phenotype, local_changes, expression, global_orient, body_pose, transl)
+        pheno, local = self._shape_inputs(phenotype, local_changes, B)
+        facial = like(self.v_template, B, expression, len(self.expression_labels), "expression")
+        return self._forward_native(pheno, local, facial, global_orient, body_pose, transl, B)
+
+    def _shape_inputs(self, phenotype: Optional[Tensor], local_changes: Optional[Tensor], B: int) -> tuple[Tensor, Tensor]:
+        """Phenotypes (default 0.5) and local changes (default 0). [B, 6], [B, L]"""
+        t, n = self.v_template, len(self.phenotype_labels)
+        pheno = t.new_full((B, n), 0.5) if phenotype is None else like(t, B, phenotype, n, "phenotype")
+        return pheno, like(t, B, local_changes, len(self.local_change_labels), "local_changes")
 
     def _forward_native(self, pheno: Tensor, local: Tensor, facial: Tensor, global_orient: Optional[Tensor],
                         body_pose: Optional[Tensor], transl: Optional[Tensor], B: int) -> BodyModelOutput:  # fmt: skip
@@ -362,6 +342,81 @@ class Anny(BodyModel):
         vertices = skin(v_shaped, self.lbs_weights, rigid(Rw, tw)) + transl[:, None]  # [B, V, 3]
         posed_joints = (Rw @ (joints - o)[..., None])[..., 0] + tw + transl[:, None]  # [B, G, 3]
         return BodyModelOutput(vertices, posed_joints, rigid(Rw, tw + transl[:, None]), v_shaped)
+
+
+class AnnySmpl(Anny):
+    """Anny with SMPL's joints and smplx SMPL arguments (``params=smpl``)."""
+
+    def forward(
+        self,
+        betas: Optional[Tensor] = None,
+        global_orient: Optional[Tensor] = None,
+        body_pose: Optional[Tensor] = None,
+        transl: Optional[Tensor] = None,
+        phenotype: Optional[Tensor] = None,
+        local_changes: Optional[Tensor] = None,
+    ) -> BodyModelOutput:
+        """Poses Anny as SMPL. Missing arguments are zeros (phenotypes 0.5).
+
+        Args:
+            betas: shape coefficients of the dataset's Anny-derived file (else ignored). [B, ≤C]
+            global_orient: pelvis rotation, axis-angle [B, 3] or matrix [B, 3, 3].
+            body_pose: the other 23 joints, axis-angle [B, 69] or matrices [B, 23, 3, 3].
+            transl: translation. [B, 3]
+            phenotype: Anny's phenotypes (``phenotype_labels``) in [0, 1]. [B, 6]
+            local_changes: Anny's local changes in [-1, 1]. [B, L]
+        """
+        B = batch_size_of(betas, global_orient, body_pose, transl, phenotype, local_changes)
+        t = self.v_template
+        rot = torch.cat([pose_rotmats(t, B, global_orient, 1, "global_orient"),
+                         pose_rotmats(t, B, body_pose, 23, "body_pose")], 1)  # [B, 24, 3, 3]  fmt: skip
+        pheno, local = self._shape_inputs(phenotype, local_changes, B)
+        facial = t.new_zeros(B, len(self.expression_labels))
+        return self._forward_mapped(rot, pheno, local, facial, self._rest_offset(betas, None, B), like(t, B, transl, 3, "transl"))
+
+
+class AnnyFlame(Anny):
+    """Anny's head with FLAME's joints and smplx FLAME arguments (``params=flame``)."""
+
+    def forward(
+        self,
+        betas: Optional[Tensor] = None,
+        expression: Optional[Tensor] = None,
+        global_orient: Optional[Tensor] = None,
+        neck_pose: Optional[Tensor] = None,
+        jaw_pose: Optional[Tensor] = None,
+        leye_pose: Optional[Tensor] = None,
+        reye_pose: Optional[Tensor] = None,
+        transl: Optional[Tensor] = None,
+        static_offset: Optional[Tensor] = None,
+        phenotype: Optional[Tensor] = None,
+        local_changes: Optional[Tensor] = None,
+    ) -> BodyModelOutput:
+        """Poses Anny's head as FLAME. Missing arguments are zeros (phenotypes 0.5).
+
+        Args:
+            betas: shape coefficients of the dataset's Anny-derived file (else ignored). [B, ≤C]
+            expression: FLAME expression coefficients, component i the strength of facial
+                action ``anny_files.expression_actions()[i]``. [B, E]
+            global_orient: root rotation, axis-angle [B, 3] or matrix [B, 3, 3].
+            neck_pose: neck rotation, like ``global_orient``.
+            jaw_pose: jaw rotation, like ``global_orient``.
+            leye_pose: left eyeball rotation, like ``global_orient``.
+            reye_pose: right eyeball rotation, like ``global_orient``.
+            transl: translation. [B, 3]
+            static_offset: per-vertex rest offsets; used only with Anny's vertex count. [B, V, 3] or [B, 3V]
+            phenotype: Anny's phenotypes (``phenotype_labels``) in [0, 1]. [B, 6]
+            local_changes: Anny's local changes in [-1, 1]. [B, L]
+        """
+        poses = (global_orient, neck_pose, jaw_pose, leye_pose, reye_pose)
+        B = batch_size_of(betas, expression, transl, static_offset, phenotype, local_changes, *poses)
+        t = self.v_template
+        names = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose")
+        rot = torch.cat([pose_rotmats(t, B, p, 1, n) for p, n in zip(poses, names)], 1)  # [B, 5, 3, 3]
+        pheno, local = self._shape_inputs(phenotype, local_changes, B)
+        offset = self._rest_offset(betas, static_offset, B)
+        return self._forward_mapped(rot, pheno, local, self._facial_actions(expression, B), offset,
+                                    like(t, B, transl, 3, "transl"))  # fmt: skip
 
 
 def rigid(R: Tensor, t: Tensor) -> Tensor:

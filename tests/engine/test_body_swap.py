@@ -1,0 +1,61 @@
+"""Every method trains on its native body model, on Anny and on a learned cage.
+
+Each method's config picks its data (a synthetic FLAME head or SMPL body); ``anny``
+takes that data's FLAME/SMPL parameters (``params: auto``) and the cage wraps the
+data's own body model (``source: auto``), so ``method=<m> body_model=<b>`` needs no
+other setting. New methods are picked up from ``conf/method/``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from avatarkit.engine.avatar import load_run
+from avatarkit.engine.trainer import Trainer
+from builders import FAST, compose_run, method_names
+
+BODY_MODELS = ["native", "anny", "cage"]
+#: Deformer sizes shrunk for a two-step run, where the method has them (a twice-subdivided
+#: Anny body is 220k Gaussians; a 256² triplane prefit takes a minute on two cores).
+TINY_DEFORMER = {"subdivisions": 0, "triplane_resolution": 32, "triplane_prefit_steps": 2, "voxel_resolution": 16}
+
+
+def tiny_run(method: str, body: str) -> dict:
+    overrides = [f"method={method}", *FAST, "train.iterations=2"]
+    if body != "native":
+        overrides.append(f"body_model={body}")
+    if body == "cage":
+        overrides.append("body_model.num_vertices=128")
+    cfg = compose_run(overrides)
+    deformer = cfg["deformer"]
+    deformer.update({k: v for k, v in TINY_DEFORMER.items() if k in deformer})
+    return cfg
+
+
+@pytest.mark.parametrize("body", BODY_MODELS)
+@pytest.mark.parametrize("method", method_names())
+def test_method_trains_on_body_model(method, body, tmp_path):
+    if body == "anny":
+        pytest.importorskip("anny")
+    cfg = tiny_run(method, body)
+    native = compose_run([f"method={method}"])["body_model"]["name"]
+    trainer = Trainer(cfg, tmp_path)
+    model, kind = trainer.avatar.body, trainer.data.body_kind
+    assert model.registry_name == (native if body == "native" else body)
+    if body == "anny":  # driven by the dataset's own parameters, in its layout
+        assert model.params == kind and model.num_joints == {"flame": 5, "smpl": 24}[kind]
+    if body == "cage":
+        assert model.source.registry_name == kind
+    stats = trainer.fit()
+    assert trainer.step == 2 and math.isfinite(stats["loss"])
+    assert (tmp_path / "checkpoints" / "step-0000002.pt").is_file()
+    if body != "native":  # the run rebuilds from its saved config and poses the same Gaussians
+        loaded = load_run(tmp_path)
+        t = trainer.data.timesteps("train")[0]
+        params = trainer.body_params[t]
+        with torch.no_grad():
+            expected = trainer.avatar.pose(params).means
+            torch.testing.assert_close(loaded.avatar.pose(params).means, expected, atol=1e-5, rtol=0)
