@@ -76,12 +76,13 @@ class ADC(Densifier):
     def _accumulate(self, ctx: StepContext) -> None:
         n = len(ctx.gaussians)
         if self.grad_sum is None or self.grad_sum.shape[0] != n:
-            self.grad_sum, self.count, self.max_radii = torch.zeros(n), torch.zeros(n), torch.zeros(n)
+            dev = ctx.gaussians["means"].device
+            self.grad_sum, self.count, self.max_radii = (torch.zeros(n, device=dev) for _ in range(3))
         grad = ctx.means2d.grad  # [C, N, 2] in pixels
         if grad is None:
             return
         # Pixel gradients to NDC units, the space 3DGS's threshold is stated in.
-        scale = torch.tensor([ctx.width / 2, ctx.height / 2], dtype=grad.dtype)
+        scale = torch.tensor([ctx.width / 2, ctx.height / 2], dtype=grad.dtype, device=grad.device)
         norms = (grad.detach() * scale).norm(dim=-1)  # [C, N]
         visible = (ctx.radii > 0).all(-1)  # [C, N]
         self.grad_sum += (norms * visible).sum(0).float()
@@ -105,8 +106,8 @@ class ADC(Densifier):
         if merged is not None:
             g.extend(merged)
         grown = len(g) - n0
-        remove = torch.cat([split | merged_away, torch.zeros(grown, dtype=torch.bool)])  # parents that leave
-        prune = self._prune_mask(ctx, torch.cat([self.max_radii, torch.zeros(grown)]))
+        remove = torch.cat([split | merged_away, split.new_zeros(grown)])  # parents that leave
+        prune = self._prune_mask(ctx, torch.cat([self.max_radii, self.max_radii.new_zeros(grown)]))
         extra = self._extra_prune(ctx)
         if extra is not None:
             prune |= extra
@@ -168,7 +169,7 @@ class ADC(Densifier):
                 # World sizes of newcomers equal their parents' (clones) or less (splits).
                 world = ctx.world_scales.detach().amax(-1)
                 n_new = len(g) - world.shape[0]
-                world = torch.cat([world, torch.zeros(n_new)])
+                world = torch.cat([world, world.new_zeros(n_new)])
                 prune |= world > self.cfg.max_world_size * ctx.extent
         return prune
 

@@ -52,10 +52,11 @@ class KLDensifier(ADC):
     def _neighbour_kl(self, t: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """KL of each Gaussian to its nearest neighbour (inf without one), and that neighbour. [N]"""
         partner, _ = nearest_other(t["means"], t.get("binding"))  # [N]
-        kl = torch.full(partner.shape, math.inf)
+        kl = torch.full(partner.shape, math.inf, device=partner.device)
         has = partner >= 0
         i, j = torch.where(has)[0], partner[has]
-        kl[has] = gaussian_kl(t["means"][i], t["quats"][i], t["scales"][i], t["means"][j], t["quats"][j], t["scales"][j])
+        mu, q, s = t["means"], t["quats"], t["scales"]
+        kl[has] = gaussian_kl(mu[i], q[i], s[i], mu[j], q[j], s[j])
         return kl, partner
 
     def _clones(self, parents: dict[str, Tensor], mask: Tensor) -> dict[str, Tensor]:
@@ -78,7 +79,7 @@ class KLDensifier(ADC):
         away = torch.zeros_like(busy)
         if not first:
             return None, away
-        a, b = torch.tensor(first), torch.tensor(second)
+        a, b = torch.tensor(first, device=busy.device), torch.tensor(second, device=busy.device)
         away[a] = away[b] = True
         merged = {k: v[a].clone() for k, v in parents.items()}  # the first's rotation and attributes
         for k in ("means", "opacities", "sh_dc", "sh_rest"):

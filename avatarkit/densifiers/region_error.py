@@ -64,7 +64,8 @@ class RegionError(BindingAware):
         super()._accumulate(ctx)
         n = len(ctx.gaussians)
         if self.err_sum is None or self.err_sum.shape[0] != n:
-            self.err_sum, self.err_count = torch.zeros(n), torch.zeros(n)
+            dev = ctx.gaussians["means"].device
+            self.err_sum, self.err_count = torch.zeros(n, device=dev), torch.zeros(n, device=dev)
         if ctx.error is None:
             return
         err = ctx.error.detach().float()
@@ -73,7 +74,8 @@ class RegionError(BindingAware):
         xy = ctx.means2d.detach().floor().long()  # [C, N, 2]; pixel i covers [i, i+1)
         x, y = xy[..., 0], xy[..., 1]  # [C, N]
         seen = (ctx.radii > 0).all(-1) & (x >= 0) & (x < W) & (y >= 0) & (y < H)  # [C, N]
-        cam = torch.arange(x.shape[0])[:, None].expand_as(x) if err.shape[0] > 1 else torch.zeros_like(x)
+        cam = torch.arange(x.shape[0], device=x.device)[:, None].expand_as(x)  # [C, N]
+        cam = cam if err.shape[0] > 1 else torch.zeros_like(x)
         values = err[cam, y.clamp(0, H - 1), x.clamp(0, W - 1)] * seen  # [C, N]
         self.err_sum += values.sum(0)
         self.err_count += seen.sum(0).float()
@@ -85,16 +87,16 @@ class RegionError(BindingAware):
         err = self.err_sum / self.err_count.clamp_min(1)  # [N]
         labels = ctx.vertex_regions  # [V] or None
         if labels is None:
-            region = torch.zeros(len(err), dtype=torch.long)  # [N]: one region
-            size = torch.ones(1)
+            region = torch.zeros(len(err), dtype=torch.long, device=err.device)  # [N]: one region
+            size = torch.ones(1, device=err.device)
         else:
-            labels = labels.long().cpu()
-            region = labels[ctx.anchors.long().cpu()]  # [N]
+            labels = labels.long().to(err.device)
+            region = labels[ctx.anchors.long().to(err.device)]  # [N]
             size = torch.bincount(labels, minlength=int(region.max()) + 1).float()  # [R] vertices
         R = size.shape[0]
         members = torch.bincount(region, minlength=R)  # [R]
         error_per_gaussian = torch.bincount(region, weights=err, minlength=R) / members.clamp_min(1)  # [R]
-        weight = torch.tensor([self.weights.get(r, 1.0) for r in range(R)])  # [R]
+        weight = torch.tensor([self.weights.get(r, 1.0) for r in range(R)], device=err.device)  # [R]
         scores = weight * error_per_gaussian * size  # [R]
         quota = allot(budget, scores.tolist(), members.tolist())
         chosen = torch.zeros_like(big)

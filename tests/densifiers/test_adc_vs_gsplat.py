@@ -53,7 +53,8 @@ def inputs(seed=0):
 
 
 def with_moments(optimizer, param, moments):
-    optimizer.state[param] = {"step": torch.tensor(1.0), "exp_avg": moments[0].clone(), "exp_avg_sq": moments[1].clone()}
+    m, v = moments
+    optimizer.state[param] = {"step": torch.tensor(1.0), "exp_avg": m.clone(), "exp_avg_sq": v.clone()}
 
 
 def run_adc(params, moments, steps):
