@@ -96,7 +96,8 @@ def read_model(folder: Path) -> dict[str, ColmapCamera]:
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:  # pycolmap reports missing and damaged files as ValueError/RuntimeError
-        raise AvatarkitError(f"{folder}: not a readable COLMAP model ({type(exc).__name__}: {' '.join(str(exc).split())})") from exc
+        files = ", ".join(sorted(p.name for p in folder.iterdir() if p.is_file())) or "no files"
+        raise AvatarkitError(f"{folder}: not a readable COLMAP model [{files}] ({type(exc).__name__}: {' '.join(str(exc).split())})") from exc
     cameras: dict[str, ColmapCamera] = {}
     first: dict[str, str] = {}
     for image in sorted(rec.images.values(), key=lambda im: im.name):
@@ -137,11 +138,13 @@ def list_frames(folder: Path, names: list[str]) -> tuple[list[str], dict[str, di
     stems = list(files[reference])
     for name in names[1:]:
         if list(files[name]) != stems:
-            missing = sorted(set(stems) - set(files[name]))[:3]
-            surplus = sorted(set(files[name]) - set(stems))[:3]
+            missing = sorted(set(stems) - set(files[name]))
+            surplus = sorted(set(files[name]) - set(stems))
+            what = (f"{folder / name / files[reference][missing[0]].name}: missing" if missing
+                    else f"{files[name][surplus[0]]}: no such frame in {folder / reference}")  # fmt: skip
             raise AvatarkitError(
-                f"{folder / name}: {len(files[name])} frames, {folder / reference} has {len(stems)}; every camera "
-                f"must list the same frames (missing {missing}, extra {surplus})"
+                f"{what}; every camera must list the same frames ({folder / name}: {len(files[name])}, "
+                f"{folder / reference}: {len(stems)})"
             )
     return stems, files
 

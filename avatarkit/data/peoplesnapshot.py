@@ -85,7 +85,7 @@ class PeopleSnapshotFormat(CapturedFormat):
         if not images:
             raise AvatarkitError(f"{self.root / 'images'}: no .png frames")
         if len(masks) != len(images):
-            raise AvatarkitError(f"{self.root / 'masks'}: {len(masks)} .npy masks for {len(images)} images in {self.root / 'images'}; expected one per image")
+            raise AvatarkitError(_unpaired(images, masks, self.root))
         ranges = self._ranges(cfg, len(images))
         self._frames: dict[str, list[Frame]] = {}
         self._params: dict[int, dict[str, np.ndarray]] = {}
@@ -162,6 +162,20 @@ class PeopleSnapshotFormat(CapturedFormat):
 
     def _params_source(self, timestep: int) -> str:
         return self._sources.get(timestep, f"timestep {timestep}")
+
+
+def _unpaired(images: list[Path], masks: list[Path], root: Path) -> str:
+    """Names the first image without a mask (or mask without an image), matched by the frame number in the name."""
+    digits = lambda p: "".join(ch for ch in p.stem if ch.isdigit())  # noqa: E731
+    image_keys, mask_keys = {digits(p): p for p in images}, {digits(p): p for p in masks}
+    lonely_images = sorted(set(image_keys) - set(mask_keys))
+    lonely_masks = sorted(set(mask_keys) - set(image_keys))
+    counts = f"{len(masks)} .npy masks in {root / 'masks'} for {len(images)} images in {root / 'images'}; expected one per image"
+    if lonely_masks:
+        return f"{root / 'images' / f'image_{lonely_masks[0]}.png'}: missing (its mask {mask_keys[lonely_masks[0]].name} exists); {counts}"
+    if lonely_images:
+        return f"{root / 'masks' / f'mask_{lonely_images[0]}.npy'}: missing (its image {image_keys[lonely_images[0]].name} exists); {counts}"
+    return f"{root / 'masks'}: {counts}"
 
 
 def _same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:

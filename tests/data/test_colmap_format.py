@@ -85,7 +85,7 @@ def test_splits_hold_out_cameras_and_frames(tmp_path):
 def test_layout_problems_are_named(tmp_path):
     root = _capture(tmp_path / "a")
     cv2.imwrite(str(root / "images" / "cam01" / "000002.png"), np.zeros((H, W, 3), np.uint8))
-    with pytest.raises(AvatarkitError, match=r"images/cam01: 3 frames, .*images/cam00 has 2"):
+    with pytest.raises(AvatarkitError, match=r"images/cam01/000002.png: no such frame in .*images/cam00; every camera"):
         _build(root)
     root = _capture(tmp_path / "b")
     (root / "images" / "cam05").mkdir()

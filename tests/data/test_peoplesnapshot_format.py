@@ -91,7 +91,7 @@ def test_published_subject_uses_instantavatar_ranges(tmp_path):
 def test_counts_and_values_are_checked(tmp_path):
     root = _subject(tmp_path / "capture")
     (root / "masks" / "mask_0003.npy").unlink()
-    with pytest.raises(AvatarkitError, match=r"masks: 7 .npy masks for 8 images"):
+    with pytest.raises(AvatarkitError, match=r"mask_0003.npy: missing \(its image image_0003.png exists\); 7 .npy masks"):
         _build(root)
     root = _subject(tmp_path / "short")
     np.savez(root / "poses.npz", betas=np.zeros(10), thetas=np.zeros((5, 72)), transl=np.zeros((5, 3)))
