@@ -25,7 +25,7 @@ from avatarkit.data import DATASETS
 from avatarkit.data.synth.layouts import write_layout
 from avatarkit.data.synth.mesh_raster import box_downsample, rasterize, scale_intrinsics
 from avatarkit.engine.trainer import Trainer
-from builders import compose_run, method_names
+from builders import METHOD_FAST, compose_run, method_names
 
 RES, CAMS, FRAMES = 48, 6, 8
 #: Splits that fit the small subjects (the published presets ask for hundreds of frames).
@@ -86,8 +86,10 @@ def test_split_sizes(layouts):
 
 
 def _method() -> list[str]:
-    # The body methods other engineers are adding; GaussianAvatars on SMPL until they land.
-    return ["method=gart"] if "gart" in method_names() else ["method=gaussianavatars", "body_model=smpl"]
+    # GART reads these layouts in its own code; GaussianAvatars on SMPL where it is absent.
+    if "gart" in method_names():
+        return ["method=gart", *METHOD_FAST.get("gart", [])]
+    return ["method=gaussianavatars", "body_model=smpl"]
 
 
 @pytest.mark.parametrize("name", sorted(SPLITS))
