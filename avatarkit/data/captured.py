@@ -131,7 +131,8 @@ class CapturedFormat(DatasetFormat):
         if (w, h) != (frame.width, frame.height):
             raise AvatarkitError(f"{frame.image_path}: image is {w}x{h}, the dataset says {frame.width}x{frame.height}")
         if mask is not None and mask.shape != (h, w):
-            raise AvatarkitError(f"{frame.mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, its image {frame.image_path.name} is {w}x{h}")
+            found = f"{mask.shape[1]}x{mask.shape[0]}"
+            raise AvatarkitError(f"{frame.mask_path}: mask is {found}, its image {frame.image_path.name} is {w}x{h}")
         if not (np.isfinite(frame.K).all() and np.isfinite(frame.w2c).all()):
             raise AvatarkitError(f"{frame.image_path}: camera intrinsics or extrinsics are not finite")
 

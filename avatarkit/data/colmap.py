@@ -97,7 +97,8 @@ def read_model(folder: Path) -> dict[str, ColmapCamera]:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as exc:  # pycolmap reports missing and damaged files as ValueError/RuntimeError
         files = ", ".join(sorted(p.name for p in folder.iterdir() if p.is_file())) or "no files"
-        raise AvatarkitError(f"{folder}: not a readable COLMAP model [{files}] ({type(exc).__name__}: {' '.join(str(exc).split())})") from exc
+        why = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+        raise AvatarkitError(f"{folder}: not a readable COLMAP model [{files}] ({why})") from exc
     cameras: dict[str, ColmapCamera] = {}
     first: dict[str, str] = {}
     for image in sorted(rec.images.values(), key=lambda im: im.name):
@@ -285,7 +286,10 @@ def _read_sequence(path: Path, n_frames: int) -> dict[str, np.ndarray]:
     if missing:
         raise AvatarkitError(f"{path}: key(s) {missing} missing; keys present: {sorted(data)}")
     betas = np.asarray(data["betas"])
-    betas = per_frame(betas, "betas", None, n_frames, path) if betas.ndim == 2 and betas.shape[0] == n_frames > 1 else shape_vector(betas, "betas", path)
+    if betas.ndim == 2 and betas.shape[0] == n_frames > 1:
+        betas = per_frame(betas, "betas", None, n_frames, path)  # one shape per frame
+    else:
+        betas = shape_vector(betas, "betas", path)
     out = {"betas": betas}
     for key, size in (("global_orient", 3), ("body_pose", 69), ("transl", 3)):
         out[key] = per_frame(data[key], key, size, n_frames, path)

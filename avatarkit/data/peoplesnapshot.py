@@ -112,7 +112,9 @@ class PeopleSnapshotFormat(CapturedFormat):
         elif cfg.subject == "auto":
             ranges = default_splits(n_images)
         else:
-            raise AvatarkitError(f"data.subject '{cfg.subject}': not a published subject; expected 'auto' or one of {sorted(SUBJECT_SPLITS)}")
+            raise AvatarkitError(
+                f"data.subject '{cfg.subject}': not a published subject; expected 'auto' or one of {sorted(SUBJECT_SPLITS)}"
+            )
         for split, value in (cfg.splits or {}).items():
             if split not in SPLIT_NAMES:
                 raise AvatarkitError(f"data.splits: unknown split '{split}'; expected {list(SPLIT_NAMES)}")
@@ -172,9 +174,11 @@ def _unpaired(images: list[Path], masks: list[Path], root: Path) -> str:
     lonely_masks = sorted(set(mask_keys) - set(image_keys))
     counts = f"{len(masks)} .npy masks in {root / 'masks'} for {len(images)} images in {root / 'images'}; expected one per image"
     if lonely_masks:
-        return f"{root / 'images' / f'image_{lonely_masks[0]}.png'}: missing (its mask {mask_keys[lonely_masks[0]].name} exists); {counts}"
+        key = lonely_masks[0]
+        return f"{root / 'images' / f'image_{key}.png'}: missing (its mask {mask_keys[key].name} exists); {counts}"
     if lonely_images:
-        return f"{root / 'masks' / f'mask_{lonely_images[0]}.npy'}: missing (its image {image_keys[lonely_images[0]].name} exists); {counts}"
+        key = lonely_images[0]
+        return f"{root / 'masks' / f'mask_{key}.npy'}: missing (its image {image_keys[key].name} exists); {counts}"
     return f"{root / 'masks'}: {counts}"
 
 

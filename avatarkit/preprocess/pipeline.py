@@ -131,11 +131,12 @@ def preprocess(settings: PreprocessSettings) -> Path:
         cameras, calibration = _cameras(settings, sources, tmp / "work")
         sizes, frames = _write_frames(settings, sources, cameras, mask_sources, plates, tmp)
         with tqdm(total=1, desc="write", dynamic_ncols=True) as bar:
-            K = np.stack([sizes[n][2] for n in names])
-            w2c = np.stack([cameras[n].w2c for n in names])
-            write_model(tmp / "sparse" / "0", names, K, w2c, [sizes[n][0] for n in names], [sizes[n][1] for n in names],
-                        image_names=[f"{n}/{0:06d}.png" for n in names])  # fmt: skip
-            report = {"settings": asdict(settings), "cameras": names, "frames": frames,
+            written = [n for n in names if n in sizes]  # cameras that calibrated (min_registered may spare some)
+            K = np.stack([sizes[n][2] for n in written])
+            w2c = np.stack([cameras[n].w2c for n in written])
+            write_model(tmp / "sparse" / "0", written, K, w2c, [sizes[n][0] for n in written],
+                        [sizes[n][1] for n in written], image_names=[f"{n}/{0:06d}.png" for n in written])  # fmt: skip
+            report = {"settings": asdict(settings), "cameras": written, "frames": frames,
                       "masks": "user" if mask_sources else ("background subtraction" if plates else "none"),
                       "calibration": calibration}  # fmt: skip
             (tmp / "preprocess.json").write_text(json.dumps(report, indent=1, default=str))
@@ -228,7 +229,8 @@ def _read_calibration(path: Path) -> dict[str, Calibrated]:
     names = [str(n) for n in data["names"]]
     K, w2c = np.asarray(data["K"], np.float64), np.asarray(data["w2c"], np.float64)
     if K.shape != (len(names), 3, 3) or w2c.shape != (len(names), 4, 4):
-        raise AvatarkitError(f"{path}: K must be [{len(names)}, 3, 3] and w2c [{len(names)}, 4, 4], got {list(K.shape)}, {list(w2c.shape)}")
+        n = len(names)
+        raise AvatarkitError(f"{path}: K must be [{n}, 3, 3] and w2c [{n}, 4, 4], got {list(K.shape)}, {list(w2c.shape)}")
     dist = np.asarray(data["dist"], np.float64) if "dist" in data else np.zeros((len(names), 4))
     sizes = [(int(data["width"][i]), int(data["height"][i])) if "width" in data else (0, 0) for i in range(len(names))]
     return {n: Calibrated(K[i], dist[i], w2c[i], *sizes[i]) for i, n in enumerate(names)}

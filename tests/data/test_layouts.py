@@ -114,7 +114,8 @@ def test_synth_command_writes_a_layout(tmp_path):
     result = subprocess.run([sys.executable, "-m", "avatarkit", *args], env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert (out / "annots.npy").is_file() and (out / "smpl_params" / "1.npy").is_file()
-    assert len(DATASETS.build({"name": "zjumocap", "root": str(out), "splits": {"train": {"cameras": [0], "frames": [0, 2, 1]}}}).frames("train")) == 2
+    written = DATASETS.build({"name": "zjumocap", "root": str(out), "splits": {"train": {"cameras": [0], "frames": [0, 2, 1]}}})
+    assert len(written.frames("train")) == 2
     bad = subprocess.run([sys.executable, "-m", "avatarkit", "synth", "kind=head", "layout=zjumocap", f"out={tmp_path / 'x'}"],
                          env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode == 2 and "use kind=body" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -134,3 +134,8 @@ def test_failing_calibration_names_the_images_and_why(capture, tmp_path):
     assert "cam03.png: only 0 SIFT features" in message, message
     assert "\n" not in message
     assert not out.exists() and not list(tmp_path.glob(".out.tmp*"))
+    # Allowing one camera to fail keeps the rest: cam03's frames are left out of the layout.
+    done = preprocess(PreprocessSettings(input=str(frames), out=str(out), calibration_images=str(pictures),
+                                         single_camera=True, min_registered=3))  # fmt: skip
+    assert sorted(read_model(done / "sparse" / "0")) == ["cam00", "cam01", "cam02"]
+    assert sorted(p.name for p in (done / "images").iterdir()) == ["cam00", "cam01", "cam02"]
