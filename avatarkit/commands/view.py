@@ -22,7 +22,8 @@ def main(cfg: DictConfig) -> None:
     from avatarkit.viewer.server import AvatarViewer, ViewerSettings
 
     settings = ViewerSettings(host=str(cfg.host), port=int(cfg.port), fps=float(cfg.fps), max_size=int(cfg.max_size),
-                              expressions=int(cfg.expressions))  # fmt: skip
+                              expressions=int(cfg.expressions),
+                              camera=None if cfg.camera is None else int(cfg.camera))  # fmt: skip
     if not 0 < settings.port < 65536:
         raise AvatarkitError(f"port must be 1..65535, got {settings.port}")
     if str(cfg.run).endswith(".ply"):

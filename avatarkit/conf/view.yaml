@@ -3,6 +3,7 @@ run: last              # a run folder, last, an avatar file, or a 3DGS .ply (sho
 outputs: outputs
 split: all             # the sequence the frame slider plays: a split, or all timesteps
 pose_file: null        # ... or an npz of body-model arguments (smplx names, [T, D])
+camera: null           # the dataset camera the view starts from (null: the first)
 host: 127.0.0.1        # 0.0.0.0 serves other machines too
 port: 8080
 fps: 10                # playback rate

@@ -20,7 +20,8 @@ import viser
 import viser.transforms as vtf
 
 from avatarkit.data.base import Frame
-from avatarkit.engine.avatar import Render, scaled_camera
+from avatarkit.errors import AvatarkitError
+from avatarkit.engine.avatar import scaled_camera
 from avatarkit.export.render import world_up
 from avatarkit.export.source import AvatarSource, Pose
 from avatarkit.gaussians import Gaussians
@@ -35,6 +36,7 @@ class ViewerSettings:
     max_size: int = 512  # longest side of the rendered image, in pixels
     expressions: int = 10  # expression sliders (at most the body model's count)
     jpeg_quality: int = 90
+    camera: int | None = None  # the dataset camera to start from (None: the first)
 
 
 def viewer_camera(wxyz: np.ndarray, position: np.ndarray, fov: float, width: int, height: int, max_size: int) -> Frame:
@@ -93,9 +95,12 @@ class AvatarViewer:
         gui = self.server.gui
         n = len(self.poses)
         self.info = gui.add_markdown(self._info_text(0.0))
-        self.frame = gui.add_slider("frame", min=0, max=max(n - 1, 1), step=1, initial_value=0, disabled=n < 2)
-        self.play = gui.add_checkbox("play", initial_value=False, disabled=n < 2)
-        self.rate = gui.add_slider("fps", min=1.0, max=30.0, step=1.0, initial_value=float(self.settings.fps))
+        shown = self.source is not None  # a static file has no sequence
+        self.frame = gui.add_slider("frame", min=0, max=max(n - 1, 1), step=1, initial_value=0, disabled=n < 2,
+                                    visible=shown)  # fmt: skip
+        self.play = gui.add_checkbox("play", initial_value=False, disabled=n < 2, visible=shown)
+        self.rate = gui.add_slider("fps", min=1.0, max=30.0, step=1.0, initial_value=float(self.settings.fps),
+                                   visible=shown)  # fmt: skip
         self.frame.on_update(lambda _: self._repose())
         self.joints, self.expr = [], []
         self.rotations: dict[str, list] = {}
@@ -151,7 +156,13 @@ class AvatarViewer:
         frames = self.source.frames("all")
         up = world_up(frames)
         self.server.scene.set_up_direction(tuple(float(x) for x in up))
-        return frames[0]
+        if self.settings.camera is None:
+            return frames[0]
+        chosen = [f for f in frames if f.camera == self.settings.camera]
+        if not chosen:
+            raise AvatarkitError(f"camera {self.settings.camera} is not a camera of this avatar's dataset "
+                                 f"(has {sorted({f.camera for f in frames})})")  # fmt: skip
+        return chosen[0]
 
     def _centre(self) -> np.ndarray:
         with self._lock:
@@ -224,23 +235,22 @@ class AvatarViewer:
         self.info.content = self._info_text(ms)
 
     def render(self, gs: Gaussians, frame: Frame) -> np.ndarray:
-        """The avatar through ``frame``'s camera, 8-bit RGB. [H, W, 3]"""
-        if self.source is not None:
-            background = torch.tensor(self.source.background, dtype=torch.float32)
-            with torch.no_grad():
-                out = self.source.avatar.render(self.source.rasterizer, gs, frame, background,
-                                                self.source.sh_degree, self.source.render_cfg)  # fmt: skip
-        else:  # a static file: world-space SH, no deformer
-            assert self.static is not None and self.static_rasterizer is not None
-            K, w2c, W, H = scaled_camera(frame, 1.0)
-            with torch.no_grad():
+        """The avatar (or the static file) through ``frame``'s camera, 8-bit RGB. [H, W, 3]"""
+        with torch.no_grad():
+            if self.source is not None:
+                background = torch.tensor(self.source.background, dtype=torch.float32)
+                rgb = self.source.avatar.render(self.source.rasterizer, gs, frame, background, self.source.sh_degree,
+                                                self.source.render_cfg).rgb  # fmt: skip
+            else:  # a static file: world-space SH, on white
+                assert self.static is not None and self.static_rasterizer is not None
+                K, w2c, W, H = scaled_camera(frame, 1.0)
                 colors, _, _ = self.static_rasterizer(
                     means=gs.means, quats=gs.quats, scales=gs.scales, opacities=gs.opacities, colors=gs.sh,
                     viewmats=torch.as_tensor(w2c)[None], Ks=torch.as_tensor(K)[None], width=W, height=H,
                     sh_degree=self.static[1], backgrounds=torch.ones(1, 3), near_plane=0.01, far_plane=1e4,
                 )  # fmt: skip
-            out = Render(colors[0], colors[0][..., :1], {})
-        return np.round(out.rgb.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
+                rgb = colors[0]
+        return np.round(rgb.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
 
     def _play_loop(self) -> None:
         while self._running:

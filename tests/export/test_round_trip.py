@@ -21,10 +21,12 @@ from tiny_avatars import psnr, render_plain
 
 SH_C0 = 0.28209479177387814
 #: .splat stores colour and opacity as 8 bits (truncated) and rotations as 8-bit
-#: quaternion components: each colour is off by up to 1/255 (mean 0.5/255, a bias of
-#: ~55 dB on its own), opacity the same, rotations by up to ~0.5°. Measured on the tiny
-#: head: 57-59 dB. 45 dB leaves room for other subjects while still failing any real
-#: decoding error (a swapped channel or an unnormalised quaternion costs > 20 dB).
+#: quaternion components: each colour is off by up to 1/255 (mean 0.5/255, about 55 dB on
+#: its own), opacity the same, rotations by up to ~0.5°. It also drops view-dependent
+#: colour, which the tiny avatar does not have yet (its SH rest terms are still 0).
+#: Measured: 57-59 dB here; 50-51 dB for a 2,000-step head against its DC-only render.
+#: 45 dB keeps a margin for other subjects and still fails any decoding error (a swapped
+#: channel or an unnormalised quaternion costs > 20 dB).
 SPLAT_MIN_PSNR = 45.0
 
 
@@ -115,7 +117,7 @@ def test_covariances_and_sh_frames_are_baked(tiny_gart, tmp_path):
     """GART: Σ from a non-orthonormal LBS blend and degree-1 SH in per-Gaussian frames."""
     source = open_source(str(tiny_gart))
     g = source.avatar.gaussians
-    # Strong view dependence, so a wrong SH rotation would show.
+    # Strong view dependence, so a wrong SH rotation would show (measured > 50 dB, unrotated < 40).
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         g.params["sh_rest"].copy_(torch.randn(g["sh_rest"].shape, generator=gen) * 0.4)

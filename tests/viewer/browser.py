@@ -99,3 +99,42 @@ def wait_for_screenshot(page, clip: dict, condition, timeout: float = 60.0) -> n
 
     wait_for(ok, timeout)
     return shot[0]
+
+
+def docs_screenshot(args: list[str], out: Path, sliders: dict[str, float] | None = None,
+                    size: tuple[int, int] = (1100, 700)) -> None:  # fmt: skip
+    """Writes a screenshot of ``avatarkit view ARGS`` for the docs (``python tests/viewer/browser.py``).
+
+    Args:
+        args: the view command's overrides.
+        out: the PNG to write.
+        sliders: GUI sliders to set first, by label (their folders are opened).
+        size: the browser window.
+    """
+    with running_viewer([f"port={free_port()}", *args], Path.cwd()) as (url, _), browser_page(*size) as page:
+        page.goto(url)
+        wait_for(lambda: float((screenshot(page).min(-1) < 200).mean()) > 0.04)
+        notice = page.locator("button[class*=CloseButton]")  # the software-WebGL notice
+        if notice.count():
+            notice.first.click()
+        for folder in ("pose", "expression") if sliders else ():
+            page.get_by_text(folder, exact=False).first.click()
+        for label, value in (sliders or {}).items():
+            row = page.get_by_text(label, exact=True).first.locator("xpath=ancestor::div[.//input][1]")
+            box = row.locator("input").last
+            box.fill(f"{value:g}")
+            box.press("Enter")
+        time.sleep(3.0)  # the re-render after the last change
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out), screenshot(page)[..., ::-1])
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Screenshot avatarkit view for the docs.")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("view_args", nargs="*", help="avatarkit view overrides, e.g. run=DIR")
+    parser.add_argument("--slider", action="append", default=[], help="LABEL=VALUE, e.g. 'jaw x=25'")
+    ns = parser.parse_args()
+    docs_screenshot(ns.view_args, ns.out, {s.rsplit("=", 1)[0]: float(s.rsplit("=", 1)[1]) for s in ns.slider})

@@ -11,6 +11,7 @@ import torch
 import viser.transforms as vtf
 
 from avatarkit.export.source import open_source, sequence
+from avatarkit.rotations import axis_angle_to_rotmat
 from avatarkit.viewer.controls import apply_controls, expression_count, joint_controls
 from avatarkit.viewer.server import AvatarViewer, ViewerSettings, viewer_camera
 from browser import browser_page, free_port, running_viewer, screenshot, wait_for, wait_for_screenshot
@@ -98,8 +99,6 @@ def test_controls_compose_after_the_frames_rotation(viewer_run):
     args = sequence(source, "all", None)[0][0].args
     assert apply_controls(args, controls, {}, [0.0]) == args
     out = apply_controls(args, controls, {"jaw": (20.0, 0.0, 0.0)}, [0.5, -1.0], body.num_expression)
-    from avatarkit.rotations import axis_angle_to_rotmat
-
     want = axis_angle_to_rotmat(args["jaw_pose"].reshape(1, 3)) @ axis_angle_to_rotmat(torch.tensor([np.radians(20.0), 0, 0]).float())
     torch.testing.assert_close(out["jaw_pose"].reshape(3, 3), want.reshape(3, 3))
     torch.testing.assert_close(out["expression"][0, :2], args["expression"][0, :2] + torch.tensor([0.5, -1.0]))
@@ -116,3 +115,49 @@ def test_viewer_camera_follows_opencv_axes():
     np.testing.assert_allclose(centre[:2] / centre[2], [100, 50], atol=1e-4)
     top = project(np.array([0.0, 2 * np.tan(np.radians(30)), 0.0]))  # the top edge of a 60° view at distance 2
     np.testing.assert_allclose(top[:2] / top[2], [100, 0], atol=1e-3)
+
+
+def test_smpl_bodies_get_their_main_joints():
+    from avatarkit.body_models import BODY_MODELS
+    from avatarkit.data.base import DATASETS
+    from builders import FAST, compose_run
+
+    data = DATASETS.build(compose_run(["method=gart", *FAST])["data"])
+    body = BODY_MODELS.build({"name": "smpl", "model_path": str(data.body_model_path)})
+    controls = joint_controls(body)
+    labels = [c.label for c in controls]
+    assert {"neck", "head", "left_elbow", "right_knee"} <= set(labels) and "pelvis" not in labels
+    assert all(c.arg == "body_pose" and c.count == 23 and body.joint_names[c.index + 1] == c.label for c in controls)
+    assert expression_count(body) == 0
+    aa = torch.zeros(1, 69)
+    out = apply_controls({"body_pose": aa}, controls, {"left_elbow": (0.0, 0.0, 45.0)}, [])
+    R = out["body_pose"][0]  # [23, 3, 3]
+    elbow = body.joint_names.index("left_elbow") - 1
+    torch.testing.assert_close(R[elbow], axis_angle_to_rotmat(torch.tensor([0.0, 0.0, np.pi / 4])))
+    torch.testing.assert_close(R[elbow - 1], torch.eye(3))  # the others keep the frame's rotation
+    posed = body(body_pose=out["body_pose"])
+    assert torch.isfinite(posed.vertices).all()
+
+
+def test_a_ply_export_opens_in_the_viewer(viewer_run, tmp_path):
+    """A posed PLY export, viewed static, renders like the avatar in that pose."""
+    from avatarkit.export.ply import read_ply, write_ply
+    from avatarkit.export.source import dataset_pose
+    from avatarkit.rasterizers import RASTERIZERS
+
+    source = open_source(str(viewer_run))
+    pose = dataset_pose(source, "test", None)
+    gs = source.posed(pose)[1]
+    write_ply(tmp_path / "pose.ply", gs, source.sh_degree)
+    static = read_ply(tmp_path / "pose.ply")
+    viewer = AvatarViewer(None, [], ViewerSettings(port=free_port()), static=static,
+                          static_rasterizer=RASTERIZERS.build({"name": "cpu"}))  # fmt: skip
+    try:
+        frame = source.frames("test")[0]
+        shown = viewer.render(static[0], frame).astype(np.float64) / 255
+        with torch.no_grad():
+            ref = source.avatar.render(source.rasterizer, gs, frame, torch.ones(3), source.sh_degree, source.render_cfg)
+        mse = ((shown - ref.rgb.clamp(0, 1).numpy()) ** 2).mean()
+        assert -10 * np.log10(mse) > 45  # 8-bit output
+    finally:
+        viewer.stop()
