@@ -64,7 +64,7 @@ class Plan:
     tile_height: int
     offsets: np.ndarray  # [C*TH*TW + 1] int64
     flat_ids: np.ndarray  # [M] int32
-    radii_y: np.ndarray  # [C*N] int32, box half heights
+    radii: np.ndarray  # [C*N, 2] int32, box half extents
     threads: int = 1
     pack: Optional[np.ndarray] = field(default=None, repr=False)  # rows prepared by Project, if any
 
@@ -198,7 +198,7 @@ class Project(torch.autograd.Function):
         )  # fmt: skip
         setup.rects = np.empty((C * N, 4), np.int32)
         setup.keys = np.empty(C * N, np.int64)
-        setup.pack = np.empty((C * N, -(-(K.G_COLOR + D) // 16) * 16), dt)
+        setup.pack = pack_table(C * N, D, dt)
         setup.radii = out["radii"]
         tw, th = tile_grid(setup.width, setup.height, setup.tile_size)
         a = arrays
@@ -268,8 +268,8 @@ def bin_projected(setup: Setup, C: int, N: int) -> tuple[Plan, TileBins]:
         flatten_ids=torch.from_numpy(flat_ids),
         isect_offsets=torch.from_numpy(offsets[:-1].astype(np.int32)).reshape(C, th, tw),
     )
-    radii_y = setup.radii.reshape(C * N, 2)[:, 1]
-    plan = Plan(setup.width, setup.height, setup.tile_size, tw, th, offsets, flat_ids, radii_y, setup.threads, setup.pack)
+    radii = setup.radii.reshape(C * N, 2)
+    plan = Plan(setup.width, setup.height, setup.tile_size, tw, th, offsets, flat_ids, radii, setup.threads, setup.pack)
     return plan, bins
 
 
@@ -287,6 +287,22 @@ def bin_tiles(proj: Projection, width: int, height: int, tile_size: int, threads
     return bin_projected(setup, C, N)
 
 
+def pack_table(rows: int, n_channels: int, dtype) -> np.ndarray:
+    """An uninitialised table for ``rows`` packed Gaussians, each row whole 64-byte cache lines.
+
+    Rows are padded to a multiple of 16 columns and the table starts on a line boundary,
+    so reading one Gaussian touches one line in float32 (numpy only aligns to 16 bytes).
+
+    Returns:
+        The table. [rows, K]
+    """
+    cols = -(-(K.G_COLOR + n_channels) // 16) * 16
+    itemsize = np.dtype(dtype).itemsize
+    raw = np.empty(rows * cols * itemsize + 64, np.uint8)
+    start = -raw.ctypes.data % 64
+    return raw[start : start + rows * cols * itemsize].view(dtype).reshape(rows, cols)
+
+
 def pack_gaussians(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor, plan: Plan, dtype) -> np.ndarray:
     """One row per Gaussian with everything the pixel kernels read (columns ``K.G_*``).
 
@@ -294,11 +310,11 @@ def pack_gaussians(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: T
         Packed rows, padded to a multiple of 16 columns (a 64-byte line in float32). [C*N, K]
     """
     C, N, D = colors.shape
-    pack = np.zeros((C * N, -(-(K.G_COLOR + D) // 16) * 16), dtype)
+    pack = pack_table(C * N, D, dtype)
     pack[:, K.G_MX : K.G_MY + 1] = as_array(means2d.reshape(C * N, 2), dtype)
     pack[:, K.G_A : K.G_C + 1] = as_array(conics.reshape(C * N, 3), dtype)
     pack[:, K.G_O] = as_array(opacities.reshape(C * N), dtype)
-    pack[:, K.G_RY] = plan.radii_y
+    pack[:, K.G_RX], pack[:, K.G_RY] = plan.radii[:, 0], plan.radii[:, 1]
     pack[:, K.G_COLOR : K.G_COLOR + D] = as_array(colors.reshape(C * N, D), dtype)
     return pack
 

@@ -24,6 +24,7 @@ import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from llvmlite import ir  # noqa: E402
 from numba import types  # noqa: E402
+from numba.core import cgutils  # noqa: E402
 from numba.extending import intrinsic, overload  # noqa: E402
 
 if not numba.config.CACHE_DIR:  # numba was imported by someone else before the line above
@@ -48,13 +49,23 @@ MAX_TILE = 16
 S = MAX_TILE * MAX_TILE
 # Field offsets, unsigned: numba wraps negative signed indices, and that select hides
 # the affine index from LLVM's dependence analysis, so signed pixel loops stay scalar.
-F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC = (np.uint64(k * S) for k in range(7))
-B_PX, B_PY, B_T, B_LAST, B_K, B_U, B_ALPHA, B_TB, B_W, B_V, B_VIS, B_GC = (np.uint64(k * S) for k in range(12))
+F_PX, F_PY, F_T, F_DONE, F_LAST, F_W, F_ACC, F_ACC1, F_ACC2, F_ACC3 = (np.uint64(k * S) for k in range(10))
+B_PX, B_PY, B_T, B_LAST, B_K, B_U, B_ALPHA, B_TB, B_W, B_V, B_VIS, B_GC, B_GC1, B_GC2, B_GC3 = (
+    np.uint64(k * S) for k in range(15)
+)
 N_FORWARD_FIELDS, N_BACKWARD_FIELDS = 6, 11  # fields before the per-channel ones
 # Columns of the packed per-Gaussian rows the pixel kernels read: one row (a cache line
 # for up to 8 channels) per Gaussian instead of five arrays, i.e. one cache miss per
 # tile intersection instead of five.
-G_MX, G_MY, G_A, G_B, G_C, G_O, G_RY, G_COLOR = 0, 1, 2, 3, 4, 5, 6, 8
+G_MX, G_MY, G_A, G_B, G_C, G_O, G_RY, G_RX, G_COLOR = 0, 1, 2, 3, 4, 5, 6, 7, 8
+#: Tiles are stored as column halves of HALF pixels × tile_size rows, each half row-major:
+#: a Gaussian whose box misses half of a tile's columns costs half the evaluations,
+#: and each run of rows in a half is still contiguous (one 8-float vector per row).
+HALF = 8
+#: The pixel loops ask for the packed row of the Gaussian this many places ahead in the
+#: tile's list: rows are read in depth order, i.e. at random, and a large scene's table
+#: does not fit the core's cache.
+PREFETCH = 8
 
 
 def like(x, value):
@@ -141,6 +152,25 @@ def _fetch_add(typingctx, counter, value):
     return types.int64(counter, types.int64), codegen
 
 
+@intrinsic
+def _prefetch_row(typingctx, table, row):
+    """Asks the cache for row ``row`` of a 2D array (a hint: never faults, no effect on results)."""
+    if not (isinstance(table, types.Array) and table.ndim == 2 and isinstance(row, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        offset = builder.mul(args[1], builder.extract_value(ary.strides, 0))
+        ptr = builder.gep(builder.bitcast(ary.data, ir.IntType(8).as_pointer()), [offset])
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer(), i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [ptr, i32(0), i32(3), i32(1)])  # read, keep in every level, data
+        return context.get_dummy_value()
+
+    return types.none(table, types.intp), codegen
+
+
 @numba.njit(inline="always", **JIT)
 def next_item(counter, n_items):
     """Claims the next of ``n_items`` work items from a counter shared by all workers; -1 when done.
@@ -217,6 +247,30 @@ def row_span(my, ry, y0, tile_size, height):
     return r0, r1
 
 
+@numba.njit(inline="always", **JIT)
+def half_span(mx, rx, x0, tile_size, width):
+    """Column halves [h0, h1) of a tile that hold pixel centres inside a Gaussian's screen box."""
+    c0, c1 = row_span(mx, rx, x0, tile_size, width)  # the same rule along x
+    if c0 >= c1:
+        return 0, 0
+    return c0 // HALF, (c1 - 1) // HALF + 1
+
+
+@numba.njit(inline="always", **JIT)
+def pixel_xy(p, x0, y0, tile_size):
+    """Image x, y of tile pixel ``p`` and whether it lies inside the tile (column halves layout)."""
+    per_half = tile_size * HALF
+    h, r = p // per_half, p % per_half
+    col = h * HALF + r % HALF
+    return x0 + col, y0 + r // HALF, col < tile_size
+
+
+@numba.njit(inline="always", **JIT)
+def tile_pixel_count(tile_size):
+    """Pixel slots of a tile: whole column halves of ``HALF`` columns × ``tile_size`` rows."""
+    return (tile_size + HALF - 1) // HALF * tile_size * HALF
+
+
 # ---------------------------------------------------------------------------- forward
 
 
@@ -228,18 +282,18 @@ def channel(base, d):
 
 @numba.njit(**JIT)
 def init_forward_state(st, x0, y0, tile_size, width, height, n_channels):
-    """Pixel centres, T = 1, nothing accumulated; pixels past the image edge start done.
+    """Pixel centres, T = 1, nothing accumulated; pixels past the image or tile edge start done.
 
     Returns:
         How many pixels start done.
     """
     n_done = 0
-    for p in range(tile_size * tile_size):
-        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
+    for p in range(tile_pixel_count(tile_size)):
+        (x, y, in_tile), q = pixel_xy(p, x0, y0, tile_size), np.uint64(p)
         st[F_PX + q] = like(st, x) + like(st, 0.5)
         st[F_PY + q] = like(st, y) + like(st, 0.5)
         st[F_T + q] = like(st, 1.0)
-        outside = x >= width or y >= height
+        outside = x >= width or y >= height or not in_tile
         st[F_DONE + q] = like(st, 1.0) if outside else like(st, 0.0)
         n_done += 1 if outside else 0
         st[F_LAST + q] = like(st, 0.0)
@@ -249,8 +303,12 @@ def init_forward_state(st, x0, y0, tile_size, width, height, n_channels):
 
 
 @numba.njit(inline="always", **JIT)
-def blend_rows(st, p0, p1, mx, my, a, b, c, o, rank):
-    """One Gaussian over pixels [p0, p1) of a tile: weights into F_W, T and done updated.
+def blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, nc, c0, c1, c2, c3):
+    """One Gaussian over pixels [p0, p1) of a tile: T, done and last updated, colour accumulated.
+
+    ``nc`` (a literal at every call, so the channel branches fold away) is how many
+    of the colours ``c0..c3`` to accumulate; with ``nc`` = 0 the weights go to F_W for
+    ``accumulate_rows`` instead.
 
     Returns:
         Pixels that stopped blending at this Gaussian.
@@ -270,48 +328,76 @@ def blend_rows(st, p0, p1, mx, my, a, b, c, o, rank):
         use = (sigma >= zero) & (alpha >= alpha_min) & (st[F_DONE + p] == zero)
         stop = use & (T_next < t_min)
         keep = use & (T_next >= t_min)
-        st[F_W + p] = alpha * T if keep else zero
+        w = alpha * T if keep else zero
         st[F_T + p] = T_next if keep else T
         st[F_DONE + p] = one if stop else st[F_DONE + p]
         st[F_LAST + p] = rank if keep else st[F_LAST + p]
         stopped += one if stop else zero
+        if nc == 0:
+            st[F_W + p] = w
+        if nc > 0:
+            st[F_ACC + p] += w * c0
+        if nc > 1:
+            st[F_ACC1 + p] += w * c1
+        if nc > 2:
+            st[F_ACC2 + p] += w * c2
+        if nc > 3:
+            st[F_ACC3 + p] += w * c3
     return int(stopped)
 
 
 @numba.njit(inline="always", **JIT)
 def accumulate_rows(st, p0, p1, d, col):
-    """Adds weight × colour of one channel over pixels [p0, p1)."""
+    """Adds weight × colour of one channel over pixels [p0, p1) (more than 4 channels)."""
     acc = channel(F_ACC, d)
     for p in range(np.uint64(p0), np.uint64(p1)):
         st[acc + p] += st[F_W + p] * col
+
+
+@numba.njit(inline="always", **JIT)
+def blend_gaussian(st, p0, p1, pack, g, D, rank):
+    """``blend_rows`` of Gaussian ``g`` with its colours, for any number of channels ``D``."""
+    mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
+    k = G_COLOR
+    if D == 3:
+        return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 3, pack[g, k], pack[g, k + 1], pack[g, k + 2], 0.0)
+    if D == 4:
+        return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 4, pack[g, k], pack[g, k + 1], pack[g, k + 2],
+                          pack[g, k + 3])  # fmt: skip
+    if D == 1:
+        return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 1, pack[g, k], 0.0, 0.0, 0.0)
+    n = blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 0, 0.0, 0.0, 0.0, 0.0)
+    for d in range(D):
+        accumulate_rows(st, p0, p1, d, pack[g, k + d])
+    return n
 
 
 @numba.njit(**JIT)
 def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
                  out_color, out_T, out_last):  # fmt: skip
     """Composites one tile front to back and writes its pixels; returns its deepest blended rank."""
-    P, D = tile_size * tile_size, bg.shape[1]
-    per_image = tile_width * tile_height
+    P, D = tile_pixel_count(tile_size), bg.shape[1]
+    per_image, per_half = tile_width * tile_height, tile_size * HALF
     cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
     x0, y0 = tx * tile_size, ty * tile_size
     n_done = init_forward_state(st, x0, y0, tile_size, width, height, D)
     start = offsets[t]
-    for j in range(start, offsets[t + 1]):
+    end = offsets[t + 1]
+    for j in range(start, end):
         if n_done == P:
             break
+        if j + PREFETCH < end:
+            _prefetch_row(pack, flat_ids[j + PREFETCH])
         g = flat_ids[j]
         r0, r1 = row_span(pack[g, G_MY], pack[g, G_RY], y0, tile_size, height)
-        if r0 >= r1:
-            continue
-        p0, p1 = r0 * tile_size, r1 * tile_size
-        n_done += blend_rows(st, p0, p1, pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C],
-                             pack[g, G_O], like(st, j - start + 1))  # fmt: skip
-        for d in range(D):
-            accumulate_rows(st, p0, p1, d, pack[g, G_COLOR + d])
+        h0, h1 = half_span(pack[g, G_MX], pack[g, G_RX], x0, tile_size, width)
+        for h in range(h0, h1 if r0 < r1 else h0):
+            p0, p1 = h * per_half + r0 * HALF, h * per_half + r1 * HALF
+            n_done += blend_gaussian(st, p0, p1, pack, g, D, like(st, j - start + 1))
     deepest = 0
     for p in range(P):
-        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
-        if x < width and y < height:
+        (x, y, in_tile), q = pixel_xy(p, x0, y0, tile_size), np.uint64(p)
+        if x < width and y < height and in_tile:
             T, last = st[F_T + q], np.int32(st[F_LAST + q])
             out_T[cam, y, x] = T
             out_last[cam, y, x] = last
@@ -364,11 +450,11 @@ def init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, 
     """
     D = bg.shape[1]
     deepest = 0
-    for p in range(tile_size * tile_size):
-        x, y, q = x0 + p % tile_size, y0 + p // tile_size, np.uint64(p)
+    for p in range(tile_pixel_count(tile_size)):
+        (x, y, in_tile), q = pixel_xy(p, x0, y0, tile_size), np.uint64(p)
         st[B_PX + q] = like(st, x) + like(st, 0.5)
         st[B_PY + q] = like(st, y) + like(st, 0.5)
-        inside = x < width and y < height
+        inside = x < width and y < height and in_tile
         T = out_T[cam, y, x] if inside else like(st, 1.0)
         last = out_last[cam, y, x] if inside else 0
         deepest = max(deepest, last)
@@ -382,6 +468,65 @@ def init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, 
         st[B_K + q] = k * T
         st[B_U + q] = 0
     return deepest
+
+
+@numba.njit(inline="always", **JIT)
+def backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, nc, c0, c1, c2, c3):
+    """One Gaussian, back to front, over pixels [p0, p1), for up to 4 channels in one pass.
+
+    Recomputes alpha, recovers the transmittance in front of the Gaussian, and with
+    V = ∂L/∂C · colour of this Gaussian and U the same for the colour blended behind it
+    (normalised), takes ∂L/∂alpha = T_front (V - U) + B_K / (1 - alpha) on to σ, the
+    opacity, centre and conic. ``nc`` is a literal at every call, as in ``blend_rows``.
+
+    Returns:
+        d L / d (mean x, mean y, conic a, b, c, opacity, colours 0..3) summed over the pixels.
+    """
+    ha, hc = like(a, 0.5) * a, like(c, 0.5) * c
+    zero, one, half = like(a, 0.0), like(a, 1.0), like(a, 0.5)
+    alpha_min, alpha_max, sigma_max = like(a, ALPHA_MIN), like(a, ALPHA_MAX), like(a, SIGMA_MAX)
+    g_mx, g_my, g_a, g_b, g_c, g_o = zero, zero, zero, zero, zero, zero
+    g0, g1, g2, g3 = zero, zero, zero, zero
+    for p in range(np.uint64(p0), np.uint64(p1)):
+        dx = st[B_PX + p] - mx
+        dy = st[B_PY + p] - my
+        sigma = dx * (ha * dx + b * dy) + hc * dy * dy
+        vis = exp_neg(min(max(sigma, zero), sigma_max))
+        alpha = min(alpha_max, o * vis)
+        used = (rank < st[B_LAST + p]) & (sigma >= zero) & (alpha >= alpha_min)
+        alpha = alpha if used else zero
+        ra = one / (one - alpha)
+        T_front = st[B_T + p] * ra
+        w = alpha * T_front
+        gc0 = st[B_GC + p]
+        V = c0 * gc0
+        g0 += w * gc0
+        if nc > 1:
+            gc1 = st[B_GC1 + p]
+            V += c1 * gc1
+            g1 += w * gc1
+        if nc > 2:
+            gc2 = st[B_GC2 + p]
+            V += c2 * gc2
+            g2 += w * gc2
+        if nc > 3:
+            gc3 = st[B_GC3 + p]
+            V += c3 * gc3
+            g3 += w * gc3
+        U = st[B_U + p]
+        g_alpha = T_front * (V - U) + st[B_K + p] * ra
+        # No gradient where the pixel skipped this Gaussian or alpha sat at its clamp.
+        g_alpha = g_alpha if used & (o * vis <= alpha_max) else zero
+        g_o += g_alpha * vis
+        g_sigma = -g_alpha * o * vis
+        g_mx -= g_sigma * (a * dx + b * dy)
+        g_my -= g_sigma * (b * dx + c * dy)
+        g_a += g_sigma * half * dx * dx
+        g_b += g_sigma * dx * dy
+        g_c += g_sigma * half * dy * dy
+        st[B_U + p] = alpha * V + (one - alpha) * U
+        st[B_T + p] = T_front
+    return g_mx, g_my, g_a, g_b, g_c, g_o, g0, g1, g2, g3
 
 
 @numba.njit(inline="always", **JIT)
@@ -455,26 +600,50 @@ def backward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, 
                   g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
     """Walks one tile back to front, writing each intersection's gradient row into ``buf``."""
     D = bg.shape[1]
-    per_image = tile_width * tile_height
+    per_image, per_half = tile_width * tile_height, tile_size * HALF
     cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
     x0, y0 = tx * tile_size, ty * tile_size
     deepest = init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, g_alpha, out_T, out_last)
     start = offsets[t]
-    buf[start + deepest : offsets[t + 1], :] = 0
+    buf[start : offsets[t + 1], :] = 0
     for j in range(start + deepest - 1, start - 1, -1):
+        if j - PREFETCH >= start:
+            _prefetch_row(pack, flat_ids[j - PREFETCH])
         g = flat_ids[j]
         r0, r1 = row_span(pack[g, G_MY], pack[g, G_RY], y0, tile_size, height)
-        if r0 >= r1:
-            buf[j, :] = 0
-            continue
-        p0, p1 = r0 * tile_size, r1 * tile_size
-        mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
-        unblend_rows(st, p0, p1, mx, my, a, b, c, o, like(st, j - start))
-        for d in range(D):
-            buf[j, 6 + d] = channel_grads(st, p0, p1, d, pack[g, G_COLOR + d])
-        buf[j, 0], buf[j, 1], buf[j, 2], buf[j, 3], buf[j, 4], buf[j, 5] = geometry_grads(
-            st, p0, p1, mx, my, a, b, c, o
-        )
+        h0, h1 = half_span(pack[g, G_MX], pack[g, G_RX], x0, tile_size, width)
+        for h in range(h0, h1 if r0 < r1 else h0):
+            p0, p1 = h * per_half + r0 * HALF, h * per_half + r1 * HALF
+            unblend_gaussian(st, p0, p1, pack, g, D, like(st, j - start), buf, j)
+
+
+@numba.njit(inline="always", **JIT)
+def unblend_gaussian(st, p0, p1, pack, g, D, rank, buf, j):
+    """Adds Gaussian ``g``'s gradients over pixels [p0, p1) to intersection row ``buf[j]``, any ``D``."""
+    mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
+    k = G_COLOR
+    if D == 3 or D == 4 or D == 1:
+        if D == 3:
+            sums = backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, 3, pack[g, k], pack[g, k + 1],
+                                 pack[g, k + 2], 0.0)  # fmt: skip
+        elif D == 4:
+            sums = backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, 4, pack[g, k], pack[g, k + 1],
+                                 pack[g, k + 2], pack[g, k + 3])  # fmt: skip
+        else:
+            sums = backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, 1, pack[g, k], 0.0, 0.0, 0.0)
+        for i in range(6 + D):
+            buf[j, i] += sums[i]
+        return
+    unblend_rows(st, p0, p1, mx, my, a, b, c, o, rank)
+    for d in range(D):
+        buf[j, 6 + d] += channel_grads(st, p0, p1, d, pack[g, k + d])
+    g_mx, g_my, g_a, g_b, g_c, g_o = geometry_grads(st, p0, p1, mx, my, a, b, c, o)
+    buf[j, 0] += g_mx
+    buf[j, 1] += g_my
+    buf[j, 2] += g_a
+    buf[j, 3] += g_b
+    buf[j, 4] += g_c
+    buf[j, 5] += g_o
 
 
 @numba.njit(**JIT)

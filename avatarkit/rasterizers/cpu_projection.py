@@ -20,7 +20,7 @@ import math
 import numba
 import numpy as np
 
-from avatarkit.rasterizers.cpu_kernels import G_A, G_B, G_C, G_COLOR, G_MX, G_MY, G_O, G_RY, JIT, f32_bits, next_item
+from avatarkit.rasterizers.cpu_kernels import G_A, G_B, G_C, G_COLOR, G_MX, G_MY, G_O, G_RX, G_RY, JIT, f32_bits, next_item
 from avatarkit.rasterizers.projection import ALPHA_MIN, FOV_MARGIN, MAX_EXTENT
 
 #: Gaussians per work item; per-item partial camera gradients keep sums deterministic.
@@ -410,11 +410,11 @@ def features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c, cc, 
 
 
 @numba.njit(inline="always", **JIT)
-def write_pack(pack, g, means2d, conics, opac, feats, c, n, ry):
-    """Row ``g`` of the pixel kernels' table: centre, conic, opacity, box half height, features."""
+def write_pack(pack, g, means2d, conics, opac, feats, c, n, rx, ry):
+    """Row ``g`` of the pixel kernels' table: centre, conic, opacity, box half extents, features."""
     pack[g, G_MX], pack[g, G_MY] = means2d[c, n, 0], means2d[c, n, 1]
     pack[g, G_A], pack[g, G_B], pack[g, G_C] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]
-    pack[g, G_O], pack[g, G_RY] = opac[c, n], ry
+    pack[g, G_O], pack[g, G_RX], pack[g, G_RY] = opac[c, n], rx, ry
     for d in range(feats.shape[2]):
         pack[g, G_COLOR + d] = feats[c, n, d]
 
@@ -479,7 +479,7 @@ def project_forward(counter, means, quats, scales, covars, use_covars, opacities
                     ux, uy, uz, _, _ = view_direction(means, campos, c, px, py, pz)
                 write_features(feats, colors, sh, sh_degree, basis, c, c if per_camera else 0, n, ux, uy, uz, z,
                                depth_channel)  # fmt: skip
-                write_pack(pack, c * N + n, means2d, conics, opac, feats, c, n, ry)
+                write_pack(pack, c * N + n, means2d, conics, opac, feats, c, n, rx, ry)
 
 
 # ---------------------------------------------------------------------------- backward
