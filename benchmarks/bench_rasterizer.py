@@ -170,27 +170,32 @@ def projection_share(scene: dict, repeats: int) -> float:
 def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
     """Intersections, and Gaussian-pixel evaluations of the cpu kernels forward and backward.
 
-    The kernels evaluate whole tile rows inside each Gaussian's screen box; forward walks
-    a tile's list until every pixel stopped, backward from the deepest blended rank.
+    The kernels evaluate, per tile intersection, the rows of each 8-column tile half
+    that the Gaussian's screen box touches; forward walks a tile's list until every
+    pixel stopped (counted here as the whole list), backward from the deepest blended rank.
     """
-    from avatarkit.rasterizers import cpu_backend as cb
+    from avatarkit.rasterizers import cpu_kernels as K
 
-    proj = project_gaussians(scene["means"], scene["quats"], scene["scales"], None, scene["opacities"],
-                             scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
-    plan, _ = cb.bin_tiles(proj, scene["width"], scene["height"], 16)
+    colors, _, _ = rasterize(**dict(scene, means=scene["means"].detach().requires_grad_(True)), backend="cpu")
+    node = colors.grad_fn  # PixelStage's context: the plan and the packed rows
+    plan, pack = node.plan, node.pack
     offsets, fid = plan.offsets, plan.flat_ids
     tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
-    y0 = (tile % (plan.tile_width * plan.tile_height)) // plan.tile_width * 16
-    my = proj.means2d.detach().reshape(-1, 2)[:, 1].numpy()[fid]
-    ry = plan.radii[fid, 1]
-    r0 = np.maximum(np.ceil(my - ry - y0 - 0.5), 0)
-    r1 = np.minimum(np.minimum(np.floor(my + ry - y0 - 0.5) + 1, 16), scene["height"] - y0)
-    evals = np.maximum(r1 - r0, 0) * 16
-    # Deepest blended rank per tile, from a forward pass through the kernels.
-    pack = cb.pack_gaussians(proj.means2d, proj.conics, scene["colors"][None], proj.opacities, plan, torch.float32)
-    deepest = cb.forward_kernels(pack, np.zeros((1, 3), np.float32), plan)[3]
+    per_image = plan.tile_width * plan.tile_height
+    x0 = (tile % per_image) % plan.tile_width * plan.tile_size
+    y0 = (tile % per_image) // plan.tile_width * plan.tile_size
+
+    def span(m, r, o, limit):
+        lo = np.maximum(np.ceil(m - r - o - 0.5), 0)
+        hi = np.minimum(np.minimum(np.floor(m + r - o - 0.5) + 1, plan.tile_size), limit - o)
+        return lo, hi
+
+    r0, r1 = span(pack[fid, K.G_MY], pack[fid, K.G_RY], y0, plan.height)
+    c0, c1 = span(pack[fid, K.G_MX], pack[fid, K.G_RX], x0, plan.width)
+    halves = np.where(c1 > c0, (c1 - 1) // K.HALF - c0 // K.HALF + 1, 0)
+    evals = np.maximum(r1 - r0, 0) * halves * K.HALF
     rank = np.arange(fid.size) - offsets[tile]
-    return int(fid.size), int(evals.sum()), int(evals[rank < deepest[tile]].sum())
+    return int(fid.size), int(evals.sum()), int(evals[rank < node.deepest[tile]].sum())
 
 
 def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dict], list[str]]:
@@ -270,7 +275,7 @@ def bound_paragraph(scene: dict, measured_ms: float, projection_ms: float) -> st
     return (
         f"**Distance from the physical bound at ({n // 1000}k, {res}²).** The kernels evaluate "
         f"{fwd_evals / 1e6:.2f} M Gaussian-pixel pairs forward and {bwd_evals / 1e6:.2f} M backward "
-        f"({M} tile intersections, whole tile rows inside each screen box), at about {fwd_flops} and "
+        f"({M} tile intersections, the rows of each 8-pixel tile half a screen box touches), at about {fwd_flops} and "
         f"{bwd_flops} flops each. At the ~98 GFLOP/s two AVX2 cores can sustain that is "
         f"{bound_ms:.1f} ms; the measured forward+backward is {measured_ms:.1f} ms, "
         f"{measured_ms / bound_ms:.0f}× the bound. Of it, the shared PyTorch projection (≈150 "

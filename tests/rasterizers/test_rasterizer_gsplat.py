@@ -27,6 +27,11 @@ def _available() -> bool:
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not _available(), reason="needs CUDA and gsplat")]
 
 
+def visible(radii):
+    """Pairs with a screen box: gsplat 1.5 gives radii [C, N, 2], 1.4 gave [C, N]."""
+    return (radii > 0).all(-1) if radii.dim() == 3 else radii > 0
+
+
 def on_cuda(scene):
     return {k: (v.cuda() if torch.is_tensor(v) else v) for k, v in scene.items()}
 
@@ -42,7 +47,7 @@ def test_images_match_torch(render_mode, rasterize_mode):
     torch.testing.assert_close(got_a, want_a, atol=1e-4, rtol=0)
     torch.testing.assert_close(got_c, want_c, atol=1e-4, rtol=1e-4)
     seen = (ref["radii"] > 0).all(-1)  # gsplat leaves culled entries unwritten
-    assert torch.equal((meta["radii"] > 0).all(-1), seen)
+    assert torch.equal(visible(meta["radii"]), seen)
     torch.testing.assert_close(meta["means2d"][seen], ref["means2d"][seen], atol=1e-3, rtol=1e-5)
     torch.testing.assert_close(meta["depths"][seen], ref["depths"][seen])
 
