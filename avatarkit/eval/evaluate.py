@@ -119,7 +119,7 @@ def lpips_value(model: LPIPS, pred: np.ndarray, gt: np.ndarray, rescale: bool) -
 
 
 def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Protocol, lpips: LPIPS | None,
-                   pred_dir: Path | None, tto: bool = False) -> dict[str, Any]:  # fmt: skip
+                   pred_dir: Path | None, tto: bool = False, memory: _MemoryPeak | None = None) -> dict[str, Any]:  # fmt: skip
     """Metrics of every frame of a split, their means and stds, and the render speed."""
     background = protocol_background(run, protocol)
     bg_t = torch.tensor(background, dtype=torch.float32)
@@ -141,6 +141,8 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
             out = run.avatar.render(run.rasterizer, run.avatar.deform(body_out), frame, bg_t, run.avatar.sh_degree,
                                     render_cfg)  # fmt: skip
             seconds += time.perf_counter() - t0
+        if memory is not None:
+            memory.sample()
         pred = out.rgb.clamp(0, 1).double().numpy()
         if protocol.fill_outside_box:
             box = metrics.box_mask(body_out.vertices[0].double().numpy(), frame.K, frame.w2c, pred.shape[1],
@@ -199,14 +201,16 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         if lpips is None:
             print(lpips_record["skipped"])
     pred_dir = predictions_dir(run_dir, protocol.name) if write_images else None
+    memory = _MemoryPeak()
     _warm_up(run, splits)
     results_splits: dict[str, Any] = {}
     for split in splits:
         frames = run.data.frames(split)
         frames = frames[:max_frames] if max_frames > 0 else frames
-        results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir)
+        results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, memory=memory)
         if protocol.tto.enabled and split in protocol.tto.splits:
-            results_splits[split + TTO_SUFFIX] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, tto=True)
+            results_splits[split + TTO_SUFFIX] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, tto=True,
+                                                                memory=memory)  # fmt: skip
     timed = [s for s in results_splits.values() if s["render_s"]]
     ckpt = checkpoint.latest(run_dir)
     results = {
@@ -224,7 +228,7 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         "timing": {
             **_train_stats(run_dir),
             "render_fps": sum(s["frames"] for s in timed) / sum(s["render_s"] for s in timed) if timed else None,
-            "eval_peak_memory_mb": _peak_memory_mb(),
+            "eval_peak_memory_mb": memory.peak_mb(),
             "device": str(next(run.avatar.gaussians.parameters()).device),
         },
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -263,11 +267,33 @@ def _train_stats(run_dir: Path) -> dict[str, float | None]:
     return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": memory}
 
 
-def _peak_memory_mb() -> float:
-    """Peak memory of this process: CUDA's allocator peak where CUDA ran, else the resident set's."""
-    if torch.cuda.is_available() and torch.cuda.max_memory_allocated() > 0:
-        return torch.cuda.max_memory_allocated() / 2**20
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+class _MemoryPeak:
+    """Peak memory of one evaluation: CUDA's allocator peak where CUDA ran, else the largest
+    resident set sampled after each frame (the process-wide maximum would carry over from
+    earlier runs evaluated by the same command)."""
+
+    def __init__(self) -> None:
+        self.cuda = torch.cuda.is_available()
+        if self.cuda:
+            torch.cuda.reset_peak_memory_stats()
+        self.rss = self.sample()
+
+    @staticmethod
+    def current_rss_mb() -> float:
+        try:
+            pages = int(Path("/proc/self/statm").read_text().split()[1])
+            return pages * resource.getpagesize() / 2**20
+        except (OSError, ValueError, IndexError):  # not Linux: the process-wide peak
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    def sample(self) -> float:
+        self.rss = max(getattr(self, "rss", 0.0), self.current_rss_mb())
+        return self.rss
+
+    def peak_mb(self) -> float:
+        if self.cuda and torch.cuda.max_memory_allocated() > 0:
+            return torch.cuda.max_memory_allocated() / 2**20
+        return self.sample()
 
 
 def _versions() -> dict[str, str]:

@@ -272,7 +272,7 @@ def plot_psnr_vs_time(results: list[dict[str, Any]], protocol: str, path: Path) 
     import matplotlib.pyplot as plt
 
     runs = [r for r in results if r["protocol"]["name"] == protocol and r.get("timing", {}).get("train_time_s")]
-    splits = sorted({s for r in runs for s in r["splits"]})
+    splits = _ordered_splits({s for r in runs for s in r["splits"]})
     if not splits:
         return None
     methods = sorted({r["method"] for r in runs})
@@ -298,43 +298,50 @@ def plot_psnr_vs_time(results: list[dict[str, Any]], protocol: str, path: Path) 
     return path
 
 
-def plot_psnr_per_frame(results: list[dict[str, Any]], protocol: str, path: Path, split: str = "test") -> Path | None:
-    """Per-timestep PSNR (mean over cameras and seeds) along a split, a panel per subject."""
+def plot_psnr_per_frame(results: list[dict[str, Any]], protocol: str, path: Path) -> Path | None:
+    """Per-timestep PSNR (mean over cameras and seeds): a row per split, a column per subject."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
-    runs = [r for r in results if r["protocol"]["name"] == protocol and split in r["splits"]]
-    if not runs:
+    runs = [r for r in results if r["protocol"]["name"] == protocol]
+    splits = _ordered_splits({s for r in runs for s in r["splits"]})
+    if not splits:
         return None
     subjects, methods = sorted({r["subject"] for r in runs}), sorted({r["method"] for r in runs})
     cols = min(4, len(subjects))
-    rows = -(-len(subjects) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
-    for ax in axes.flat[len(subjects):]:
-        ax.set_visible(False)
-    for ax, subject in zip(axes.flat, subjects):
-        for i, m in enumerate(methods):
-            per_t: dict[int, list[float]] = defaultdict(list)
-            for r in runs:
-                if r["method"] == m and r["subject"] == subject:
-                    for p in r["splits"][split]["per_image"]:
-                        if p.get("psnr") is not None and np.isfinite(p["psnr"]):
-                            per_t[p["timestep"]].append(p["psnr"])
-            if per_t:
-                ts = sorted(per_t)
-                ax.plot(ts, [np.mean(per_t[t]) for t in ts], marker="o", ms=3, label=m, color=plt.cm.tab10(i % 10))
-        ax.set_xlabel("timestep")
-        ax.set_ylabel("PSNR (dB)")
-        ax.set_title(subject, fontsize=10)
-        ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(len(splits), cols, figsize=(4.2 * cols, 3.0 * len(splits)), squeeze=False)
+    for row, split in zip(axes, splits):
+        for ax, subject in zip(row, subjects):
+            for i, m in enumerate(methods):
+                per_t: dict[int, list[float]] = defaultdict(list)
+                for r in runs:
+                    if r["method"] == m and r["subject"] == subject and split in r["splits"]:
+                        for p in r["splits"][split]["per_image"]:
+                            if p.get("psnr") is not None and np.isfinite(p["psnr"]):
+                                per_t[p["timestep"]].append(p["psnr"])
+                if per_t:
+                    ts = sorted(per_t)
+                    ax.plot(ts, [np.mean(per_t[t]) for t in ts], marker="o", ms=3, label=m, color=plt.cm.tab10(i % 10))
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.set_xlabel("timestep")
+            ax.set_ylabel("PSNR (dB)")
+            ax.set_title(f"{subject}, {SPLIT_NAMES.get(split, split)}", fontsize=9)
+            ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    fig.suptitle(f"per-frame PSNR, {SPLIT_NAMES.get(split, split)}, protocol {protocol}", fontsize=11)
+    fig.suptitle(f"per-frame PSNR along the sequence, protocol {protocol} (first {cols} subjects)"
+                 if len(subjects) > cols else f"per-frame PSNR along the sequence, protocol {protocol}", fontsize=11)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _ordered_splits(splits: set[str]) -> list[str]:
+    order = {s: i for i, s in enumerate(SPLIT_NAMES)}
+    return sorted(splits, key=lambda s: (order.get(s, 99), s))
 
 
 def write_tables(results: list[dict[str, Any]], out_dir: Path, metrics: list[str] | None = None) -> dict[str, Path]:
