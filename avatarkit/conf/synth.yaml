@@ -1,7 +1,7 @@
 # avatarkit synth kind=head|body out=DIR: writes a synthetic subject (nersemble layout);
-# kind=body layout=peoplesnapshot|zjumocap|colmap|capture writes a body in that layout.
-kind: head
-layout: nersemble      # nersemble | peoplesnapshot | zjumocap | colmap | capture (the last four: kind=body)
+# layout=peoplesnapshot|zjumocap|colmap|capture out=DIR writes a body in that layout.
+kind: null             # head | body; null: head for layout=nersemble, body for the others
+layout: nersemble      # nersemble | peoplesnapshot | zjumocap | colmap | capture (the last four: bodies)
 out: null              # null: into the cache folder the `synth` data format reads
 seed: 0
 resolution: 128

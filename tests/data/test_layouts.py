@@ -110,7 +110,7 @@ def test_trains_from_each_format(layouts, name, tmp_path):
 def test_synth_command_writes_a_layout(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("HYDRA_FULL_ERROR", "AVATARKIT_DEBUG")}
     out = tmp_path / "zju"
-    args = ["synth", "kind=body", "layout=zjumocap", f"out={out}", "resolution=16", "n_cameras=2", "n_frames=2", "variant=procedural"]
+    args = ["synth", "layout=zjumocap", f"out={out}", "resolution=16", "n_cameras=2", "n_frames=2", "variant=procedural"]
     result = subprocess.run([sys.executable, "-m", "avatarkit", *args], env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert (out / "annots.npy").is_file() and (out / "smpl_params" / "1.npy").is_file()

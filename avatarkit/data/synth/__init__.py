@@ -17,7 +17,7 @@ from avatarkit.errors import AvatarkitError
 
 
 def synth_main(
-    kind: str = "head",
+    kind: str | None = None,
     out: str | Path | None = None,
     seed: int = 0,
     resolution: int = 128,
@@ -29,7 +29,7 @@ def synth_main(
     """Generates a subject into ``out`` (or into the cache when None) and says where.
 
     Args:
-        kind: "head" or "body".
+        kind: "head" or "body"; None: "head" for the nersemble layout, "body" for the others.
         out: target folder; None uses the cache folder the ``synth`` format reads.
         seed: makes shape, motion and appearance.
         resolution: image width and height.
@@ -48,13 +48,14 @@ def synth_main(
 
         if layout not in LAYOUTS:
             raise AvatarkitError(f"synth layout '{layout}': expected one of {list(LAYOUTS)}")
-        if kind != "body":
+        if kind not in (None, "body"):
             raise AvatarkitError(f"synth layout '{layout}' holds SMPL bodies; use kind=body (heads: layout=nersemble)")
         if out is None:
             raise AvatarkitError(f"synth layout '{layout}' needs out=DIR")
         path = write_layout(out, layout, seed, resolution, n_cameras, n_frames, variant)
         print(f"synthetic body in the {layout} layout in {path} ({time.perf_counter() - start:.1f} s)")
         return path
+    kind = kind or "head"
     if out is None:
         path = cached_subject(SynthSpec(kind, seed, resolution, n_cameras, n_frames, variant))
     else:
