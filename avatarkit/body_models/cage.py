@@ -109,7 +109,9 @@ class Cage(BodyModel):
         if cfg.source == "cage":
             raise AvatarkitError("cage: the source must be a body model other than 'cage'")
         if cfg.source == "auto":
-            raise AvatarkitError("cage: source 'auto' is the dataset's body model, known in a run; name it here (flame, smpl, anny)")
+            raise AvatarkitError(
+                "cage: source 'auto' is the dataset's body model, known in a run; name it here (flame, smpl, anny)"
+            )
         options = dict(cfg.source_options)
         if cfg.model_path:
             options["model_path"] = cfg.model_path

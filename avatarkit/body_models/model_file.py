@@ -108,7 +108,9 @@ def _check_regions(data: dict[str, Any], path: Path) -> None:
         raise AvatarkitError(f"{path}: key '{REGIONS_KEY}' must be [{V}] integers, found {labels.dtype} {list(labels.shape)}")
     known = sorted(REGIONS.values())
     if labels.size and (labels.min() < known[0] or labels.max() > known[-1]):
-        raise AvatarkitError(f"{path}: key '{REGIONS_KEY}' holds labels {labels.min()}..{labels.max()}, expected {known[0]}..{known[-1]}")
+        raise AvatarkitError(
+            f"{path}: key '{REGIONS_KEY}' holds labels {labels.min()}..{labels.max()}, expected {known[0]}..{known[-1]}"
+        )
 
 
 def _check_indices(data: dict[str, Any], path: Path, num_joints: int) -> None:

@@ -34,7 +34,8 @@ def random_pose(kind: str, B: int, seed: int) -> dict[str, torch.Tensor]:
     if kind == "smpl":
         return dict(global_orient=0.5 * torch.randn(B, 3, generator=g), body_pose=0.4 * torch.randn(B, 69, generator=g),
                     transl=torch.randn(B, 3, generator=g))  # fmt: skip
-    poses = {k: 0.3 * torch.randn(B, 3, generator=g) for k in ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose")}
+    names = ("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose")
+    poses = {k: 0.3 * torch.randn(B, 3, generator=g) for k in names}
     actions = torch.rand(B, 44, generator=g)  # the file holds 44 facial actions, the rest zero
     return dict(poses, transl=0.1 * torch.randn(B, 3, generator=g), expression=torch.cat([actions, torch.zeros(B, 56)], 1))
 

@@ -31,7 +31,9 @@ def test_official_files_have_none(flame_files, tmp_path):
 def test_bad_labels_name_file_and_key(flame_files, tmp_path, bad):
     data = dict(np.load(flame_files["npz"]))
     V = len(data["v_template"])
-    data[REGIONS_KEY] = np.full(V, 99, np.int32) if isinstance(bad, str) else (np.resize(bad, V) if bad.dtype.kind == "f" else bad)
+    if isinstance(bad, str):  # labels outside REGIONS
+        bad = np.full(V, 99, np.int32)
+    data[REGIONS_KEY] = np.resize(bad, V) if bad.dtype.kind == "f" else bad
     path = tmp_path / "generic_model.npz"
     np.savez(path, **data)
     with pytest.raises(AvatarkitError, match=rf"{path}: key '{REGIONS_KEY}'"):

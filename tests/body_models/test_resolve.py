@@ -30,7 +30,8 @@ def test_file_models_take_the_datasets_file(flame_files):
 def test_auto_is_the_datasets_kind(kind, flame_files, smpl_files):
     path = (flame_files if kind == "flame" else smpl_files)["npz"]
     data = Data(kind, path)
-    cage = resolve_body_config({"name": "cage", "source": "auto", "model_path": None, "num_vertices": 64, "source_options": {}}, data)
+    cage = {"name": "cage", "source": "auto", "model_path": None, "num_vertices": 64, "source_options": {}}
+    cage = resolve_body_config(cage, data)
     assert cage["source"] == kind and cage["model_path"] == str(path)
     assert build(**cage).source.registry_name == kind
     anny = resolve_body_config({"name": "anny", "params": "auto", "topology": "auto", "model_path": None}, data)

@@ -72,3 +72,22 @@ def test_the_cage_passes_it_to_its_source(flame_files, offset_file):
     cage = build("cage", source="flame", model_path=str(flame_files["npz"]), num_vertices=200)
     body = cage.source(static_offset=offset[None].float())
     torch.testing.assert_close(cage(static_offset=offset[None].float()).v_shaped, cage.cluster_mean(body.v_shaped))
+
+
+def test_a_nersemble_parameter_file_reaches_flame(flame_files, offset_file, tmp_path):
+    """GaussianAvatars' per-timestep npz ([1, V, 3] offset) → the dataset's smplx names →
+    the trainer's batch-1 arguments → FLAME, the offset applied."""
+    from avatarkit.data.nersemble import flame_npz_to_smplx
+    from avatarkit.engine.avatar import body_args
+
+    _, offset = offset_file
+    g = torch.Generator().manual_seed(4)
+    npz = {k: 0.2 * torch.randn(1, 3, generator=g).numpy() for k in ("translation", "rotation", "neck_pose", "jaw_pose")}
+    npz |= {"eyes_pose": np.zeros((1, 6)), "shape": torch.randn(300, generator=g).numpy(),
+            "expr": torch.randn(1, 100, generator=g).numpy(), "static_offset": offset[None].numpy()}  # fmt: skip
+    args = body_args(flame_npz_to_smplx(npz, tmp_path / "00000.npz"), torch.float32)
+    flame = build("flame", model_path=str(flame_files["npz"]))
+    without = {k: v for k, v in args.items() if k != "static_offset"}
+    expected = flame(**without, static_offset=offset[None].float()).vertices
+    torch.testing.assert_close(flame(**args).vertices, expected)
+    assert (expected - flame(**without).vertices).abs().max() > 1e-3
