@@ -98,10 +98,10 @@ def test_trains_from_each_format(layouts, name, tmp_path):
     for split, entry in SPLITS[name].items():
         for key, value in entry.items():
             overrides.append(f"data.splits.{split}.{key}={json.dumps(value).replace(' ', '')}")
-    if name == "peoplesnapshot":
-        # One camera: the trainer's camera extent is 0 and would zero the position learning rate.
-        overrides.append("lr.means_scale_by_extent=false")
-    trainer = Trainer(compose_run(overrides), tmp_path)
+    cfg = compose_run(overrides)
+    # The monocular presets train with unscaled position learning rates (one camera: extent 0).
+    assert cfg["lr"]["means_scale_by_extent"] is (name == "colmap")
+    trainer = Trainer(cfg, tmp_path)
     stats = trainer.fit()
     assert trainer.step == 2 and math.isfinite(stats["loss"])
     assert trainer.data.body_kind == "smpl"

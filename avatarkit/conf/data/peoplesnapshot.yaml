@@ -1,12 +1,18 @@
+# @package _global_
 # PeopleSnapshot as preprocessed by InstantAvatar (cameras.npz, images/, masks/*.npy, poses).
 # Splits: the subject's published frame ranges (subject: auto reads the root folder's name).
-name: peoplesnapshot
-root: ???
-subject: auto
-splits:                 # null: the subject's; [start, stop, step], stop exclusive, e.g. data.splits.train=[0,100,2]
-  train: null
-  val: null
-  test: null
-refined_poses: true     # poses/anim_nerf_{split}.npz where present
-background: [1.0, 1.0, 1.0]
-cache_mb: 512
+data:
+  name: peoplesnapshot
+  root: ???
+  subject: auto
+  splits:                 # null: the subject's; [start, stop, step], stop exclusive, e.g. data.splits.train=[0,100,2]
+    train: null
+    val: null
+    test: null
+  refined_poses: true     # poses/anim_nerf_{split}.npz where present
+  background: [1.0, 1.0, 1.0]
+  cache_mb: 512
+# One camera: 3DGS's camera extent is 0 and would zero the position learning rate. GauHuman's
+# loader uses a radius of 1 for a single view; unscaled learning rates are the same thing.
+lr:
+  means_scale_by_extent: false
