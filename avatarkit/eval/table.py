@@ -37,15 +37,17 @@ def find_runs(patterns: str | list[str]) -> list[Path]:
         patterns: glob patterns, ``**`` recursive (``outputs/**``, ``outputs/multirun/*/*``).
     """
     patterns = [patterns] if isinstance(patterns, str) else list(patterns)
-    found: set[Path] = set()
+    roots: set[Path] = set()
     for pattern in patterns:
         matches = [Path(p) for p in glob.glob(pattern, recursive=True)]
         if not matches:
             raise AvatarkitError(f"runs='{pattern}': no file or folder matches")
-        for path in matches:
-            if path.is_dir():
-                found |= {c.parent for c in path.glob("**/config.yaml") if ".hydra" not in c.parts}
-    return sorted(found)
+        roots |= {p.resolve() for p in matches if p.is_dir()}
+    # Searching below a folder covers its subfolders: 'outputs/**' matches every one of them.
+    top = [r for r in roots if not any(a in roots for a in r.parents)]
+    found = {c.parent for r in top for c in r.glob("**/config.yaml") if ".hydra" not in c.relative_to(r).parts}
+    cwd = Path.cwd().resolve()
+    return sorted(p.relative_to(cwd) if p.is_relative_to(cwd) else p for p in found)
 
 
 def load_results(run_dirs: list[Path]) -> list[dict[str, Any]]:
