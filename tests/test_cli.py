@@ -28,7 +28,7 @@ def avatarkit(*args: str, cwd: Path) -> subprocess.CompletedProcess:
         (["train", "data=nersemble", "data.root=/does/not/exist"], "/does/not/exist"),
         (["train", "train.iterations==3"], "Error parsing override"),
         (["train", "no_such_key=1"], "no_such_key"),
-        (["train", "deformer.name=nope", *FAST], "unknown deformer 'nope'; registered: triangle_binding"),
+        (["train", "deformer.name=nope", *FAST], "unknown deformer 'nope'; registered: lbs, pose_residual, tet_cage, triangle_binding"),
         (["train", "deformer.bogus=1", *FAST], "Could not override 'deformer.bogus'"),
         (["eval", "run=/does/not/exist"], "not a run folder"),
         (["frobnicate"], "unknown command 'frobnicate'"),
