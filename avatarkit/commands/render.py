@@ -99,7 +99,8 @@ def main(cfg: DictConfig) -> None:
             video.write(image)
         if cfg.png:
             opaque = np.concatenate([np.clip(image, 0, 1), np.ones_like(image[..., :1])], -1)
-            write_rgba(out / "png" / f"{i:05d}.png", opaque if cfg.mode == "compare" else straight_rgba(view, source.background))
+            rgba = opaque if cfg.mode == "compare" else straight_rgba(view, source.background)
+            write_rgba(out / "png" / f"{i:05d}.png", rgba)
         if cfg.exr:
             write_depth_exr(out / "exr" / f"{i:05d}.exr", view.depth, view.alpha, view.K, view.w2c)
     if video is not None:

@@ -19,7 +19,10 @@ from avatarkit.rasterizers.base import default_backend
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="view")
 @reports_errors
 def main(cfg: DictConfig) -> None:
-    from avatarkit.viewer.server import AvatarViewer, ViewerSettings
+    try:
+        from avatarkit.viewer.server import AvatarViewer, ViewerSettings
+    except ImportError as exc:  # viser is an optional extra
+        raise AvatarkitError(f"avatarkit view needs viser ({exc}); install it with pip install 'avatarkit[viewer]'") from exc
 
     settings = ViewerSettings(host=str(cfg.host), port=int(cfg.port), fps=float(cfg.fps), max_size=int(cfg.max_size),
                               expressions=int(cfg.expressions),

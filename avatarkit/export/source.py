@@ -91,7 +91,9 @@ class AvatarSource:
                 self._data = DATASETS.build(self.cfg["data"])
                 self._data.validate()
             except Exception as exc:
-                raise AvatarkitError(f"{self.origin}: the dataset the avatar was trained on is not available ({exc})") from exc
+                raise AvatarkitError(
+                    f"{self.origin}: the dataset the avatar was trained on is not available ({exc})"
+                ) from exc
         return self._data
 
     def betas(self) -> dict[str, np.ndarray]:
@@ -107,7 +109,9 @@ class AvatarSource:
             return body_out, self.avatar.deform(body_out)
 
 
-def open_source(run: str, outputs: str = "outputs", rasterizer: str | None = None, body_model_path: str | None = None) -> AvatarSource:
+def open_source(
+    run: str, outputs: str = "outputs", rasterizer: str | None = None, body_model_path: str | None = None
+) -> AvatarSource:
     """Opens a run folder (or ``last``) or an avatar file.
 
     Args:

@@ -73,10 +73,12 @@ class AvatarViewer:
         self._running = True
         self._gs: Gaussians | None = static[0] if static else None
         self.renders = 0
+        self._frame_camera = self._initial_camera()  # checks settings.camera before serving anything
         self.server = viser.ViserServer(host=settings.host, port=settings.port, label="avatarkit", verbose=False)
         self.server.scene.world_axes.visible = False
+        if source is not None:
+            self.server.scene.set_up_direction(tuple(float(x) for x in world_up(source.frames("all"))))
         self._build_gui()
-        self._frame_camera = self._initial_camera()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         if source is not None:
@@ -154,8 +156,6 @@ class AvatarViewer:
         if self.source is None:
             return None
         frames = self.source.frames("all")
-        up = world_up(frames)
-        self.server.scene.set_up_direction(tuple(float(x) for x in up))
         if self.settings.camera is None:
             return frames[0]
         chosen = [f for f in frames if f.camera == self.settings.camera]

@@ -33,7 +33,8 @@ def test_round_trip_is_lossless(tiny_run, saved):
     assert sorted(sa) == sorted(sb) and all(torch.equal(sa[k], sb[k]) for k in sa)
     for split in ("train", "val", "test"):
         fa, fb = run.frames(split), back.frames(split)
-        assert [(f.camera, f.timestep, f.width, f.height) for f in fa] == [(f.camera, f.timestep, f.width, f.height) for f in fb]
+        ids = lambda frames: [(f.camera, f.timestep, f.width, f.height) for f in frames]  # noqa: E731
+        assert ids(fa) == ids(fb)
         for x, y in zip(fa, fb):
             np.testing.assert_array_equal(x.K, y.K)
             np.testing.assert_array_equal(x.w2c, y.w2c)

@@ -62,12 +62,13 @@ def test_degree_one_matches_the_closed_form():
 def test_non_orthonormal_frames_are_fitted_and_reported():
     g = torch.Generator().manual_seed(3)
     n = 30
-    R0, R1 = random_rotations(n, g), random_rotations(n, g)
+    R0 = random_rotations(n, g)
     w = torch.rand(n, 1, 1, generator=g, dtype=torch.float64)
     frames = w * R0 + (1 - w) * (R0 @ axis_angle_to_rotmat(torch.full((n, 3), 0.2, dtype=torch.float64)))
     sh = torch.randn(n, 4, 3, generator=g, dtype=torch.float64) * 0.3
-    gs = Gaussians(means=torch.zeros(n, 3), opacities=torch.full((n,), 0.5), quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-                   scales=torch.ones(n, 3), sh=sh.float(), sh_frames=frames.float())  # fmt: skip
+    gs = Gaussians(means=torch.zeros(n, 3), opacities=torch.full((n,), 0.5),
+                   quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), scales=torch.ones(n, 3), sh=sh.float(),
+                   sh_frames=frames.float())  # fmt: skip
     baked = bake(gs, 1)
     assert len(baked.notes) == 1 and "not orthonormal" in baked.notes[0]
     # The world fit stays close to the true colour at fresh directions: closer than DC alone.

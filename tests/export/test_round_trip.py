@@ -11,7 +11,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 import torch
 from plyfile import PlyData
 
@@ -42,8 +41,8 @@ def read_inria_ply(path):
     k = len(rest) // 3 + 1
     degree = int(round(np.sqrt(k))) - 1
     col = lambda *keys: np.stack([np.asarray(v[key], np.float64) for key in keys], -1)  # noqa: E731
-    sh = np.concatenate([col("f_dc_0", "f_dc_1", "f_dc_2")[:, None],
-                         col(*[f"f_rest_{i}" for i in range(len(rest))]).reshape(-1, 3, k - 1).transpose(0, 2, 1)], 1)  # fmt: skip
+    rest_sh = col(*[f"f_rest_{i}" for i in range(len(rest))]).reshape(-1, 3, k - 1).transpose(0, 2, 1)  # channel-major
+    sh = np.concatenate([col("f_dc_0", "f_dc_1", "f_dc_2")[:, None], rest_sh], 1)
     quats = col("rot_0", "rot_1", "rot_2", "rot_3")
     return {
         "means": col("x", "y", "z"),
@@ -133,6 +132,7 @@ def test_covariances_and_sh_frames_are_baked(tiny_gart, tmp_path):
                            frame, source.background)  # fmt: skip
         assert psnr(img, ref) > 50.0, (frame.split, frame.camera, psnr(img, ref))
     # Exporting the SH unrotated (as GART's own exporter does) is visibly wrong: the test can tell.
-    naive = render_plain(ply["means"], ply["quats"], ply["scales"], ply["opacities"],
-                         torch.cat([g["sh_dc"], g["sh_rest"]], 1).detach().numpy(), 1, frames[0], source.background)  # fmt: skip
+    unrotated = torch.cat([g["sh_dc"], g["sh_rest"]], 1).detach().numpy()
+    naive = render_plain(ply["means"], ply["quats"], ply["scales"], ply["opacities"], unrotated, 1, frames[0],
+                         source.background)  # fmt: skip
     assert psnr(naive, avatar_renders(source, pose, frames[:1])[0]) < 40.0

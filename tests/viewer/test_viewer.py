@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 import torch
-import viser.transforms as vtf
+
+vtf = pytest.importorskip("viser.transforms", reason="the viewer needs viser (pip install -e '.[viewer]')")
 
 from avatarkit.export.source import open_source, sequence
 from avatarkit.rotations import axis_angle_to_rotmat
@@ -99,7 +100,8 @@ def test_controls_compose_after_the_frames_rotation(viewer_run):
     args = sequence(source, "all", None)[0][0].args
     assert apply_controls(args, controls, {}, [0.0]) == args
     out = apply_controls(args, controls, {"jaw": (20.0, 0.0, 0.0)}, [0.5, -1.0], body.num_expression)
-    want = axis_angle_to_rotmat(args["jaw_pose"].reshape(1, 3)) @ axis_angle_to_rotmat(torch.tensor([np.radians(20.0), 0, 0]).float())
+    delta = axis_angle_to_rotmat(torch.tensor([np.radians(20.0), 0, 0]).float())
+    want = axis_angle_to_rotmat(args["jaw_pose"].reshape(1, 3)) @ delta
     torch.testing.assert_close(out["jaw_pose"].reshape(3, 3), want.reshape(3, 3))
     torch.testing.assert_close(out["expression"][0, :2], args["expression"][0, :2] + torch.tensor([0.5, -1.0]))
     torch.testing.assert_close(out["expression"][0, 2:], args["expression"][0, 2:])
