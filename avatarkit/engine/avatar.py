@@ -113,9 +113,14 @@ def subject_shape(data: DatasetFormat) -> dict[str, Tensor]:
 
 
 def camera_extent(frames: list[Frame]) -> float:
-    """3DGS's scene radius: 1.1 × the largest camera-centre distance from their mean."""
+    """3DGS's scene radius: 1.1 × the largest camera-centre distance from their mean.
+
+    A single training camera (monocular data) has no spread: the radius is then 1, as
+    GauHuman sets it for one view, so learning rates and size thresholds stay finite.
+    """
     centres = np.stack([-f.w2c[:3, :3].T @ f.w2c[:3, 3] for f in frames])  # [C, 3]
-    return float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    radius = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+    return radius if radius > 1e-6 else 1.0
 
 
 @dataclass
