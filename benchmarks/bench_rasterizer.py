@@ -155,20 +155,18 @@ def bench_one(backend: str, scene: dict, repeats: int, device: str) -> dict:
     return {"fwd": fwd, "fb": fb, "mem": peak_rss_mb(forward_backward) if device == "cpu" else None}
 
 
-def projection_share(scene: dict, repeats: int) -> float:
-    """Fastest forward+backward of the shared torch projection alone, in ms."""
-    leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in GRAD_KEYS}
+def stage_profile(n: int, res: int, repeats: int) -> dict[str, float]:
+    """The cpu backend's forward+backward split into its stages (``bench_rasterizer_profile``)."""
+    from bench_rasterizer_profile import profile
 
-    def run():
-        p = project_gaussians(leaves["means"], leaves["quats"], leaves["scales"], None, leaves["opacities"],
-                              scene["viewmats"], scene["Ks"], scene["width"], scene["height"])  # fmt: skip
-        (p.means2d.sum() + p.conics.sum() + p.opacities.sum() + p.depths.sum()).backward()
+    from avatarkit.rasterizers.cpu_pool import usable_cores
 
-    return timed(run, repeats)[0]
+    return profile(n, res, usable_cores(), repeats)
 
 
-def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
-    """Intersections, and Gaussian-pixel evaluations of the cpu kernels forward and backward.
+def pixel_evaluations(scene: dict) -> tuple[int, int, int, int]:
+    """Intersections, Gaussian-pixel evaluations of the cpu kernels forward and backward, and
+    how many of those pixels lie inside the screen boxes.
 
     The kernels evaluate, per tile intersection, the rows of each 8-column tile half
     that the Gaussian's screen box touches; forward walks a tile's list until every
@@ -195,7 +193,8 @@ def pixel_evaluations(scene: dict) -> tuple[int, int, int]:
     halves = np.where(c1 > c0, (c1 - 1) // K.HALF - c0 // K.HALF + 1, 0)
     evals = np.maximum(r1 - r0, 0) * halves * K.HALF
     rank = np.arange(fid.size) - offsets[tile]
-    return int(fid.size), int(evals.sum()), int(evals[rank < node.deepest[tile]].sum())
+    in_box = np.maximum(r1 - r0, 0) * np.maximum(c1 - c0, 0)
+    return int(fid.size), int(evals.sum()), int(evals[rank < node.deepest[tile]].sum()), int(in_box.sum())
 
 
 def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dict], list[str]]:
@@ -227,9 +226,9 @@ def run(backends: list[str], sizes, repeats: int, device: str) -> tuple[list[dic
                 naive_rate = row[backend]["fb"][0] / 1e3 / elems
             print(f"N={n:>6} {res}² {backend:>6}: fwd {row[backend]['fwd'][0]:8.1f} ms  "
                   f"fwd+bwd {row[backend]['fb'][0]:8.1f} ms  peak {row[backend]['mem']} MB", flush=True)
-    if device == "cpu":
+    if device == "cpu" and "cpu" in backends:
         for row in rows:
-            row["projection_fb"] = projection_share(scenes[row["n"], row["res"]], repeats)
+            row["stages"] = stage_profile(row["n"], row["res"], repeats)
     return rows, notes
 
 
@@ -263,30 +262,37 @@ def plot(rows: list[dict], backends: list[str]) -> None:
     fig.savefig(PLOT, dpi=120)
 
 
-def bound_paragraph(scene: dict, measured_ms: float, projection_ms: float) -> str:
+def bound_paragraph(scene: dict, measured_ms: float, stages: dict[str, float]) -> str:
     """How far the cpu backend is from the arithmetic bound at one size, from counted evaluations."""
-    M, fwd_evals, bwd_evals = pixel_evaluations(scene)
+    M, fwd_evals, bwd_evals, in_box = pixel_evaluations(scene)
     # Flops per Gaussian-pixel evaluation counted in cpu_kernels (an FMA counts two): the
-    # forward's σ, the 7-term exp polynomial, alpha, T and the selects, plus 2 per
-    # channel; the backward recomputes all that, divides once, and adds the 6 gradient sums.
-    fwd_flops, bwd_flops, peak = 56, 98, 98e9
+    # forward's σ, the exp polynomial with its range reduction, alpha, T, the masks and
+    # selects and 2 per channel; the backward recomputes all that, divides once, and adds
+    # the 9 gradient sums (centre, conic, opacity, 3 colours) and the U, T updates.
+    fwd_flops, bwd_flops, peak = 60, 98, 98e9
     bound_ms = (fwd_evals * fwd_flops + bwd_evals * bwd_flops) / peak * 1e3
+    kernels_ms = stages["pixel_fwd"] + stages["pixel_bwd"]
+    proj_ms = stages["projection_fwd"] + stages["projection_bwd"]
+    serial_ms = stages["binning"] + stages["gather"]
     n, res = scene["means"].shape[0], scene["width"]
+    from avatarkit.rasterizers.cpu_pool import usable_cores
+
+    per_pair = [stages[k] * 1e6 * usable_cores() / n for k in ("projection_fwd", "projection_bwd")]  # core-ns
     return (
-        f"**Distance from the physical bound at ({n // 1000}k, {res}²).** The kernels evaluate "
+        f"**Distance from the physical bound at ({n // 1000}k, {res}²).** The pixel kernels evaluate "
         f"{fwd_evals / 1e6:.2f} M Gaussian-pixel pairs forward and {bwd_evals / 1e6:.2f} M backward "
-        f"({M} tile intersections, the rows of each 8-pixel tile half a screen box touches), at about {fwd_flops} and "
-        f"{bwd_flops} flops each. At the ~98 GFLOP/s two AVX2 cores can sustain that is "
-        f"{bound_ms:.1f} ms; the measured forward+backward is {measured_ms:.1f} ms, "
-        f"{measured_ms / bound_ms:.0f}× the bound. Of it, the shared PyTorch projection (≈150 "
-        f"elementwise ops, forward and backward, each paying PyTorch's per-op dispatch and "
-        f"autograd bookkeeping of some microseconds) takes {projection_ms:.1f} ms. What holds the "
-        "pixel stage back: tile rows are 16 pixels, two AVX2 vectors, so a Gaussian touching 5 rows "
-        "runs ten short vector iterations with loop and mask overhead; pixels outside a Gaussian's "
-        "ellipse but inside its box rows are evaluated and discarded; the backward divides once per "
-        "evaluation to recover T; per-tile state initialisation, the serial counting sort of the "
-        "binning and the numpy/torch conversions around the kernels are fixed costs that do not "
-        "shrink with the image."
+        f"({M} tile intersections; the rows of each 8-pixel tile half that a screen box touches, of which "
+        f"{in_box / 1e6:.2f} M pixels lie inside the boxes), at about {fwd_flops} and {bwd_flops} flops each. At "
+        f"the ~98 GFLOP/s that two cores sustain in a float32 matrix product that is {bound_ms:.1f} ms; the "
+        f"measured forward+backward is {measured_ms:.1f} ms, {measured_ms / bound_ms:.1f}× the bound. The pixel "
+        f"kernels themselves take {kernels_ms:.1f} ms ({kernels_ms / bound_ms:.1f}× their share of the bound): "
+        "LLVM's tuning for this CPU keeps them to 256-bit vectors, and each evaluation carries loads, stores "
+        "and masks besides its flops. The rest is outside the pixel loops: the projection, "
+        f"{proj_ms:.1f} ms forward and backward, is scalar float64 code, about {per_pair[0]:.0f} ns of a core per Gaussian forward "
+        f"and {per_pair[1]:.0f} ns backward, bound by the latency of its divisions, square roots and logarithm rather than by "
+        f"arithmetic; binning (depth sort and counting sort) and the per-Gaussian gather of the backward, "
+        f"{serial_ms:.1f} ms, run on one thread; and about {stages['glue']:.1f} ms is the call itself (two "
+        "autograd functions, tensor/array conversions, waking the second thread, the benchmark's loss)."
     )
 
 
@@ -311,11 +317,13 @@ def targets(rows: list[dict]) -> list[str]:
 def section(rows: list[dict], notes: list[str], backends: list[str], repeats: int, device: str, loads: tuple) -> str:
     import numba
 
+    from avatarkit.rasterizers.cpu_pool import usable_cores
+
     lines = [
         "## Rasterizer",
         "",
         f"`python benchmarks/bench_rasterizer.py` on {platform.machine()}, {os.cpu_count()} CPU cores, "
-        f"{torch.get_num_threads()} torch threads, {numba.get_num_threads()} numba threads, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} torch threads, {usable_cores()} cpu-backend threads, torch {torch.__version__}, "
         f"numba {numba.__version__}, device {device}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} "
         f"({'set by `import avatarkit`' if STARTING_POLICY is None else 'from the environment'}, before torch loaded). "
         "Scene: `benchmarks/rasterizer_scenes.py` (N Gaussians on a "
@@ -344,12 +352,33 @@ def section(rows: list[dict], notes: list[str], backends: list[str], repeats: in
                 f"{b['fb'][0]:.1f} ({b['fb'][1]:.1f}) | {mem} | {ratio} |"
             )
     lines += [""] + [note if note.startswith("- ") else f"- {note}." for note in notes]
-    if "projection_fb" in rows[0]:
-        share = ", ".join(f"{r['n'] // 1000}k: {r['projection_fb']:.1f} ms" for r in rows)
-        lines += [f"- Shared PyTorch projection alone, forward+backward (part of every backend's figure): {share}."]
     lines += targets(rows)
+    if "stages" in rows[0]:
+        lines += ["", *stage_table(rows)]
     lines += ["", "![scaling](img/rasterizer_scaling.png)", ""]
     return "\n".join(lines) + "\n"
+
+
+STAGES = [("projection_fwd", "projection fwd"), ("binning", "binning"), ("pixel_fwd", "pixels fwd"),
+          ("pixel_bwd", "pixels bwd"), ("gather", "gather"), ("projection_bwd", "projection bwd"),
+          ("glue", "rest"), ("fwd+bwd", "fwd+bwd")]  # fmt: skip
+
+
+def stage_table(rows: list[dict]) -> list[str]:
+    """Where the cpu backend's forward+backward goes, stage by stage (fastest call of each, ms)."""
+    head = "| N | image | " + " | ".join(name for _, name in STAGES) + " |"
+    out = [
+        "Where the cpu backend's time goes (`python benchmarks/bench_rasterizer_profile.py`, same threads; each "
+        "stage timed alone, fastest call in ms; *rest* = the whole call minus the stages: autograd, tensor/array "
+        "conversions, the loss and its backward, waking the worker thread):",
+        "",
+        head,
+        "|" + "---|" * (len(STAGES) + 2),
+    ]
+    for r in rows:
+        st = r["stages"]
+        out.append(f"| {r['n'] // 1000}k | {r['res']}² | " + " | ".join(f"{st[k]:.1f}" for k, _ in STAGES) + " |")
+    return out
 
 
 def write_section(text: str) -> None:
@@ -375,9 +404,8 @@ def other_policy_rows(policy: str, sizes, repeats: int) -> list[dict]:
 def policy_line(policy: str, rows: list[dict]) -> str:
     cells = ", ".join(f"{r['n'] // 1000}k: {r['cpu']['fwd'][0]:.1f} / {r['cpu']['fb'][0]:.1f} ms" for r in rows)
     return (f"- cpu backend with OMP_WAIT_POLICY={policy} instead (forward / forward+backward, fastest call, "
-            f"same command in a child process, run first): {cells}. With sleeping OpenMP workers every PyTorch op "
-            "over 32k elements wakes one, and at 50k-100k Gaussians the projection is hundreds of such ops; with "
-            "spinning workers, other processes on the cores cost more instead.")
+            f"same command in a child process, run first): {cells}. The cpu kernels run on avatarkit's own "
+            "threads, not OpenMP's, so the policy only reaches the few PyTorch ops around them.")
 
 
 def main() -> None:
@@ -400,9 +428,9 @@ def main() -> None:
         args.json.write_text(json.dumps(rows))
     loads = (before, load_average())
     text = section(rows, notes + extra, args.backends, args.repeats, args.device, loads)
-    bound_at = next((r for r in rows if (r["n"], r["res"]) == (10_000, 128) and "cpu" in r), None)
+    bound_at = next((r for r in rows if (r["n"], r["res"]) == (10_000, 128) and "stages" in r), None)
     if bound_at is not None:
-        para = bound_paragraph(avatar_scene(10_000, 128), bound_at["cpu"]["fb"][0], bound_at["projection_fb"])
+        para = bound_paragraph(avatar_scene(10_000, 128), bound_at["cpu"]["fb"][0], bound_at["stages"])
         text = text.rstrip("\n") + "\n\n" + para + "\n"
     print(text)
     for note in notes:

@@ -1,8 +1,9 @@
 """The rasterizer contract, its registry and the ``rasterize`` entry point.
 
 ``rasterize`` mirrors ``gsplat.rasterization`` (v1.5) argument for argument, so code
-written for gsplat switches with one import. Backends share the differentiable
-projection (``projection.py``) and differ only in the rasterize-to-pixels stage.
+written for gsplat switches with one import. The ``torch`` backend composes the
+differentiable projection of ``projection.py`` with its own pixel stage
+(``TwoStageRasterizer``); the ``cpu`` backend runs the same rules in numba kernels.
 """
 
 from __future__ import annotations

@@ -125,7 +125,13 @@ class CpuRasterizer(Rasterizer):
             # Expected depth: accumulated depth over accumulated opacity.
             render = torch.cat([render[..., :-1], render[..., -1:] / alphas.clamp_min(1e-10)], dim=-1)
         proj = Projection(means2d, conics, depths, radii, opac, comps if setup.antialiased else None)
+        if means.device.type != "cpu":
+            bins = TileBins(*(t.to(means.device) for t in astuple_shallow(bins)))
         return render.to(means.dtype), alphas.to(means.dtype), build_meta(proj, bins, width, height, tile_size)
+
+
+def astuple_shallow(bins: TileBins) -> tuple[Tensor, ...]:
+    return bins.tiles_per_gauss, bins.isect_ids, bins.flatten_ids, bins.isect_offsets
 
 
 def color_layout(colors: Tensor, sh_degree: Optional[int], C: int, N: int) -> Tensor:
