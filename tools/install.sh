@@ -10,5 +10,8 @@ stamp=.venv/.avatarkit-installed
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev,anny,sweeps,viewer]" torch==2.13.0
+  # lpips only for its small linear-head weights and as a test reference; its torchvision
+  # dependency does not import beside CPU torch, so it is installed without dependencies.
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "lpips>=0.1.4"
   echo "$want" > "$stamp"
 fi

@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import json
 import math
+import resource
 import signal
 import sys
 import threading
@@ -277,7 +278,7 @@ class Trainer:
                 if self.step % self.settings.log_every == 0 or self.step == total:
                     last = {k: float(np.mean([w[k] for w in window])) for k in stats}
                     last |= {"step": self.step, "n": len(self.avatar.gaussians),
-                             "elapsed_s": time.perf_counter() - start}  # fmt: skip
+                             "elapsed_s": time.perf_counter() - start, "peak_memory_mb": _peak_rss_mb()}  # fmt: skip
                     window.clear()
                     log.write(json.dumps(last) + "\n")
                     log.flush()
@@ -367,6 +368,12 @@ def _stop_requests():
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def _peak_rss_mb() -> float:
+    """The process's peak resident memory so far (Linux reports kilobytes, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
 
 def _resize(img: torch.Tensor, scale: float) -> torch.Tensor:
