@@ -72,7 +72,7 @@ def profile(n: int, res: int, threads: int, repeats: int) -> dict[str, float]:
         pixel_node = pixel_node.next_functions[0][0]
     pctx = pixel_node
     proj_node = meta["means2d"].grad_fn
-    setup, arr = proj_node.setup, proj_node.arrays
+    setup = proj_node.setup
     plan = pctx.plan
     g_color, g_alpha = w_c.numpy(), w_a[..., 0].numpy()
 

@@ -20,7 +20,9 @@ import math
 import numba
 import numpy as np
 
-from avatarkit.rasterizers.cpu_kernels import G_A, G_B, G_C, G_COLOR, G_MX, G_MY, G_O, G_RX, G_RY, JIT, f32_bits, next_item
+from avatarkit.rasterizers.cpu_kernels import (
+    G_A, G_B, G_C, G_COLOR, G_MX, G_MY, G_O, G_RX, G_RY, JIT, f32_bits, next_item,
+)  # fmt: skip
 from avatarkit.rasterizers.projection import ALPHA_MIN, FOV_MARGIN, MAX_EXTENT
 
 #: Gaussians per work item; per-item partial camera gradients keep sums deterministic.
@@ -523,14 +525,15 @@ def project_backward(counter, means, quats, scales, covars, use_covars, opacitie
                 rz = 1.0 / z
                 _, _, u, v, t0, t1 = view_rows(viewmats, Ks, c, x, y, rz, width, height)
                 xx, xy, yy = covariance_2d(t0, t1, shape, use_covars)
-                g_o, g_xx, g_xy, g_yy = conic_opacity_vjp(xx, xy, yy, eps2d, o, antialiased, g_opac[c, n],
-                                                          g_conics[c, n, 0], g_conics[c, n, 1], g_conics[c, n, 2])  # fmt: skip
+                ga, gb, gc = g_conics[c, n, 0], g_conics[c, n, 1], g_conics[c, n, 2]
+                g_o, g_xx, g_xy, g_yy = conic_opacity_vjp(xx, xy, yy, eps2d, o, antialiased, g_opac[c, n], ga, gb, gc)
                 g_t0, g_t1, d_shape = covariance_2d_vjp(t0, t1, shape, use_covars, g_xx, g_xy, g_yy)
                 ux, uy, uz, norm, inv_norm = 0.0, 0.0, 1.0, 1.0, 1.0
                 if sh_degree >= 0:
                     ux, uy, uz, norm, inv_norm = view_direction(means, campos, c, px, py, pz)
-                g_dir, g_z = features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c,
-                                          c if per_camera else 0, n, ux, uy, uz, norm, inv_norm, depth_channel)  # fmt: skip
+                cc = c if per_camera else 0
+                g_dir, g_z = features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c, cc, n, ux, uy,
+                                          uz, norm, inv_norm, depth_channel)  # fmt: skip
                 d_p, d_view = camera_vjp(viewmats, Ks, c, width, height, px, py, pz, x, y, rz, u, v, g_t0, g_t1,
                                          g_means2d[c, n, 0], g_means2d[c, n, 1], g_depths[c, n] + g_z)  # fmt: skip
                 gp = (gp[0] + d_p[0] + g_dir[0], gp[1] + d_p[1] + g_dir[1], gp[2] + d_p[2] + g_dir[2])

@@ -53,7 +53,7 @@ def compare(scene, names, atol, rtol, dtype=torch.float32, **kwargs):
         base.update(covars=scene["covars"].to(dtype), quats=None, scales=None)
     results = []
     for fn in (kernel_projection, torch_projection):
-        inputs = {k: (v.detach().clone().requires_grad_(k in names) if v is not None else None) for k, v in base.items()}
+        inputs = {k: None if v is None else v.detach().clone().requires_grad_(k in names) for k, v in base.items()}
         *outs, radii = fn(scene, inputs, **kwargs)
         results.append((outs, radii, inputs))
     (got, radii, got_in), (want, want_radii, want_in) = results
@@ -66,7 +66,8 @@ def compare(scene, names, atol, rtol, dtype=torch.float32, **kwargs):
         total = 0
         for o, ref in zip(outs, want):
             torch.testing.assert_close(o[seen].detach(), ref[seen].detach(), atol=atol, rtol=rtol)
-            total = total + (o * torch.randn(o.shape, generator=g, dtype=dtype) * seen.view(*seen.shape, *[1] * (o.dim() - 2))).sum()
+            mask = seen.view(*seen.shape, *[1] * (o.dim() - 2))
+            total = total + (o * torch.randn(o.shape, generator=g, dtype=dtype) * mask).sum()
         g.manual_seed(0)
         losses.append(total)
     for loss, inputs in zip(losses, (got_in, want_in)):
@@ -97,7 +98,8 @@ def test_projection_matches_torch_in_float32():
 @pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
 def test_projection_spherical_harmonics_match_torch(sh_degree):
     scene = scene_for_projection(seed=2)
-    scene["colors"] = 0.4 * torch.randn(300, 16, 3, generator=torch.Generator().manual_seed(sh_degree), dtype=torch.float64)
+    g = torch.Generator().manual_seed(sh_degree)
+    scene["colors"] = 0.4 * torch.randn(300, 16, 3, generator=g, dtype=torch.float64)
     compare(scene, ["means", "colors", "viewmats"], atol=1e-9, rtol=1e-9, dtype=torch.float64, sh_degree=sh_degree)
 
 
