@@ -409,6 +409,22 @@ def policy_line(policy: str, rows: list[dict]) -> str:
             "threads, not OpenMP's, so the policy only reaches the few PyTorch ops around them.")
 
 
+#: The default demo's training step before the cpu backend's projection moved into numba
+#: (commit da16a29, same command, cpu backend, OMP_WAIT_POLICY=PASSIVE, load average 0.8).
+TRAIN_STEP_BEFORE_MS = 63.3
+
+
+def train_step_line(steps: int) -> str:
+    """The default demo's training step with the cpu backend, timed in a child process."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_train_step.py"), "--steps", str(steps), "--backends", "cpu"]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    row = next(line for line in out.splitlines() if line.startswith("| cpu |"))
+    ms = float(row.split("|")[2])
+    return (f"- Default demo training step (`python benchmarks/bench_train_step.py --steps {steps} --backends cpu`, "
+            f"GaussianAvatars on the synthetic head, in a child process): {ms:.1f} ms per step, against "
+            f"{TRAIN_STEP_BEFORE_MS} ms at commit da16a29 before the projection moved into the cpu kernels.")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backends", nargs="+", default=["cpu", "torch", "naive"])
@@ -418,6 +434,7 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true", help="print only, leave docs alone")
     parser.add_argument("--json", type=Path, help="also dump the measured rows here")
     parser.add_argument("--compare-policy", default="ACTIVE", help="OpenMP wait policy of the cpu rerun ('' to skip)")
+    parser.add_argument("--train-steps", type=int, default=100, help="time the demo's training step too (0: skip)")
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     before = load_average()
@@ -425,6 +442,8 @@ def main() -> None:
     if not args.no_write and args.compare_policy and "cpu" in args.backends:
         extra = [policy_line(args.compare_policy, other_policy_rows(args.compare_policy, sizes, args.repeats))]
     rows, notes = run(args.backends, sizes, args.repeats, args.device)
+    if args.train_steps and args.device == "cpu" and "cpu" in args.backends and not args.no_write:
+        extra.append(train_step_line(args.train_steps))
     if args.json:
         args.json.write_text(json.dumps(rows))
     loads = (before, load_average())
