@@ -378,7 +378,7 @@ class PixelStage(torch.autograd.Function):
         grads = (np.empty((G, 2), pack.dtype), np.empty((G, 3), pack.dtype), np.empty((G, D), pack.dtype),
                  np.empty(G, pack.dtype))  # fmt: skip
         K.gather_grads(buf, plan.flat_ids, grads[0], grads[1], grads[3], grads[2])
-        g_bg = np.einsum("chwd,chw->cd", g_color, T)  # [C, D]
+        g_bg = np.einsum("chwd,chw->cd", g_color, T) if ctx.needs_input_grad[4] else np.zeros_like(ctx.bg)  # [C, D]
         out = [torch.from_numpy(g).reshape(shape).to(device=device, dtype=dtype)
                for g, (shape, device, dtype) in zip((*grads, g_bg), ctx.shapes)]  # fmt: skip
         return (*out, None)

@@ -1,9 +1,13 @@
 """numba kernels of the ``cpu`` backend: tile binning, forward and backward compositing.
 
 Every kernel is generic over float32 and float64 (the latter for gradient checks).
-Per-tile pixel state lives in one flat array of fields × tile pixels; the pixel loops
-are written branch-free over whole tile rows so that LLVM vectorises them, and the
+Per-tile pixel state lives in one flat array of fields × tile pixels, a tile stored as
+two 8-column halves (``HALF``); the pixel loops run branch-free over the rows of the
+halves a Gaussian's screen box touches, so that LLVM vectorises them, and the
 exponential is a polynomial (``exp_neg``) because libm's ``exp`` does not vectorise.
+One pass per Gaussian composites up to 4 channels (``blend_rows``, ``backward_rows``);
+more channels take separate passes. The packed row of the Gaussian a few places ahead
+in the tile's list is prefetched, since rows are read in depth order, i.e. at random.
 Workers pull tiles, heaviest first, from a shared atomic counter (``next_item``); the
 threads that run them are ``cpu_pool``'s, not numba's (OpenMP) thread pool.
 """
