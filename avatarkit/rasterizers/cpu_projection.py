@@ -350,7 +350,7 @@ def write_tiles(rects, keys, g, mx, my, rx, ry, z, tile_size, tile_width, tile_h
 
 
 @numba.njit(inline="always", **JIT)
-def view_direction(means, campos, c, px, py, pz):
+def view_direction(campos, c, px, py, pz):
     """Unit direction from camera ``c`` to a Gaussian, its length and 1 / max(length, 1e-12)."""
     dx, dy, dz = px - campos[c, 0], py - campos[c, 1], pz - campos[c, 2]
     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -359,66 +359,96 @@ def view_direction(means, campos, c, px, py, pz):
 
 
 @numba.njit(inline="always", **JIT)
-def write_features(feats, colors, sh, sh_degree, basis, c, cc, n, ux, uy, uz, z, depth_channel):
-    """Features of pair (c, n): colours as given, or max(SH · coefficients + 0.5, 0); depth last."""
+def sh_colour(sh, sh_degree, basis, cc, n, d):
+    """SH · coefficients + 0.5 of channel ``d`` (before the clamp at 0), ``basis`` filled already."""
+    rgb = 0.5
+    for b in range((sh_degree + 1) ** 2):
+        rgb += basis[b] * sh[cc, n, b, d]
+    return rgb
+
+
+@numba.njit(**JIT)
+def write_features(item, means, colors, sh, sh_degree, campos, depths, feats, pack, depth_channel, basis):
+    """Features of the chunk's pairs into ``feats`` and the pack: colours as given, or
+    max(SH · coefficients + 0.5, 0) along the view ray; camera depth last with ``depth_channel``.
+
+    A pass of its own, so that the geometry loop carries no SH code when there is no SH.
+    """
+    C, N = depths.shape
     D = feats.shape[2]
     n_color = D - 1 if depth_channel else D
-    if sh_degree >= 0 and n_color > 0:
-        sh_basis(sh_degree, ux, uy, uz, basis)
-        for d in range(3):
-            rgb = 0.5
-            for b in range((sh_degree + 1) ** 2):
-                rgb += basis[b] * sh[cc, n, b, d]
-            feats[c, n, d] = max(rgb, 0.0)
-    else:
-        for d in range(n_color):
-            feats[c, n, d] = colors[cc, n, d]
-    if depth_channel:
-        feats[c, n, D - 1] = z
+    per_camera = colors.shape[0] > 1 or sh.shape[0] > 1
+    for n in range(item * CHUNK, min((item + 1) * CHUNK, N)):
+        for c in range(C):
+            cc = c if per_camera else 0
+            if sh_degree >= 0 and n_color > 0:
+                px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
+                ux, uy, uz, _, _ = view_direction(campos, c, px, py, pz)
+                sh_basis(sh_degree, ux, uy, uz, basis)
+                for d in range(3):
+                    feats[c, n, d] = max(sh_colour(sh, sh_degree, basis, cc, n, d), 0.0)
+            else:
+                for d in range(n_color):
+                    feats[c, n, d] = colors[cc, n, d]
+            if depth_channel:
+                feats[c, n, D - 1] = depths[c, n]
+            for d in range(D):
+                pack[c * N + n, G_COLOR + d] = feats[c, n, d]
 
 
-@numba.njit(inline="always", **JIT)
-def features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c, cc, n, ux, uy, uz, norm, inv_norm,
-                 depth_channel):  # fmt: skip
-    """Reverse of ``write_features``: adds to ``g_colors`` / ``g_sh``.
+@numba.njit(**JIT)
+def features_vjp(item, means, sh, sh_degree, campos, radii, g_feats, g_means, g_colors, g_sh, g_campos, basis,
+                 g_basis, depth_channel):  # fmt: skip
+    """Reverse of ``write_features`` over the chunk's visible pairs.
 
-    Returns:
-        d L / d view direction (before normalisation, 3) and d L / d depth.
+    Adds to ``g_colors`` / ``g_sh`` and, through the SH view directions, sets ``g_means``
+    of the chunk (the geometry pass adds its part after) and subtracts from ``g_campos``.
     """
+    C, N = radii.shape[0], radii.shape[1]
     D = g_feats.shape[2]
     n_color = D - 1 if depth_channel else D
-    g_depth = np.float64(g_feats[c, n, D - 1]) if depth_channel else 0.0
-    if not (sh_degree >= 0 and n_color > 0):
-        for d in range(n_color):
-            g_colors[cc, n, d] += g_feats[c, n, d]
-        return (0.0, 0.0, 0.0), g_depth
-    sh_basis(sh_degree, ux, uy, uz, basis)
+    per_camera = g_colors.shape[0] > 1 or g_sh.shape[0] > 1
+    use_sh = sh_degree >= 0 and n_color > 0
     K = (sh_degree + 1) ** 2
-    g_basis[:K] = 0.0
-    for d in range(3):
-        rgb = 0.5
-        for b in range(K):
-            rgb += basis[b] * sh[cc, n, b, d]
-        if rgb >= 0.0:  # clamp_min passes the gradient at and above 0
-            g_rgb = np.float64(g_feats[c, n, d])
-            for b in range(K):
-                g_sh[cc, n, b, d] += basis[b] * g_rgb
-                g_basis[b] += sh[cc, n, b, d] * g_rgb
-    gux, guy, guz = sh_basis_vjp(sh_degree, ux, uy, uz, g_basis)
-    if norm >= 1e-12:  # d (d / |d|) = (I - u uᵀ) / |d|
-        dot = ux * gux + uy * guy + uz * guz
-        return ((gux - ux * dot) * inv_norm, (guy - uy * dot) * inv_norm, (guz - uz * dot) * inv_norm), g_depth
-    return (gux * inv_norm, guy * inv_norm, guz * inv_norm), g_depth
+    for n in range(item * CHUNK, min((item + 1) * CHUNK, N)):
+        gx, gy, gz = 0.0, 0.0, 0.0
+        for c in range(C):
+            if radii[c, n, 0] <= 0 and radii[c, n, 1] <= 0:
+                continue
+            cc = c if per_camera else 0
+            if not use_sh:
+                for d in range(n_color):
+                    g_colors[cc, n, d] += g_feats[c, n, d]
+                continue
+            px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
+            ux, uy, uz, norm, inv_norm = view_direction(campos, c, px, py, pz)
+            sh_basis(sh_degree, ux, uy, uz, basis)
+            g_basis[:K] = 0.0
+            for d in range(3):
+                if sh_colour(sh, sh_degree, basis, cc, n, d) >= 0.0:  # clamp_min passes the gradient at 0
+                    g_rgb = np.float64(g_feats[c, n, d])
+                    for b in range(K):
+                        g_sh[cc, n, b, d] += basis[b] * g_rgb
+                        g_basis[b] += sh[cc, n, b, d] * g_rgb
+            gux, guy, guz = sh_basis_vjp(sh_degree, ux, uy, uz, g_basis)
+            if norm >= 1e-12:  # d (d / |d|) = (I - u uᵀ) / |d|
+                dot = ux * gux + uy * guy + uz * guz
+                gdx, gdy, gdz = (gux - ux * dot) * inv_norm, (guy - uy * dot) * inv_norm, (guz - uz * dot) * inv_norm
+            else:
+                gdx, gdy, gdz = gux * inv_norm, guy * inv_norm, guz * inv_norm
+            gx, gy, gz = gx + gdx, gy + gdy, gz + gdz
+            g_campos[c, 0] -= gdx
+            g_campos[c, 1] -= gdy
+            g_campos[c, 2] -= gdz
+        g_means[n, 0], g_means[n, 1], g_means[n, 2] = gx, gy, gz
 
 
 @numba.njit(inline="always", **JIT)
-def write_pack(pack, g, means2d, conics, opac, feats, c, n, rx, ry):
-    """Row ``g`` of the pixel kernels' table: centre, conic, opacity, box half extents, features."""
-    pack[g, G_MX], pack[g, G_MY] = means2d[c, n, 0], means2d[c, n, 1]
-    pack[g, G_A], pack[g, G_B], pack[g, G_C] = conics[c, n, 0], conics[c, n, 1], conics[c, n, 2]
-    pack[g, G_O], pack[g, G_RX], pack[g, G_RY] = opac[c, n], rx, ry
-    for d in range(feats.shape[2]):
-        pack[g, G_COLOR + d] = feats[c, n, d]
+def write_pack(pack, g, mx, my, a, b, c, o, rx, ry):
+    """Geometry columns of row ``g`` of the pixel kernels' table (``write_features`` adds the features)."""
+    pack[g, G_MX], pack[g, G_MY] = mx, my
+    pack[g, G_A], pack[g, G_B], pack[g, G_C] = a, b, c
+    pack[g, G_O], pack[g, G_RX], pack[g, G_RY] = o, rx, ry
 
 
 # ---------------------------------------------------------------------------- forward
@@ -451,7 +481,6 @@ def project_forward(counter, means, quats, scales, covars, use_covars, opacities
     """
     C, N = depths.shape
     n_items = (N + CHUNK - 1) // CHUNK
-    per_camera = colors.shape[0] > 1 or sh.shape[0] > 1
     basis = np.empty(16)
     while True:
         item = next_item(counter, n_items)
@@ -476,12 +505,9 @@ def project_forward(counter, means, quats, scales, covars, use_covars, opacities
                 rx, ry = screen_box(smx, smy, xxe, yye, o, in_depth and det_ok, width, height)
                 radii[c, n, 0], radii[c, n, 1] = rx, ry
                 write_tiles(rects, keys, c * N + n, smx, smy, rx, ry, z, tile_size, tile_width, tile_height)
-                ux, uy, uz = 0.0, 0.0, 1.0
-                if sh_degree >= 0:
-                    ux, uy, uz, _, _ = view_direction(means, campos, c, px, py, pz)
-                write_features(feats, colors, sh, sh_degree, basis, c, c if per_camera else 0, n, ux, uy, uz, z,
-                               depth_channel)  # fmt: skip
-                write_pack(pack, c * N + n, means2d, conics, opac, feats, c, n, rx, ry)
+                write_pack(pack, c * N + n, means2d[c, n, 0], means2d[c, n, 1], conics[c, n, 0], conics[c, n, 1],
+                           conics[c, n, 2], opac[c, n], rx, ry)  # fmt: skip
+        write_features(item, means, colors, sh, sh_degree, campos, depths, feats, pack, depth_channel, basis)
 
 
 # ---------------------------------------------------------------------------- backward
@@ -502,8 +528,8 @@ def project_backward(counter, means, quats, scales, covars, use_covars, opacitie
     ``g_covars`` is written only with ``use_covars``, ``g_quats`` and ``g_scales`` only without.
     """
     C, N = g_depths.shape
+    D = g_feats.shape[2]
     n_items = (N + CHUNK - 1) // CHUNK
-    per_camera = colors.shape[0] > 1 or sh.shape[0] > 1
     basis, g_basis = np.empty(16), np.empty(16)
     while True:
         item = next_item(counter, n_items)
@@ -511,11 +537,13 @@ def project_backward(counter, means, quats, scales, covars, use_covars, opacitie
             break
         g_view_parts[item] = 0.0
         g_campos_parts[item] = 0.0
+        features_vjp(item, means, sh, sh_degree, campos, radii, g_feats, g_means, g_colors, g_sh, g_campos_parts[item],
+                     basis, g_basis, depth_channel)  # fmt: skip
         for n in range(item * CHUNK, min((item + 1) * CHUNK, N)):
             px, py, pz = np.float64(means[n, 0]), np.float64(means[n, 1]), np.float64(means[n, 2])
             shape, R = gaussian_shape(quats, scales, covars, use_covars, n)
             o = np.float64(opacities[n])
-            gp = (0.0, 0.0, 0.0)
+            gp = (np.float64(g_means[n, 0]), np.float64(g_means[n, 1]), np.float64(g_means[n, 2]))  # the SH part
             g_shape = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             g_opacity = 0.0
             for c in range(C):
@@ -528,21 +556,15 @@ def project_backward(counter, means, quats, scales, covars, use_covars, opacitie
                 ga, gb, gc = g_conics[c, n, 0], g_conics[c, n, 1], g_conics[c, n, 2]
                 g_o, g_xx, g_xy, g_yy = conic_opacity_vjp(xx, xy, yy, eps2d, o, antialiased, g_opac[c, n], ga, gb, gc)
                 g_t0, g_t1, d_shape = covariance_2d_vjp(t0, t1, shape, use_covars, g_xx, g_xy, g_yy)
-                ux, uy, uz, norm, inv_norm = 0.0, 0.0, 1.0, 1.0, 1.0
-                if sh_degree >= 0:
-                    ux, uy, uz, norm, inv_norm = view_direction(means, campos, c, px, py, pz)
-                cc = c if per_camera else 0
-                g_dir, g_z = features_vjp(g_feats, g_colors, sh, g_sh, sh_degree, basis, g_basis, c, cc, n, ux, uy,
-                                          uz, norm, inv_norm, depth_channel)  # fmt: skip
+                g_z = g_depths[c, n] + (g_feats[c, n, D - 1] if depth_channel else 0.0)
                 d_p, d_view = camera_vjp(viewmats, Ks, c, width, height, px, py, pz, x, y, rz, u, v, g_t0, g_t1,
-                                         g_means2d[c, n, 0], g_means2d[c, n, 1], g_depths[c, n] + g_z)  # fmt: skip
-                gp = (gp[0] + d_p[0] + g_dir[0], gp[1] + d_p[1] + g_dir[1], gp[2] + d_p[2] + g_dir[2])
+                                         g_means2d[c, n, 0], g_means2d[c, n, 1], g_z)  # fmt: skip
+                gp = (gp[0] + d_p[0], gp[1] + d_p[1], gp[2] + d_p[2])
                 g_shape = add9(g_shape, d_shape)
                 g_opacity += g_o
                 for i in range(3):
                     for j in range(4):
                         g_view_parts[item, c, i, j] += d_view[4 * i + j]
-                    g_campos_parts[item, c, i] -= g_dir[i]
             g_means[n, 0], g_means[n, 1], g_means[n, 2] = gp
             g_opacities[n] = g_opacity
             write_shape_grads(quats, scales, g_quats, g_scales, g_covars, use_covars, n, R, g_shape)
