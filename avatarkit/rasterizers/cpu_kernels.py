@@ -359,16 +359,17 @@ def accumulate_rows(st, p0, p1, d, col):
 
 
 @numba.njit(inline="always", **JIT)
-def blend_gaussian(st, p0, p1, pack, g, D, rank):
-    """``blend_rows`` of Gaussian ``g`` with its colours, for any number of channels ``D``."""
+def blend_gaussian(st, p0, p1, pack, g, D, rank, nc):
+    """``blend_rows`` of Gaussian ``g`` with its ``D`` colours; ``nc`` (a literal) is ``D``
+    where a fused pass exists (1, 3, 4), else 0."""
     mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
     k = G_COLOR
-    if D == 3:
+    if nc == 3:
         return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 3, pack[g, k], pack[g, k + 1], pack[g, k + 2], 0.0)
-    if D == 4:
+    if nc == 4:
         return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 4, pack[g, k], pack[g, k + 1], pack[g, k + 2],
                           pack[g, k + 3])  # fmt: skip
-    if D == 1:
+    if nc == 1:
         return blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 1, pack[g, k], 0.0, 0.0, 0.0)
     n = blend_rows(st, p0, p1, mx, my, a, b, c, o, rank, 0, 0.0, 0.0, 0.0, 0.0)
     for d in range(D):
@@ -376,17 +377,11 @@ def blend_gaussian(st, p0, p1, pack, g, D, rank):
     return n
 
 
-@numba.njit(**JIT)
-def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
-                 out_color, out_T, out_last):  # fmt: skip
-    """Composites one tile front to back and writes its pixels; returns its deepest blended rank."""
-    P, D = tile_pixel_count(tile_size), bg.shape[1]
-    per_image, per_half = tile_width * tile_height, tile_size * HALF
-    cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
-    x0, y0 = tx * tile_size, ty * tile_size
-    n_done = init_forward_state(st, x0, y0, tile_size, width, height, D)
-    start = offsets[t]
-    end = offsets[t + 1]
+@numba.njit(inline="always", **JIT)
+def forward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, n_done, P, D, nc):
+    """Tile ``t``'s list front to back until every pixel stopped (``nc`` as in ``blend_gaussian``)."""
+    per_half = tile_size * HALF
+    start, end = offsets[t], offsets[t + 1]
     for j in range(start, end):
         if n_done == P:
             break
@@ -397,7 +392,27 @@ def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, t
         h0, h1 = half_span(pack[g, G_MX], pack[g, G_RX], x0, tile_size, width)
         for h in range(h0, h1 if r0 < r1 else h0):
             p0, p1 = h * per_half + r0 * HALF, h * per_half + r1 * HALF
-            n_done += blend_gaussian(st, p0, p1, pack, g, D, like(st, j - start + 1))
+            n_done += blend_gaussian(st, p0, p1, pack, g, D, like(st, j - start + 1), nc)
+
+
+@numba.njit(**JIT)
+def forward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, tile_width, tile_height,
+                 out_color, out_T, out_last):  # fmt: skip
+    """Composites one tile front to back and writes its pixels; returns its deepest blended rank."""
+    P, D = tile_pixel_count(tile_size), bg.shape[1]
+    per_image = tile_width * tile_height
+    cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
+    x0, y0 = tx * tile_size, ty * tile_size
+    n_done = init_forward_state(st, x0, y0, tile_size, width, height, D)
+    # One copy of the walk per fused channel count, so that no branch on D sits in it.
+    if D == 3:
+        forward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, n_done, P, D, 3)
+    elif D == 4:
+        forward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, n_done, P, D, 4)
+    elif D == 1:
+        forward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, n_done, P, D, 1)
+    else:
+        forward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, n_done, P, D, 0)
     deepest = 0
     for p in range(P):
         (x, y, in_tile), q = pixel_xy(p, x0, y0, tile_size), np.uint64(p)
@@ -604,12 +619,26 @@ def backward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, 
                   g_color, g_alpha, out_T, out_last, buf):  # fmt: skip
     """Walks one tile back to front, writing each intersection's gradient row into ``buf``."""
     D = bg.shape[1]
-    per_image, per_half = tile_width * tile_height, tile_size * HALF
+    per_image = tile_width * tile_height
     cam, ty, tx = t // per_image, (t % per_image) // tile_width, t % tile_width
     x0, y0 = tx * tile_size, ty * tile_size
     deepest = init_backward_state(st, cam, x0, y0, tile_size, width, height, bg, g_color, g_alpha, out_T, out_last)
+    buf[offsets[t] : offsets[t + 1], :] = 0
+    if D == 3:
+        backward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, deepest, buf, D, 3)
+    elif D == 4:
+        backward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, deepest, buf, D, 4)
+    elif D == 1:
+        backward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, deepest, buf, D, 1)
+    else:
+        backward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, deepest, buf, D, 0)
+
+
+@numba.njit(inline="always", **JIT)
+def backward_walk(t, st, pack, offsets, flat_ids, x0, y0, tile_size, width, height, deepest, buf, D, nc):
+    """Tile ``t``'s list back to front from its deepest blended rank (``nc`` as in ``blend_gaussian``)."""
+    per_half = tile_size * HALF
     start = offsets[t]
-    buf[start : offsets[t + 1], :] = 0
     for j in range(start + deepest - 1, start - 1, -1):
         if j - PREFETCH >= start:
             _prefetch_row(pack, flat_ids[j - PREFETCH])
@@ -618,19 +647,20 @@ def backward_tile(t, st, pack, offsets, flat_ids, bg, width, height, tile_size, 
         h0, h1 = half_span(pack[g, G_MX], pack[g, G_RX], x0, tile_size, width)
         for h in range(h0, h1 if r0 < r1 else h0):
             p0, p1 = h * per_half + r0 * HALF, h * per_half + r1 * HALF
-            unblend_gaussian(st, p0, p1, pack, g, D, like(st, j - start), buf, j)
+            unblend_gaussian(st, p0, p1, pack, g, D, like(st, j - start), buf, j, nc)
 
 
 @numba.njit(inline="always", **JIT)
-def unblend_gaussian(st, p0, p1, pack, g, D, rank, buf, j):
-    """Adds Gaussian ``g``'s gradients over pixels [p0, p1) to intersection row ``buf[j]``, any ``D``."""
+def unblend_gaussian(st, p0, p1, pack, g, D, rank, buf, j, nc):
+    """Adds Gaussian ``g``'s gradients over pixels [p0, p1) to intersection row ``buf[j]``
+    (``nc`` as in ``blend_gaussian``)."""
     mx, my, a, b, c, o = pack[g, G_MX], pack[g, G_MY], pack[g, G_A], pack[g, G_B], pack[g, G_C], pack[g, G_O]
     k = G_COLOR
-    if D == 3 or D == 4 or D == 1:
-        if D == 3:
+    if nc > 0:
+        if nc == 3:
             sums = backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, 3, pack[g, k], pack[g, k + 1],
                                  pack[g, k + 2], 0.0)  # fmt: skip
-        elif D == 4:
+        elif nc == 4:
             sums = backward_rows(st, p0, p1, mx, my, a, b, c, o, rank, 4, pack[g, k], pack[g, k + 1],
                                  pack[g, k + 2], pack[g, k + 3])  # fmt: skip
         else:
