@@ -2,10 +2,12 @@
 
 import os
 
-# Spinning OpenMP workers turn every small torch op into milliseconds of waiting as soon as
-# another process (or numba's own threads) competes for the cores: an SSIM step measured
-# 8 ms with sleeping workers and 250-350 ms with spinning ones on a busy 2-core machine.
-# It only takes effect when torch has not been imported yet; users can still override it.
+# PyTorch's OpenMP workers spin after every parallel op by default. When other processes
+# share the cores, the spinning takes the cores the main thread needs: the demo's training
+# step measured 372 ms with libgomp's default waiting against 60 ms with sleeping workers
+# on a busy 2-core machine (benchmarks/bench_rasterizer.py, docs/benchmarks.md). The cpu
+# rasterizer runs on its own threads and does not depend on this setting. It only takes
+# effect when torch has not been imported yet; users can still override it.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"

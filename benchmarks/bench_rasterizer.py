@@ -409,20 +409,48 @@ def policy_line(policy: str, rows: list[dict]) -> str:
             "threads, not OpenMP's, so the policy only reaches the few PyTorch ops around them.")
 
 
+THREADS_NOTE = (
+    "- Threads: the cpu backend's kernels are plain `nogil` numba functions that "
+    "`avatarkit/rasterizers/cpu_pool.py` runs on the calling thread and one pool thread per further core; the "
+    "copies take work items (tiles heaviest first, chunks of Gaussians) from a shared atomic counter. Unlike "
+    "numba's OpenMP layer this loads no second OpenMP runtime beside PyTorch's, whose spinning workers fought "
+    "numba's over the two cores, and ends in no barrier that waits for a worker the system has not scheduled yet; "
+    "unlike its workqueue layer it can be entered from several Python threads at once "
+    "(`tests/rasterizers/test_rasterizer_cpu_kernels.py`). Results do not depend on the number of threads."
+)
+
 #: The default demo's training step before the cpu backend's projection moved into numba
 #: (commit da16a29, same command, cpu backend, OMP_WAIT_POLICY=PASSIVE, load average 0.8).
 TRAIN_STEP_BEFORE_MS = 63.3
 
 
-def train_step_line(steps: int) -> str:
-    """The default demo's training step with the cpu backend, timed in a child process."""
+def train_step_ms(steps: int, policy: str | None) -> float:
+    """The default demo's training step with the cpu backend, in a child process.
+
+    Args:
+        steps: timed steps.
+        policy: OMP_WAIT_POLICY for the child; None keeps avatarkit's default, "" gives
+            libgomp its own default (spin a while, then sleep; libgomp warns about the value).
+    """
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_train_step.py"), "--steps", str(steps), "--backends", "cpu"]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    env = dict(os.environ)
+    env.pop("OMP_WAIT_POLICY", None)
+    if policy is not None:
+        env["OMP_WAIT_POLICY"] = policy
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
     row = next(line for line in out.splitlines() if line.startswith("| cpu |"))
-    ms = float(row.split("|")[2])
+    return float(row.split("|")[2])
+
+
+def train_step_line(steps: int) -> str:
+    """The demo's training step now, before the rework, and with OpenMP's own waiting."""
+    passive, spinning = train_step_ms(steps, None), train_step_ms(steps, "")
     return (f"- Default demo training step (`python benchmarks/bench_train_step.py --steps {steps} --backends cpu`, "
-            f"GaussianAvatars on the synthetic head, in a child process): {ms:.1f} ms per step, against "
-            f"{TRAIN_STEP_BEFORE_MS} ms at commit da16a29 before the projection moved into the cpu kernels.")
+            f"GaussianAvatars on the synthetic head, in a child process): {passive:.1f} ms per step, against "
+            f"{TRAIN_STEP_BEFORE_MS} ms at commit da16a29 before the projection moved into the cpu kernels. "
+            f"With libgomp's default waiting instead of the PASSIVE that `import avatarkit` sets "
+            f"(`OMP_WAIT_POLICY=`, same command): {spinning:.1f} ms per step — PyTorch's OpenMP workers spin "
+            "after every op and take the cores that the main thread and the other processes need.")
 
 
 def main() -> None:
@@ -442,6 +470,8 @@ def main() -> None:
     if not args.no_write and args.compare_policy and "cpu" in args.backends:
         extra = [policy_line(args.compare_policy, other_policy_rows(args.compare_policy, sizes, args.repeats))]
     rows, notes = run(args.backends, sizes, args.repeats, args.device)
+    if "cpu" in args.backends and args.device == "cpu":
+        extra.append(THREADS_NOTE)
     if args.train_steps and args.device == "cpu" and "cpu" in args.backends and not args.no_write:
         extra.append(train_step_line(args.train_steps))
     if args.json:
