@@ -10,6 +10,8 @@ A_parent⁻¹·A_j. Each starts as (or within 1e-3 of) the identity.
   after the root's transform; their skinning weights are extra channels of the weight source.
 * :class:`GaussianResidual`: per-Gaussian residuals of position, rotation, log-scale and
   opacity logit from the pose and the canonical position.
+* :class:`FloaterRotation`: the seed essay's floaters, a per-Gaussian extra rotation from
+  the pose and the Gaussian's own local coordinates.
 """
 
 from __future__ import annotations
@@ -123,3 +125,23 @@ class GaussianResidual(nn.Module):
         h = torch.relu(self.pose_in(pose)[None] + self.point_in(positional_encoding(x.detach(), self.freqs)))
         out = self.head(h).to(x.dtype)  # [N, 10]
         return out[:, :3], rodrigues(out[:, 3:6]), out[:, 6:9], out[:, 9]
+
+
+class FloaterRotation(nn.Module):
+    """Per-Gaussian axis-angle from the pose code and local coordinates, zero at initialisation.
+
+    Args:
+        joints: J of the body model.
+        width: hidden width.
+    """
+
+    def __init__(self, joints: int, width: int = 32):
+        super().__init__()
+        self.pose_in = nn.Linear(9 * (joints - 1), width)
+        self.point_in = nn.Linear(3 + 6 * 4, width, bias=False)
+        self.head = zero_last(mlp([width, width, 3]))
+
+    def forward(self, local: Tensor, pose: Tensor) -> Tensor:
+        """Rotations for local coordinates [N, 3] under pose code [9(J-1)]. → [N, 3, 3]"""
+        h = torch.relu(self.pose_in(pose)[None] + self.point_in(positional_encoding(local.detach(), 4)))
+        return rodrigues(self.head(h).to(local.dtype))

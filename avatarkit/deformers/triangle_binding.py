@@ -10,6 +10,7 @@ from torch import Tensor
 
 from avatarkit import memory
 from avatarkit.deformers.base import DEFORMERS, Deformer
+from avatarkit.deformers.pose_networks import FloaterRotation, pose_features
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
@@ -41,13 +42,33 @@ def face_frames(verts: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 @DEFORMERS.register("triangle_binding")
 class TriangleBinding(Deformer):
-    """μ_w = k·R·μ + T, r_w = q(R) ⊗ r, s_w = k·exp(s), with μ, r, s local to face ``binding``."""
+    """μ_w = k·R·μ + T, r_w = q(R) ⊗ r, s_w = k·exp(s), with μ, r, s local to face ``binding``.
+
+    Two parameterisations of the stored mean: ``offset`` (the official code's free offset
+    from the centroid in units of k) and ``barycentric`` ((u, v, h): the point
+    v0 + u·(v1−v0) + v·(v2−v0) on the face, lifted h·k along its normal, as SplattingAvatar
+    places Gaussians). With ``floater_threshold`` > 0, Gaussians whose height |h| above
+    their face exceeds it (lashes, brows, hair standing off the surface) are floaters:
+    they stay anchored to the face point below them but turn about it by an extra rotation
+    from a small pose-conditioned MLP, zero at initialisation.
+    """
 
     @dataclass(frozen=True)
     class Config:
         gaussians_per_face: int = 1
         init_opacity: float = 0.1
         init_scale: float = 1.0  # in units of the face scale k
+        parameterisation: str = "offset"  # offset | barycentric
+        floater_threshold: float = 0.0  # |h| in units of k; 0: no floaters
+        floater_width: int = 32
+
+    learning_rates = {"floaters": 1e-4}
+
+    def __init__(self, cfg, body):
+        super().__init__(cfg, body)
+        if cfg.parameterisation not in ("offset", "barycentric"):
+            raise AvatarkitError(f"deformer.parameterisation must be 'offset' or 'barycentric', got {cfg.parameterisation!r}")
+        self.floaters = FloaterRotation(body.num_joints, cfg.floater_width) if cfg.floater_threshold > 0 else None
 
     def initial(self, rest, sh_degree: int):
         F = self.body.faces.shape[0]
@@ -57,8 +78,9 @@ class TriangleBinding(Deformer):
         memory.require(memory.gaussian_state_bytes(n, sh_degree), f"{n} Gaussians ({F} faces)", "deformer.gaussians_per_face")
         g = torch.Generator().manual_seed(0)
         dtype = rest.vertices.dtype
+        start = [1 / 3, 1 / 3, 0.0] if self.cfg.parameterisation == "barycentric" else [0.0, 0.0, 0.0]  # centroid
         params = {
-            "means": torch.zeros(n, 3, dtype=dtype),
+            "means": torch.tensor(start, dtype=dtype).repeat(n, 1),
             "quats": torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(n, 1),
             "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype),
             "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype)),
@@ -73,11 +95,28 @@ class TriangleBinding(Deformer):
         return self.body.faces[gaussians["binding"], 0]
 
     def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
-        T, R, k = face_frames(posed.vertices[0], self.body.faces)  # [F, 3], [F, 3, 3], [F, 1]
+        verts, faces = posed.vertices[0], self.body.faces
+        T, R, k = face_frames(verts, faces)  # [F, 3], [F, 3, 3], [F, 1]
         b = gaussians["binding"]
         Rb, kb = R[b], k[b]  # [N, 3, 3], [N, 1]
-        means = kb * (Rb @ gaussians["means"][..., None]).squeeze(-1) + T[b]  # [N, 3]
+        local = gaussians["means"]  # [N, 3]
+        normal = Rb[..., 1]  # the frame's second axis [N, 3]
+        if self.cfg.parameterisation == "barycentric":
+            v0, v1, v2 = (verts[faces[b, i]] for i in range(3))
+            height = local[:, 2:]  # [N, 1]
+            means = v0 + local[:, :1] * (v1 - v0) + local[:, 1:2] * (v2 - v0) + kb * height * normal
+        else:
+            height = local[:, 1:2]
+            means = kb * (Rb @ local[..., None]).squeeze(-1) + T[b]  # [N, 3]
         quats = quat_multiply(rotmat_to_quat(Rb), gaussians["quats"])  # [N, 4]
+        if self.floaters is not None:
+            code = pose_features(posed.joint_transforms[0], self.body.parents).to(local.dtype)
+            floating = (height.detach().abs() > self.cfg.floater_threshold).squeeze(-1)  # [N]
+            turn = self.floaters(local, code)  # [N, 3, 3]
+            anchor = means - kb * height * normal  # the face point below each Gaussian
+            turned = anchor + (turn @ (means - anchor)[..., None])[..., 0]
+            means = torch.where(floating[:, None], turned, means)
+            quats = torch.where(floating[:, None], quat_multiply(rotmat_to_quat(turn), quats), quats)
         return Gaussians(
             means=means,
             quats=quats,

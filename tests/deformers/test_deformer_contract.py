@@ -11,7 +11,7 @@ import torch
 
 from avatarkit.body_models import build as build_body
 from avatarkit.body_models.files import write_smpl
-from avatarkit.body_models.lbs import skin
+from avatarkit.body_models.lbs import rodrigues, skin
 from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers.lbs import canonical_body_pose
 from avatarkit.deformers.pose_networks import PoseRefiner, local_transforms
@@ -21,6 +21,8 @@ from avatarkit.rotations import quat_to_rotmat
 #: Small, fast settings per entry and variant (id → (registry name, config)).
 VARIANTS = {
     "triangle_binding": ("triangle_binding", {}),
+    "triangle_binding-barycentric-floaters": ("triangle_binding", {"parameterisation": "barycentric",
+                                                                   "floater_threshold": 1e-4, "floater_width": 8}),
     "lbs-nearest-offsets-refiner": ("lbs", {"weights": "nearest", "weight_offsets": True, "pose_refiner": True,
                                             "canonical_pose": "big"}),
     "lbs-voxel-latent": ("lbs", {"weights": "voxel", "voxel_resolution": 16, "voxel_smoothing": 2,
@@ -65,7 +67,7 @@ def flat(gs) -> torch.Tensor:
     return torch.cat(parts, 1)
 
 
-@pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "triangle_binding"])
+@pytest.mark.parametrize("variant", [v for v in VARIANTS if not v.startswith("triangle_binding")])
 def test_canonical_pose_is_identity(body, variant):
     deformer, gs, shape = make(body, variant)
     with torch.no_grad():
@@ -81,8 +83,9 @@ def test_canonical_pose_is_identity(body, variant):
     assert torch.allclose(got, expected, atol=tol * float(S2.max()) + 1e-9)
 
 
-def test_triangle_binding_at_rest_puts_initial_gaussians_on_face_centroids(body):
-    deformer, gs, shape = make(body, "triangle_binding")
+@pytest.mark.parametrize("variant", ["triangle_binding", "triangle_binding-barycentric-floaters"])
+def test_triangle_binding_at_rest_puts_initial_gaussians_on_face_centroids(body, variant):
+    deformer, gs, shape = make(body, variant)
     rest = body(**shape)
     with torch.no_grad():
         out = deformer(gs, rest)
@@ -170,3 +173,30 @@ def test_canonical_poses_spread_the_legs_symmetrically():
         pose = canonical_body_pose(name, 24).view(23, 3)
         assert pose[0, 2] == -pose[1, 2] and pose[0, 2] > 0, name
     assert canonical_body_pose("rest", 24) is None
+
+
+def test_floaters_turn_about_the_face_point_below_them(body):
+    """Only Gaussians higher than the threshold above their face move, and they keep their
+    distance to the anchor point on the face."""
+    deformer = DEFORMERS.build({"name": "triangle_binding", "parameterisation": "barycentric",
+                                "floater_threshold": 0.3, "floater_width": 8}, body=body)  # fmt: skip
+    shape = {"betas": torch.zeros(1, 10)}
+    params, attrs = deformer.initial(body(**shape), sh_degree=0)
+    params["means"][::2, 2] = 0.5  # every other Gaussian floats 0.5 k above its face
+    gs = GaussianSet(params, attrs)
+    posed = body(**shape, body_pose=0.2 * torch.ones(1, 69))
+    with torch.no_grad():
+        still = deformer(gs, posed)
+        last = [m for m in deformer.floaters.head if isinstance(m, torch.nn.Linear)][-1]
+        last.bias.copy_(torch.tensor([0.0, 0.0, 0.7]))
+        turned = deformer(gs, posed)
+    floating = torch.arange(len(gs)) % 2 == 0
+    assert torch.allclose(turned.means[~floating], still.means[~floating])
+    # The anchor: the barycentric point on the face (h = 0), where the floater turns about;
+    # the network's output is its bias, so the turn is that axis-angle exactly.
+    v = posed.vertices[0][body.faces[gs["binding"]]]  # [N, 3, 3]
+    anchor = v.mean(1)
+    R = rodrigues(torch.tensor([0.0, 0.0, 0.7]))
+    expected = anchor + ((still.means - anchor) @ R.T)
+    assert torch.allclose(turned.means[floating], expected[floating], atol=1e-5)
+    assert (turned.means[floating] - still.means[floating]).norm(dim=-1).max() > 1e-3
