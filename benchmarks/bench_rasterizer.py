@@ -250,6 +250,11 @@ def plot(rows: list[dict], backends: list[str]) -> None:
         m, fb, fwd = zip(*pts)
         line = ax.plot(m, fb, "o-", label=f"{backend} fwd+bwd")[0]
         ax.plot(m, fwd, "s--", color=line.get_color(), alpha=0.6, label=f"{backend} fwd")
+    cpu = [(r["M"], r["cpu"]["fb"][0]) for r in rows if "cpu" in r]
+    if cpu:  # a guide of slope 1 through the cpu's largest size: time ∝ intersections
+        m_big, t_big = cpu[-1]
+        ms = [r["M"] for r in rows]
+        ax.plot(ms, [t_big * m / m_big for m in ms], ":", color="gray", label="∝ intersections")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("tile-Gaussian intersections")
@@ -371,7 +376,8 @@ def stage_table(rows: list[dict]) -> list[str]:
     out = [
         "Where the cpu backend's time goes (`python benchmarks/bench_rasterizer_profile.py`, same threads; each "
         "stage timed alone, fastest call in ms; *rest* = the whole call minus the stages: autograd, tensor/array "
-        "conversions, the loss and its backward, waking the worker thread):",
+        "conversions, the loss and its backward, waking the worker thread; it comes out negative where the load "
+        "on the cores changed between the separate measurements):",
         "",
         head,
         "|" + "---|" * (len(STAGES) + 2),
