@@ -89,12 +89,21 @@ def read_mask_file(path: Path, rule: str) -> np.ndarray:
 class CapturedFormat(DatasetFormat):
     """A dataset of photographs with masks; subclasses give each frame's lens.
 
-    Subclasses set ``mask_rule`` and ``composite`` and implement :meth:`lens`.
+    Subclasses set ``mask_rule``, ``composite`` and ``self._background`` and implement
+    :meth:`lens`. Every captured format carries SMPL parameters.
     """
 
     mask_rule = "soft"
     #: Put the subject onto ``background`` through the mask (photographs have a real one).
     composite = True
+
+    @property
+    def body_kind(self) -> str:
+        return "smpl"
+
+    @property
+    def background(self) -> tuple[float, float, float]:
+        return self._background
 
     def lens(self, frame: Frame) -> Lens | None:
         """The frame's distortion, None when its image needs no undistortion."""

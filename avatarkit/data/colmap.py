@@ -246,16 +246,8 @@ class ColmapFormat(CapturedFormat):
         return list(self._names)
 
     @property
-    def body_kind(self) -> str:
-        return "smpl"
-
-    @property
     def body_model_path(self) -> Path | None:
         return find_body_model(self.root, "smpl")
-
-    @property
-    def background(self) -> tuple[float, float, float]:
-        return self._background
 
     def lens(self, frame: Frame) -> Lens | None:
         cam = self._cameras[self._names[frame.camera]]

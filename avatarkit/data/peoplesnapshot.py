@@ -140,16 +140,8 @@ class PeopleSnapshotFormat(CapturedFormat):
         return [{k: v[i] if v.ndim == 2 else v for k, v in seq.items()} for i in indices], str(path)
 
     @property
-    def body_kind(self) -> str:
-        return "smpl"
-
-    @property
     def body_model_path(self) -> Path | None:
         return find_body_model(self.root, "smpl")
-
-    @property
-    def background(self) -> tuple[float, float, float]:
-        return self._background
 
     def frames(self, split: str) -> list[Frame]:
         if split not in self._frames:

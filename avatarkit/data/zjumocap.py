@@ -157,16 +157,8 @@ class ZjuMocapFormat(CapturedFormat):
         return self.root / self._param_dir / f"{n}.npy"
 
     @property
-    def body_kind(self) -> str:
-        return "smpl"
-
-    @property
     def body_model_path(self) -> Path | None:
         return self._model
-
-    @property
-    def background(self) -> tuple[float, float, float]:
-        return self._background
 
     def lens(self, frame: Frame) -> Lens | None:
         cam = self._cams[frame.camera]

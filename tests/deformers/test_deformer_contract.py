@@ -73,7 +73,7 @@ def test_canonical_pose_is_identity(body, variant):
     with torch.no_grad():
         out = deformer(gs, body(**canonical_args(variant, shape)))
     # Latent bones start within ~1e-3 of the root's transform and carry ~1e-4 weight.
-    tol = 1e-4 if "latent" not in variant else 1e-5 + 1e-3
+    tol = 1e-4 if "latent" not in variant else 1e-3
     assert torch.allclose(out.means, gs["means"], atol=tol)
     frames = quat_to_rotmat(torch.nn.functional.normalize(gs["quats"], dim=-1))
     S2 = torch.diag_embed(gs["scales"].detach().exp() ** 2)
