@@ -3,7 +3,7 @@
 defaults:
   - _self_
   - data: synth_head
-  - body_model: flame
+  - body_model: auto
   - deformer: triangle_binding
   - densifier: adc
   - rasterizer: cpu

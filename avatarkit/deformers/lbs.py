@@ -15,6 +15,7 @@ the scale. Optional pose networks (:mod:`pose_networks`) correct the joint rotat
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -34,12 +35,16 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
 from avatarkit.rotations import quat_to_rotmat, rotmat_to_quat
 
+log = logging.getLogger(__name__)
+
 
 def canonical_body_pose(name: str, joints: int) -> Tensor | None:
     """The ``body_pose`` of a named canonical pose for a J-joint SMPL-style body, or None for rest.
 
     Angles (z axis, legs apart): GART's Da-pose ±45° at the hips, HUGS's star pose ±1 rad
-    at the hips, GauHuman's big pose ±45° at the hips and ∓30° at the ankles.
+    at the hips, GauHuman's big pose ±45° at the hips and ∓30° at the ankles. They exist to
+    part the legs; a body without SMPL's 24 joints (a FLAME head, native Anny) keeps its
+    rest pose, and a log line says so.
     """
     if name == "rest":
         return None
@@ -51,7 +56,8 @@ def canonical_body_pose(name: str, joints: int) -> Tensor | None:
     if name not in presets:
         raise AvatarkitError(f"deformer.canonical_pose must be one of {['rest', *presets]}, got {name!r}")
     if joints != 24:
-        raise AvatarkitError(f"deformer.canonical_pose={name!r} is an SMPL pose; this body has {joints} joints (use 'rest')")
+        log.info("deformer.canonical_pose=%r is an SMPL pose; this body has %d joints and keeps its rest pose", name, joints)
+        return None
     pose = torch.zeros(1, 23, 3)
     for (joint, axis), angle in presets[name].items():
         pose[0, joint - 1, axis] = angle

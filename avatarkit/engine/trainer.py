@@ -21,6 +21,7 @@ import yaml
 from tqdm import tqdm
 
 from avatarkit import memory
+from avatarkit.body_models import named_body_config
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
@@ -112,6 +113,8 @@ class Trainer:
         self.rng = torch.Generator().manual_seed(cfg["seed"])
 
         self.data, body, deformer = build_components(cfg)
+        # config.yaml, checkpoints and avatar files name the body model that ran, not 'auto'
+        self.cfg = cfg = {**cfg, "body_model": named_body_config(cfg["body_model"], self.data.body_kind)}
         self.frames = self.data.frames("train")
         if not self.frames:
             raise AvatarkitError("the dataset's train split is empty")

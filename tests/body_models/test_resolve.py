@@ -30,6 +30,9 @@ def test_file_models_take_the_datasets_file(flame_files):
 def test_auto_is_the_datasets_kind(kind, flame_files, smpl_files):
     path = (flame_files if kind == "flame" else smpl_files)["npz"]
     data = Data(kind, path)
+    auto = resolve_body_config({"name": "auto", "model_path": None}, data)
+    assert auto == {"name": kind, "model_path": str(path)}
+    assert build(**auto).registry_name == kind
     cage = {"name": "cage", "source": "auto", "model_path": None, "num_vertices": 64, "source_options": {}}
     cage = resolve_body_config(cage, data)
     assert cage["source"] == kind and cage["model_path"] == str(path)

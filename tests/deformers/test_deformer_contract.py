@@ -15,6 +15,7 @@ from avatarkit.body_models.lbs import rodrigues, skin
 from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers.lbs import canonical_body_pose
 from avatarkit.deformers.pose_networks import PoseRefiner, local_transforms
+from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
 from avatarkit.rotations import quat_to_rotmat
 
@@ -173,6 +174,10 @@ def test_canonical_poses_spread_the_legs_symmetrically():
         pose = canonical_body_pose(name, 24).view(23, 3)
         assert pose[0, 2] == -pose[1, 2] and pose[0, 2] > 0, name
     assert canonical_body_pose("rest", 24) is None
+    # a body without SMPL's legs (FLAME's 5 joints) keeps its rest pose
+    assert all(canonical_body_pose(name, 5) is None for name in ("da", "star", "big"))
+    with pytest.raises(AvatarkitError, match="canonical_pose must be one of"):
+        canonical_body_pose("t-pose", 5)
 
 
 def test_floaters_turn_about_the_face_point_below_them(body):

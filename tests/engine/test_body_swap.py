@@ -1,6 +1,7 @@
 """Every method trains on its native body model, on Anny and on a learned cage.
 
-Each method's config picks its data (a synthetic FLAME head or SMPL body); ``anny``
+Each method's config picks its data (a synthetic FLAME head or SMPL body) and its body
+model is ``auto``, that data's own (FLAME or SMPL); ``anny``
 takes that data's FLAME/SMPL parameters (``params: auto``) and the cage wraps the
 data's own body model (``source: auto``), so ``method=<m> body_model=<b>`` needs no
 other setting. New methods are picked up from ``conf/method/``.
@@ -41,10 +42,10 @@ def test_method_trains_on_body_model(method, body, tmp_path):
     if body == "anny":
         pytest.importorskip("anny")
     cfg = tiny_run(method, body)
-    native = compose_run([f"method={method}"])["body_model"]["name"]
     trainer = Trainer(cfg, tmp_path)
     model, kind = trainer.avatar.body, trainer.data.body_kind
-    assert model.registry_name == (native if body == "native" else body)
+    # native: body_model=auto, the data's own model, recorded by name in the run's config
+    assert model.registry_name == (kind if body == "native" else body) == trainer.cfg["body_model"]["name"]
     if body == "anny":  # driven by the dataset's own parameters, in its layout
         assert model.params == kind and model.num_joints == {"flame": 5, "smpl": 24}[kind]
     if body == "cage":

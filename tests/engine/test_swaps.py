@@ -20,8 +20,6 @@ SMALL = {"hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", 
 #: (method, group, preset) → what the error must say.
 INCOMPATIBLE = {
     **{(m, "densifier", "binding_aware"): "deformer=triangle_binding" for m in ("gart", "hugs", "gauhuman")},
-    # The body methods' canonical poses are SMPL poses: a FLAME head has no legs to spread.
-    **{("gaussianavatars", "deformer", p): "SMPL pose" for p in ("gart", "hugs", "gauhuman")},
 }
 
 CASES = [(m, g, p) for m in method_names() for g, presets in PRESETS.items() for p in presets]

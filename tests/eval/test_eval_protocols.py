@@ -43,7 +43,7 @@ def psnr_channel_mean(a, b):
 #: What each paper's code computes, written out per preset: (quantise?, psnr, ssim, lpips net, rescale).
 EXPECTED = {
     "nerfbaselines": (True, lambda a, b: peak_signal_noise_ratio(b, a, data_range=1.0), skimage_ssim, "alex", True),
-    "gaussianavatars": (True, lambda a, b: peak_signal_noise_ratio(b, a, data_range=1.0), ssim_3dgs_reference, "vgg", False),
+    "gaussianavatars": (False, psnr_channel_mean, ssim_3dgs_reference, "alex", False),
     "gart": (True, lambda a, b: peak_signal_noise_ratio(b, a, data_range=1.0), skimage_ssim, "alex", False),
     "hugs": (False, psnr_channel_mean, ssim_3dgs_reference, "alex", False),
     "gauhuman": (False, psnr_channel_mean, ssim_3dgs_reference, "vgg", False),

@@ -6,14 +6,13 @@ import json
 import os
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from builders import FAST, compose_run, method_names
+from builders import FAST
 
 
 def avatarkit(*args: str, cwd: Path, timeout: int = 900) -> subprocess.CompletedProcess:
@@ -22,28 +21,26 @@ def avatarkit(*args: str, cwd: Path, timeout: int = 900) -> subprocess.Completed
                           text=True, timeout=timeout)  # fmt: skip
 
 
-def two_methods() -> tuple[list[str], list[str]]:
-    """Overrides that sweep two methods sharing a default subject, and the method names they give.
+#: The issue's sweep: two body methods × a body and a head subject; the body model follows the subject.
+METHODS, SUBJECTS = ["gart", "gauhuman"], ["synth_body", "synth_head"]
+SWEEP = [f"method={','.join(METHODS)}", f"data={','.join(SUBJECTS)}", *FAST]
 
-    Real methods are taken from conf/method/ as soon as two of them train on the same kind of
-    subject; until then GaussianAvatars with two densifiers stands in for the second method.
-    """
-    by_subject: dict[str, list[str]] = defaultdict(list)
-    for m in method_names():
-        by_subject[compose_run([f"method={m}", *FAST])["subject"]].append(m)
-    _, methods = max(sorted(by_subject.items()), key=lambda kv: len(kv[1]))
-    if len(methods) >= 2:
-        return [f"method={methods[0]},{methods[1]}"], methods[:2]
-    label = "method_name=${hydra:runtime.choices.method}+${hydra:runtime.choices.densifier}"
-    return ["method=gaussianavatars", "densifier=adc,binding_aware", label], ["gaussianavatars+adc", "gaussianavatars+binding_aware"]
+
+def test_basic_launcher_sweeps_methods_subjects_and_seeds(tmp_path):
+    """``avatarkit train -m method=gart,gauhuman data=synth_body,synth_head seed=0,1``, tiny."""
+    sweep = tmp_path / "sweep"
+    train = avatarkit("train", "-m", *SWEEP, "seed=0,1", "train.iterations=2", f"hydra.sweep.dir={sweep}", cwd=tmp_path)
+    assert train.returncode == 0, train.stderr[-3000:]
+    runs = {(c["method_name"], c["subject"], c["seed"]): c["body_model"]["name"]
+            for c in (yaml.safe_load(p.read_text()) for p in sweep.glob("*/config.yaml"))}  # fmt: skip
+    kind = {"synth_body": "smpl", "synth_head": "flame"}
+    assert runs == {(m, s, seed): kind[s] for m in METHODS for s in SUBJECTS for seed in (0, 1)}
 
 
 def test_submitit_sweep_of_two_methods_and_two_subjects_tabulates_its_runs(tmp_path):
     """Acceptance: 2 methods × 2 subjects × 1 seed through submitit_local, then one eval command."""
-    method_overrides, methods = two_methods()
     sweep = tmp_path / "outputs" / "multirun" / "sweep"
-    train = avatarkit("train", "-m", "hydra/launcher=submitit_local", *method_overrides, *FAST, "train.iterations=2",
-                      "data.seed=0,1", "subject=${hydra:runtime.choices.data}-${data.seed}", "seed=0",
+    train = avatarkit("train", "-m", "hydra/launcher=submitit_local", *SWEEP, "train.iterations=2", "seed=0",
                       f"hydra.sweep.dir={sweep}", cwd=tmp_path)  # fmt: skip
     assert train.returncode == 0, train.stderr[-3000:]
     assert (sweep / ".submitit").is_dir()  # the jobs went through submitit
@@ -53,9 +50,8 @@ def test_submitit_sweep_of_two_methods_and_two_subjects_tabulates_its_runs(tmp_p
     assert ev.returncode == 0, ev.stderr[-3000:]
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     per_run = [json.loads((r / "results.json").read_text()) for r in runs]
-    assert sorted({r["method"] for r in per_run}) == sorted(methods)
-    subjects = sorted({r["subject"] for r in per_run})
-    assert len(subjects) == 2 and all(s.endswith(("-0", "-1")) for s in subjects)
+    methods, subjects = METHODS, SUBJECTS
+    assert sorted({r["method"] for r in per_run}) == methods and sorted({r["subject"] for r in per_run}) == subjects
     for split in ("val", "test"):
         block = next(b for b in table["blocks"] if b["protocol"] == "nerfbaselines" and b["split"] == split)
         assert block["methods"] == sorted(methods) and block["subjects"] == subjects

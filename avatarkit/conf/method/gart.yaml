@@ -4,7 +4,6 @@
 # Numbers as the official code states them (PeopleSnapshot "2m" profile); see docs/methods.md.
 defaults:
   - override /data: synth_body
-  - override /body_model: smpl
   - override /deformer: gart
   - override /densifier: gart
 

@@ -4,7 +4,6 @@
 # Numbers as the official code states them (ZJU-MoCap); see docs/methods.md.
 defaults:
   - override /data: synth_body
-  - override /body_model: smpl
   - override /deformer: gauhuman
   - override /densifier: gauhuman
 

@@ -3,7 +3,6 @@
 # Numbers as the official code states them; see docs/methods.md.
 defaults:
   - override /data: synth_head
-  - override /body_model: flame
   - override /deformer: triangle_binding
   - override /densifier: binding_aware
 

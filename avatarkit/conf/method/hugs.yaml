@@ -4,7 +4,6 @@
 # Numbers as the official code states them (NeuMan human); see docs/methods.md.
 defaults:
   - override /data: synth_body
-  - override /body_model: smpl
   - override /deformer: hugs
   - override /densifier: hugs
 

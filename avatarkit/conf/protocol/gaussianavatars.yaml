@@ -1,18 +1,21 @@
-# GaussianAvatars (Qian et al., CVPR 2024), metrics.py in the 3DGS lineage: renders and
-# ground truth saved as PNG (uint8) on the dataset background (white for NeRSemble), full
-# image, PSNR of one MSE over the [1, 3, H, W] batch, the 3DGS SSIM (Gaussian σ=1.5, zero
-# padding, whole-image mean) and LPIPS-VGG on 0..1 inputs (lpipsPyTorch, no rescale).
+# GaussianAvatars (Qian et al., CVPR 2024), train.py training_report: the metrics of every
+# evaluation interval on the val (novel view) and test (self-reenactment) cameras. Float
+# renders and ground truth clamped to 0..1 (no rounding), the dataset background (white
+# with --white_background, as NeRSemble is trained), full image, PSNR per channel then
+# averaged (3DGS psnr on [3, H, W]), the 3DGS SSIM and lpipsPyTorch's default LPIPS
+# (AlexNet) on 0..1 inputs. The paper's numbers come from this code, not from the repo's
+# metrics.py (LPIPS-VGG): the maintainer says so in GaussianAvatars issue #35.
 name: gaussianavatars
-mirrors: "GaussianAvatars (Qian et al. CVPR 2024), metrics.py: 3DGS SSIM, LPIPS-VGG"
+mirrors: "GaussianAvatars (Qian et al. CVPR 2024), train.py training_report: 3DGS PSNR/SSIM, LPIPS-AlexNet"
 background: dataset
-quantize: true
+quantize: false
 region: full
 extra_regions: []
 bbox_inclusive: true
 fill_outside_box: false
 box_margin: 0.05
-psnr: image
+psnr: channel_mean
 ssim: 3dgs
-lpips: {net: vgg, rescale: false, scale: 1.0}
+lpips: {net: alex, rescale: false, scale: 1.0}
 tto: {enabled: false, splits: [test], steps: 300, lr: 3.0e-3, decay_every: 70, decay_factor: 0.5,
       optimizer: sgd, params: [global_orient, body_pose, transl]}
