@@ -267,32 +267,41 @@ def write_csv(blocks: list[Block], path: Path) -> None:
 
 
 def plot_psnr_vs_time(results: list[dict[str, Any]], protocol: str, path: Path) -> Path | None:
-    """PSNR of every run against its training time, one panel per split, a colour per method."""
+    """PSNR of every run against its training time, one panel per split, a colour per method
+    and a marker per subject."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter
 
     runs = [r for r in results if r["protocol"]["name"] == protocol and r.get("timing", {}).get("train_time_s")]
     splits = _ordered_splits({s for r in runs for s in r["splits"]})
     if not splits:
         return None
     methods = sorted({r["method"] for r in runs})
+    subjects = sorted({r["subject"] for r in runs})
     colours = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    markers = {s: "os^Dv<>ph*"[i % 10] for i, s in enumerate(subjects)}
+    seconds = FuncFormatter(lambda v, _: f"{v:g}")  # 20, 30, 40 rather than 2×10¹ on a log axis
     fig, axes = plt.subplots(1, len(splits), figsize=(4.2 * len(splits), 3.4), squeeze=False)
     for ax, split in zip(axes[0], splits):
-        for m in methods:
-            pts = [(r["timing"]["train_time_s"], r["splits"][split]["psnr"]) for r in runs
-                   if r["method"] == m and split in r["splits"] and r["splits"][split].get("psnr") is not None]  # fmt: skip
-            if pts:
-                x, y = zip(*pts)
-                ax.scatter(x, y, color=colours[m], label=m, s=28)
+        for r in runs:
+            value = r["splits"].get(split, {}).get("psnr")
+            if value is not None:
+                ax.scatter(r["timing"]["train_time_s"], value, color=colours[r["method"]], marker=markers[r["subject"]], s=28)
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(seconds)
+        ax.xaxis.set_minor_formatter(seconds)
         ax.set_xlabel("training time (s)")
         ax.set_ylabel("PSNR (dB)")
         ax.set_title(SPLIT_NAMES.get(split, split), fontsize=10)
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+    handles = [Line2D([], [], color=colours[m], marker="o", ls="", label=m) for m in methods]
+    if len(subjects) > 1:
+        handles += [Line2D([], [], color="0.4", marker=markers[s], ls="", label=s) for s in subjects]
+    axes[0][0].legend(handles=handles, fontsize=8)
     fig.suptitle(f"PSNR vs training time, protocol {protocol}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
