@@ -1,9 +1,12 @@
-"""Training-step time of the default GaussianAvatars run on the synthetic head, per backend.
+"""Training-step time of a method's default run, per rasterizer backend (and, for the LBS
+methods, with and without reusing the forward's skinning weights in the weight loss).
 
-Runs the same steps (same seed, same frames) with each rasterizer backend in one process
-and prints a Markdown table: milliseconds per step and the ratio against the `torch` peer.
+Runs the same steps (same seed, same frames) for each variant in one process and prints a
+Markdown table: milliseconds per step and the ratio against the first row, the peer.
 
     python benchmarks/bench_train_step.py [--steps 200] [--backends torch cpu]
+    python benchmarks/bench_train_step.py --method hugs --set deformer.subdivisions=0 \\
+        --backends cpu --weight-reuse-peer
 """
 
 from __future__ import annotations
@@ -12,17 +15,30 @@ import argparse
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from builders import compose_run  # noqa: E402
 
+from avatarkit.deformers.lbs import LBS  # noqa: E402
 from avatarkit.engine.trainer import Trainer  # noqa: E402
 
 
-def time_backend(backend: str, steps: int) -> tuple[float, int]:
-    cfg = compose_run(["method=gaussianavatars", f"rasterizer={backend}", "train.preview_every=0"])
+@contextmanager
+def without_weight_reuse():
+    """Every ``LBS.weights`` call decodes again, as before the reuse (the peer)."""
+    kept = LBS.weights
+    LBS.weights = lambda self, x: self.weight_source(x)
+    try:
+        yield
+    finally:
+        LBS.weights = kept
+
+
+def time_steps(overrides: list[str], steps: int) -> tuple[float, int]:
+    cfg = compose_run([*overrides, "train.preview_every=0"])
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, Path(tmp))
         for _ in range(5):  # JIT and caches warm
@@ -36,14 +52,25 @@ def time_backend(backend: str, steps: int) -> tuple[float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--method", default="gaussianavatars")
+    parser.add_argument("--set", action="append", default=[], metavar="OVERRIDE", help="an extra Hydra override")
     parser.add_argument("--backends", nargs="+", default=["torch", "cpu"])
+    parser.add_argument("--weight-reuse-peer", action="store_true",
+                        help="first time each backend with the weights decoded twice a step")  # fmt: skip
     args = parser.parse_args()
-    rows = {b: time_backend(b, args.steps) for b in args.backends}
-    peer = rows.get("torch", next(iter(rows.values())))[0]
-    print(f"| backend | ms / step (first {args.steps} steps after 5 warm-up) | Gaussians at the end | vs torch |")
+    rows = {}
+    for backend in args.backends:
+        overrides = [f"method={args.method}", f"rasterizer={backend}", *args.set]
+        if args.weight_reuse_peer:
+            with without_weight_reuse():
+                rows[f"{backend}, weights decoded twice"] = time_steps(overrides, args.steps)
+        rows[backend] = time_steps(overrides, args.steps)
+    peer_name, (peer, _) = next(iter(rows.items()))
+    print(f"`{args.method}` {' '.join(args.set)}\n")
+    print(f"| variant | ms / step (first {args.steps} steps after 5 warm-up) | Gaussians at the end | vs {peer_name} |")
     print("|---|---|---|---|")
-    for backend, (ms, n) in rows.items():
-        print(f"| {backend} | {ms:.1f} | {n} | {peer / ms:.1f}× |")
+    for name, (ms, n) in rows.items():
+        print(f"| {name} | {ms:.1f} | {n} | {peer / ms:.2f}× |")
 
 
 if __name__ == "__main__":

@@ -221,8 +221,19 @@ class LBS(Deformer):
         return params, {}
 
     def weights(self, x: Tensor) -> Tensor:
-        """Skinning weights of canonical points, over the joints then any latent bones. [N, J(+K)]"""
-        return self.weight_source(x)
+        """Skinning weights of canonical points, over the joints then any latent bones. [N, J(+K)]
+
+        The last result is reused for the same tensor while neither it nor the source's
+        parameters were updated in place (their versions) and in the same grad mode: HUGS's
+        weight loss then reuses the forward's triplane decode.
+        """
+        versions = (x._version, *(p._version for p in self.weight_source.parameters()), torch.is_grad_enabled())
+        last = getattr(self, "_last_weights", None)
+        if last is not None and last[0] is x and last[1] == versions:
+            return last[2]
+        W = self.weight_source(x)
+        self._last_weights = (x, versions, W)
+        return W
 
     def transforms(self, posed) -> Tensor:
         """Canonical → posed transforms of every joint (and latent bone) of a frame. [J(+K), 4, 4]"""

@@ -139,6 +139,29 @@ def test_regularisers_are_present_where_configured(body):
     assert set(deformer.regularisers(gs, body(**shape), torch.ones(len(gs), dtype=torch.bool))) == {"lbs"}
 
 
+def test_weight_loss_reuses_the_forward_decode_until_an_update(body):
+    """HUGS: the k-NN weight loss reads the weights the forward decoded, not a second decode;
+    any in-place update of the means or of the source's parameters decodes again."""
+    deformer, gs, shape = make(body, "lbs-triplane")
+    calls = []
+    deformer.weight_source.register_forward_hook(lambda *_: calls.append(1))
+    posed, visible = body(**shape), torch.ones(len(gs), dtype=torch.bool)
+    loss = deformer(gs, posed).means.sum() + deformer.regularisers(gs, posed, visible)["lbs"]
+    assert len(calls) == 1
+    loss.backward()  # one graph through the shared weights: no "backward twice" error
+    fresh = deformer.weight_source(gs["means"])
+    torch.testing.assert_close(deformer.weights(gs["means"]), fresh)
+    calls.clear()
+    for tensor in (gs["means"], next(deformer.weight_source.parameters())):
+        with torch.no_grad():
+            tensor.add_(1e-3)
+        W = deformer.weights(gs["means"])
+        torch.testing.assert_close(W, deformer.weight_source(gs["means"]))
+    assert len(calls) == 4  # a decode after each update, plus each reference decode
+    with torch.no_grad():
+        assert not deformer.weights(gs["means"]).requires_grad  # grad mode is part of the key
+
+
 def test_skinning_a_canonical_gaussian_matches_a_hand_computed_transform(body):
     """A Gaussian at a body vertex with nearest weights moves exactly as LBS moves that vertex."""
     deformer, gs, shape = make(body, "pose_residual")
