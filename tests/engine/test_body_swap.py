@@ -1,10 +1,10 @@
 """Every method trains on its native body model, on Anny and on a learned cage.
 
-Each method's config picks its data (a synthetic FLAME head or SMPL body) and its body
-model is ``auto``, that data's own (FLAME or SMPL); ``anny``
-takes that data's FLAME/SMPL parameters (``params: auto``) and the cage wraps the
-data's own body model (``source: auto``), so ``method=<m> body_model=<b>`` needs no
-other setting. New methods are picked up from ``conf/method/``.
+Each method's config picks its data (a synthetic FLAME head or SMPL body); its native
+body model is ``auto``, that data's own. ``anny`` takes the data's FLAME/SMPL parameters
+(``params: auto``) and the cage wraps the data's own body model (``source: auto``), so
+``method=<m> body_model=<b>`` needs no other setting. New methods are picked up from
+``conf/method/``.
 """
 
 from __future__ import annotations
