@@ -89,7 +89,7 @@ def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
     results = tables.load_results(usable)
     if cfg.get("table"):
         files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
-        print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))
+        print(files["md"].read_text())
         print("tables: " + ", ".join(str(p) for p in files.values()))
     else:
         print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from avatarkit.data.base import DatasetFormat, Frame
+from avatarkit.data.base import SPLITS, DatasetFormat, Frame
 from avatarkit.data.images import read_mask, read_rgb
 from avatarkit.data.npyfiles import load_npy
 from avatarkit.errors import AvatarkitError
@@ -89,13 +90,20 @@ def read_mask_file(path: Path, rule: str) -> np.ndarray:
 class CapturedFormat(DatasetFormat):
     """A dataset of photographs with masks; subclasses give each frame's lens.
 
-    Subclasses set ``mask_rule``, ``composite`` and ``self._background`` and implement
-    :meth:`lens`. Every captured format carries SMPL parameters.
+    The config has ``root``, ``background`` and ``cache_mb``. Subclasses set ``mask_rule``
+    and ``composite``, fill ``self._frames`` per split and implement :meth:`lens`. Every
+    captured format carries SMPL parameters.
     """
 
     mask_rule = "soft"
     #: Put the subject onto ``background`` through the mask (photographs have a real one).
     composite = True
+
+    def __init__(self, cfg: Any):
+        super().__init__(cfg, cfg.cache_mb)
+        self.root = Path(cfg.root).expanduser()
+        self._background = check_background(cfg.background)
+        self._frames: dict[str, list[Frame]] = {}
 
     @property
     def body_kind(self) -> str:
@@ -104,6 +112,11 @@ class CapturedFormat(DatasetFormat):
     @property
     def background(self) -> tuple[float, float, float]:
         return self._background
+
+    def frames(self, split: str) -> list[Frame]:
+        if split not in self._frames:
+            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLITS)}")
+        return list(self._frames[split])
 
     def lens(self, frame: Frame) -> Lens | None:
         """The frame's distortion, None when its image needs no undistortion."""

@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.data.base import DATASETS, Frame
-from avatarkit.data.captured import CapturedFormat, Lens, avatarkit_to_opencv_K, check_background, readonly
+from avatarkit.data.base import DATASETS, SPLITS, Frame
+from avatarkit.data.captured import CapturedFormat, Lens, avatarkit_to_opencv_K, readonly
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.data.npyfiles import load_npz
 from avatarkit.data.smpl_params import per_frame, shape_vector, smpl_record
-from avatarkit.data.splits import SPLIT_NAMES, merge_splits, select_cameras, select_frames
+from avatarkit.data.splits import merge_splits, select_cameras, select_frames
 from avatarkit.errors import AvatarkitError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -213,11 +213,9 @@ class ColmapFormat(CapturedFormat):
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
-        super().__init__(cfg, cfg.cache_mb)
-        self.root = Path(cfg.root).expanduser()
+        super().__init__(cfg)
         if not self.root.is_dir():
             raise AvatarkitError(f"{self.root}: missing; 'data.root' must name a colmap-layout capture folder")
-        self._background = check_background(cfg.background)
         self._cameras = read_model(self.root / cfg.model)
         names = sorted(self._cameras)
         stems, files = list_frames(self.root / cfg.images, names)
@@ -227,8 +225,7 @@ class ColmapFormat(CapturedFormat):
         splits = merge_splits(DEFAULT_SPLITS, cfg.splits, "data.splits")
         cameras = select_cameras(splits, names, "data.splits")
         frame_ids = select_frames(splits, len(stems), "data.splits")
-        self._frames: dict[str, list[Frame]] = {}
-        for split in SPLIT_NAMES:
+        for split in SPLITS:
             frames = []
             for t in frame_ids[split]:
                 for name in cameras[split]:
@@ -252,11 +249,6 @@ class ColmapFormat(CapturedFormat):
     def lens(self, frame: Frame) -> Lens | None:
         cam = self._cameras[self._names[frame.camera]]
         return Lens(avatarkit_to_opencv_K(cam.K), cam.dist) if self.cfg.undistort else None
-
-    def frames(self, split: str) -> list[Frame]:
-        if split not in self._frames:
-            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLIT_NAMES)}")
-        return list(self._frames[split])
 
     def body_params(self, timestep: int) -> dict[str, np.ndarray]:
         seq = self._sequence

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.data.base import DATASETS, Frame
-from avatarkit.data.captured import CapturedFormat, check_background, opencv_to_avatarkit_K, readonly
+from avatarkit.data.base import DATASETS, SPLITS, Frame
+from avatarkit.data.captured import CapturedFormat, opencv_to_avatarkit_K, readonly
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.data.npyfiles import load_npz
 from avatarkit.data.smpl_params import numeric, per_frame, shape_vector, smpl_record
-from avatarkit.data.splits import SPLIT_NAMES, frame_slice
+from avatarkit.data.splits import frame_slice
 from avatarkit.errors import AvatarkitError
 
 #: InstantAvatar's frame ranges (confs/dataset/peoplesnapshot/*.yaml), written as Python
@@ -73,12 +73,10 @@ class PeopleSnapshotFormat(CapturedFormat):
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
-        super().__init__(cfg, cfg.cache_mb)
-        self.root = Path(cfg.root).expanduser()
+        super().__init__(cfg)
         camera_file = self.root / "cameras.npz"
         if not camera_file.is_file():
             raise AvatarkitError(f"{camera_file}: missing; 'data.root' must name a PeopleSnapshot subject (InstantAvatar layout)")
-        self._background = check_background(cfg.background)
         K, w2c, width, height = _read_camera(camera_file)
         images = sorted((self.root / "images").glob("*.png"))
         masks = sorted((self.root / "masks").glob("*.npy"))
@@ -87,15 +85,14 @@ class PeopleSnapshotFormat(CapturedFormat):
         if len(masks) != len(images):
             raise AvatarkitError(_unpaired(images, masks, self.root))
         ranges = self._ranges(cfg, len(images))
-        self._frames: dict[str, list[Frame]] = {}
         self._params: dict[int, dict[str, np.ndarray]] = {}
         self._sources: dict[int, str] = {}
         shift = 0
-        for split in SPLIT_NAMES:
+        for split in SPLITS:
             indices = frame_slice(ranges[split], len(images), f"data.splits.{split}")
             params, source = self._split_params(split, indices, ranges[split])
             clash = any(i in self._params and not _same(self._params[i], p) for i, p in zip(indices, params))
-            shift = len(images) * (SPLIT_NAMES.index(split)) if clash else 0
+            shift = len(images) * (SPLITS.index(split)) if clash else 0
             frames = []
             for i, p in zip(indices, params):
                 t = i + shift  # a frame two refined files fit differently appears twice
@@ -116,8 +113,8 @@ class PeopleSnapshotFormat(CapturedFormat):
                 f"data.subject '{cfg.subject}': not a published subject; expected 'auto' or one of {sorted(SUBJECT_SPLITS)}"
             )
         for split, value in (cfg.splits or {}).items():
-            if split not in SPLIT_NAMES:
-                raise AvatarkitError(f"data.splits: unknown split '{split}'; expected {list(SPLIT_NAMES)}")
+            if split not in SPLITS:
+                raise AvatarkitError(f"data.splits: unknown split '{split}'; expected {list(SPLITS)}")
             if value is not None:  # null: the subject's range
                 ranges[split] = value
         return ranges
@@ -142,11 +139,6 @@ class PeopleSnapshotFormat(CapturedFormat):
     @property
     def body_model_path(self) -> Path | None:
         return find_body_model(self.root, "smpl")
-
-    def frames(self, split: str) -> list[Frame]:
-        if split not in self._frames:
-            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLIT_NAMES)}")
-        return list(self._frames[split])
 
     def body_params(self, timestep: int) -> dict[str, np.ndarray]:
         if timestep not in self._params:

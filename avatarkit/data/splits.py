@@ -14,9 +14,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
 
+from avatarkit.data.base import SPLITS
 from avatarkit.errors import AvatarkitError
-
-SPLIT_NAMES = ("train", "val", "test")
 
 
 def frame_slice(spec: Any, n_frames: int, where: str) -> list[int]:
@@ -50,12 +49,12 @@ def merge_splits(preset: Mapping[str, Any], overrides: Mapping[str, Any] | None,
         overrides: the same shape, any subset of splits and keys (None: none).
         where: the setting's name, for messages.
     """
-    out = {name: dict(preset.get(name, {"cameras": [], "frames": []})) for name in SPLIT_NAMES}
+    out = {name: dict(preset.get(name, {"cameras": [], "frames": []})) for name in SPLITS}
     for name, entry in (overrides or {}).items():
         if entry is None:
             continue
-        if name not in SPLIT_NAMES:
-            raise AvatarkitError(f"{where}: unknown split '{name}'; expected {list(SPLIT_NAMES)}")
+        if name not in SPLITS:
+            raise AvatarkitError(f"{where}: unknown split '{name}'; expected {list(SPLITS)}")
         if not isinstance(entry, Mapping):
             raise AvatarkitError(f"{where}.{name}: expected {{cameras: ..., frames: [start, stop, step]}}, got {entry!r}")
         unknown = sorted(set(entry) - {"cameras", "frames"})
@@ -120,7 +119,7 @@ def select_frames(splits: Mapping[str, Mapping], n_frames: int, where: str) -> d
         n_frames: frames the dataset has.
         where: the setting's name, for messages.
     """
-    out = {name: frame_slice(splits[name].get("frames"), n_frames, f"{where}.{name}.frames") for name in SPLIT_NAMES}
+    out = {name: frame_slice(splits[name].get("frames"), n_frames, f"{where}.{name}.frames") for name in SPLITS}
     held_out = set(out["test"])
     out["train"] = [t for t in out["train"] if t not in held_out]
     out["val"] = [t for t in out["val"] if t not in held_out]  # val: novel views of training poses

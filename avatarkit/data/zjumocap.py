@@ -19,12 +19,12 @@ from typing import Any, Optional
 
 import numpy as np
 
-from avatarkit.data.base import DATASETS, Frame
-from avatarkit.data.captured import CapturedFormat, Lens, check_background, image_size, opencv_to_avatarkit_K, readonly
+from avatarkit.data.base import DATASETS, SPLITS, Frame
+from avatarkit.data.captured import CapturedFormat, Lens, image_size, opencv_to_avatarkit_K, readonly
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.data.npyfiles import load_npy
 from avatarkit.data.smpl_params import numeric, pelvis_joint, shape_vector, zju_to_smplx
-from avatarkit.data.splits import SPLIT_NAMES, merge_splits, select_cameras, select_frames
+from avatarkit.data.splits import merge_splits, select_cameras, select_frames
 from avatarkit.errors import AvatarkitError
 
 #: Published protocols. ``refine``: InstantNVR's (used by GART and GauHuman): train on
@@ -88,14 +88,12 @@ class ZjuMocapFormat(CapturedFormat):
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
-        super().__init__(cfg, cfg.cache_mb)
-        self.root = Path(cfg.root).expanduser()
+        super().__init__(cfg)
         annots_path = self.root / "annots.npy"
         if not annots_path.is_file():
             raise AvatarkitError(f"{annots_path}: missing; 'data.root' must name a ZJU-MoCap subject folder")
         if cfg.protocol not in PROTOCOLS:
             raise AvatarkitError(f"data.protocol '{cfg.protocol}': expected one of {sorted(PROTOCOLS)}")
-        self._background = check_background(cfg.background)
         cams, ims = _read_annots(annots_path)
         self._cams = cams
         self._model = self._find_model(cfg)
@@ -105,9 +103,8 @@ class ZjuMocapFormat(CapturedFormat):
         cameras = select_cameras(splits, list(range(len(cams))), "data.splits")
         frame_ids = select_frames(splits, len(ims), "data.splits")
         sizes: dict[int, tuple[int, int]] = {}
-        self._frames: dict[str, list[Frame]] = {}
         self._param_files: dict[int, Path] = {}
-        for split in SPLIT_NAMES:
+        for split in SPLITS:
             frames = []
             for t in frame_ids[split]:
                 for c in cameras[split]:
@@ -163,11 +160,6 @@ class ZjuMocapFormat(CapturedFormat):
     def lens(self, frame: Frame) -> Lens | None:
         cam = self._cams[frame.camera]
         return Lens(cam["K"], cam["D"]) if self.cfg.undistort else None
-
-    def frames(self, split: str) -> list[Frame]:
-        if split not in self._frames:
-            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLIT_NAMES)}")
-        return list(self._frames[split])
 
     def body_params(self, timestep: int) -> dict[str, np.ndarray]:
         if timestep not in self._params:

@@ -263,8 +263,7 @@ def _train_stats(run_dir: Path) -> dict[str, float | None]:
     if log.is_file():
         lines = [line for line in log.read_text().splitlines() if line.strip()]
         last = json.loads(lines[-1]) if lines else {}
-    memory = next((last[k] for k in ("peak_memory_mb", "max_memory_mb") if k in last), None)
-    return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": memory}
+    return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": last.get("peak_memory_mb")}
 
 
 class _MemoryPeak:
