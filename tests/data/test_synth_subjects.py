@@ -130,3 +130,20 @@ def test_copy_of_subject_is_independent_of_its_folder(subject, tmp_path):
     moved = shutil.copytree(subject, tmp_path / "moved")
     ds = _load(moved)
     assert all(str(f.image_path).startswith(str(moved)) for f in ds.frames("train"))
+
+
+def test_train_cameras_restrict_the_train_split_only(tmp_path, monkeypatch):
+    monkeypatch.setenv("AVATARKIT_CACHE", str(tmp_path / "cache"))
+    cfg = {"name": "synth", **{**TINY, "kind": "body", "n_cameras": 12, "n_frames": 2, "resolution": 16}}
+    full = DATASETS.build(cfg)
+    sparse = DATASETS.build({**cfg, "train_cameras": [0, 3, 6, 9]})
+    assert sparse.root == full.root  # the same cached subject, read with fewer training views
+    assert sorted({f.camera for f in sparse.frames("train")}) == [0, 3, 6, 9]
+    assert len(sparse.frames("train")) == 4 * len(sparse.timesteps("train"))
+    for split in ("val", "test"):
+        assert [(f.camera, f.timestep) for f in sparse.frames(split)] == [(f.camera, f.timestep) for f in full.frames(split)]
+    held = sorted({f.camera for f in full.frames("val")})
+    with pytest.raises(Exception, match=rf"data.train_cameras: no training camera \[{held[0]}\]"):
+        DATASETS.build({**cfg, "train_cameras": [held[0]]})
+    with pytest.raises(Exception, match="data.train_cameras must be a list of camera indices"):
+        DATASETS.build({**cfg, "train_cameras": "0,3"})

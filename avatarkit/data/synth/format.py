@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from avatarkit import memory
-from avatarkit.data.base import DATASETS
+from avatarkit.data.base import DATASETS, Frame
 from avatarkit.data.nersemble import NersembleFormat
 from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, SUPERSAMPLE, make_subject
 from avatarkit.errors import AvatarkitError
@@ -100,6 +100,9 @@ class SynthFormat(NersembleFormat):
             n_cameras: cameras in the ring (None: 10 for heads, 12 for bodies).
             n_frames: timesteps (None: 32); the last quarter is the test split.
             variant: "default" model file or the small "procedural" one.
+            train_cameras: ring indices to train on (None: every camera the val split
+                does not hold); ``[0, 3, 6, 9]`` of the 12-camera body ring is a
+                sparse-view rig of four cameras 90 degrees apart.
             background: RGB in 0..1 behind the subject.
             cache_mb: bound of the decoded-image cache, in MiB.
         """
@@ -110,6 +113,7 @@ class SynthFormat(NersembleFormat):
         n_cameras: int | None = None
         n_frames: int | None = None
         variant: str = "default"
+        train_cameras: list[int] | None = None
         background: tuple[float, float, float] = (1.0, 1.0, 1.0)
         cache_mb: float = 512.0
 
@@ -119,6 +123,20 @@ class SynthFormat(NersembleFormat):
         root = cached_subject(spec)
         super().__init__(NersembleFormat.Config(root=str(root), background=cfg.background, cache_mb=cfg.cache_mb))
         self.cfg = cfg
+        if cfg.train_cameras is not None:
+            self._frames["train"] = _restrict_cameras(self._frames["train"], cfg.train_cameras)
+
+
+def _restrict_cameras(frames: list[Frame], cameras: list[int]) -> list[Frame]:
+    """The train frames of the listed cameras; a listed camera without train frames is refused."""
+    if isinstance(cameras, (str, bytes)) or not all(isinstance(c, int) and not isinstance(c, bool) for c in cameras):
+        raise AvatarkitError(f"data.train_cameras must be a list of camera indices, got {cameras!r}")
+    available = sorted({f.camera for f in frames})
+    missing = sorted(set(cameras) - set(available))
+    if missing or not cameras:
+        raise AvatarkitError(f"data.train_cameras: no training camera {missing or cameras!r}; "
+                             f"the train split has cameras {available}")
+    return [f for f in frames if f.camera in set(cameras)]
 
 
 def _check_settings(cfg: SynthFormat.Config) -> None:
