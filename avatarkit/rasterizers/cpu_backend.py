@@ -21,6 +21,7 @@ from torch import Tensor
 from avatarkit.errors import AvatarkitError
 from avatarkit.rasterizers import cpu_kernels as K
 from avatarkit.rasterizers import cpu_projection as P
+from avatarkit.rasterizers import kernel_cache
 from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, build_meta, check_inputs
 from avatarkit.rasterizers.binning import TileBins, tile_grid, tile_ranges
 from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
@@ -100,6 +101,7 @@ class CpuRasterizer(Rasterizer):
         tile_size: int = 16,
     ) -> tuple[Tensor, Tensor, dict[str, Any]]:
         """Renders C images; see :func:`avatarkit.rasterizers.rasterize` for the arguments."""
+        kernel_cache.announce()
         check_inputs(means, quats, scales, opacities, viewmats, Ks, render_mode, rasterize_mode, covars)
         if not 1 <= tile_size <= K.MAX_TILE:
             raise AvatarkitError(f"rasterizer 'cpu' takes tile_size 1..{K.MAX_TILE}, got {tile_size}")
