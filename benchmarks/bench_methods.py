@@ -6,7 +6,7 @@ novel-pose (test) splits and prints a Markdown table. Extra overrides per method
 `--set METHOD=OVERRIDE` (repeatable), and are printed under the table.
 
     python benchmarks/bench_methods.py [--methods gaussianavatars gart hugs gauhuman] \\
-        [--set hugs=deformer.subdivisions=1] [--out outputs/bench_methods]
+        [--set hugs=deformer.init_count=55000] [--out outputs/bench_methods]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ Runs the same steps (same seed, same frames) for each variant in one process and
 Markdown table: milliseconds per step and the ratio against the first row, the peer.
 
     python benchmarks/bench_train_step.py [--steps 200] [--backends torch cpu]
-    python benchmarks/bench_train_step.py --method hugs --set deformer.subdivisions=0 \\
+    python benchmarks/bench_train_step.py --method hugs --set deformer.init_count=0 \\
         --backends cpu --weight-reuse-peer
 """
 

@@ -16,7 +16,7 @@ FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_f
 #: Per-method shrinking of the parts whose paper sizes dominate a tiny run's time.
 METHOD_FAST = {
     "gart": ["deformer.voxel_resolution=16", "deformer.voxel_smoothing=2"],
-    "hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
+    "hugs": ["deformer.init_count=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
 }
 
 

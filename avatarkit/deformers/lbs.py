@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 def canonical_body_pose(name: str, joints: int) -> Tensor | None:
     """The ``body_pose`` of a named canonical pose for a J-joint SMPL-style body, or None for rest.
 
-    Angles (z axis, legs apart): GART's Da-pose ±45° at the hips, HUGS's star pose ±1 rad
+    Angles (z axis, legs apart), as the official codes set them: GART's Da-pose ±30° at the
+    hips (``body_pose[2] = π/6, body_pose[5] = −π/6``), HUGS's star ("vitruvian") pose ±1 rad
     at the hips, GauHuman's big pose ±45° at the hips and ∓30° at the ankles. They exist to
     part the legs; a body without SMPL's 24 joints (a FLAME head, native Anny) keeps its
     rest pose, and a log line says so.
@@ -49,7 +50,7 @@ def canonical_body_pose(name: str, joints: int) -> Tensor | None:
     if name == "rest":
         return None
     presets = {
-        "da": {(1, 2): math.pi / 4, (2, 2): -math.pi / 4},
+        "da": {(1, 2): math.pi / 6, (2, 2): -math.pi / 6},
         "star": {(1, 2): 1.0, (2, 2): -1.0},
         "big": {(1, 2): math.pi / 4, (2, 2): -math.pi / 4, (7, 2): -math.pi / 6, (8, 2): math.pi / 6},
     }
@@ -84,6 +85,35 @@ def frames_from_normals(normals: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(normals, x), normals], -1)
 
 
+def subdivide_to_count(vertices: np.ndarray, faces: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint-subdivides a mesh until it has ``count`` vertices (2 fewer at most).
+
+    Whole-mesh subdivisions run while the result stays within ``count``; then the largest
+    faces are split (one new vertex per edge midpoint; their unsplit neighbours keep a
+    hanging vertex) until the count is reached. So SMPL's 6,890 vertices reach HUGS's
+    110,210 by exactly its two subdivisions, and a finer template reaches the same count
+    with the density evened out where its faces are largest.
+
+    Args:
+        vertices, faces: the mesh. [V, 3], [F, 3]
+        count: target vertex count; a mesh already as large is returned unchanged.
+    """
+    v, f = vertices, faces
+    while len(v) + len(np.unique(np.sort(trimesh.geometry.faces_to_edges(f), 1), axis=0)) <= count:
+        v, f = trimesh.remesh.subdivide(v, f)
+    need = count - len(v)
+    if need <= 0:
+        return v, f
+    areas = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    order = np.argsort(-areas, kind="stable")  # largest faces first
+    edges = np.sort(trimesh.geometry.faces_to_edges(f[order]), axis=1)  # [3F, 2], by face rank
+    _, first = np.unique(edges, axis=0, return_index=True)
+    first_face = np.sort(first // 3)  # rank of the first face using each edge, ascending
+    # Splitting the m largest faces adds the edges first used by a face of rank < m.
+    m = int(first_face[need]) if need < len(first_face) else len(f)
+    return trimesh.remesh.subdivide(v, f, face_index=order[:m])
+
+
 @DEFORMERS.register("lbs")
 class LBS(Deformer):
     """Canonical Gaussians skinned by per-Gaussian weights."""
@@ -106,41 +136,53 @@ class LBS(Deformer):
         sh_in_frame: bool = False  # GART: SH expressed in each Gaussian's posed frame
         # initialisation: one Gaussian per canonical vertex, after midpoint subdivisions
         subdivisions: int = 0
+        init_count: int = 0  # > 0: subdivide to this many vertices instead (subdivide_to_count)
         init_scale: str = "knn"  # knn (3-NN distance, isotropic) | area (disc + half thickness) | edge (½ max edge)
         init_rotation: str = "identity"  # identity | normal (z = vertex normal)
         init_opacity: float = 0.1
-        init_color: str = "random"  # random | grey
+        init_color: str | float = "random"  # random (uniform RGB) | a grey level in [0, 1]
         # nearest
         weight_offsets: bool = False  # GauHuman's log-offset MLP
         # voxel
         voxel_resolution: int = 64
         voxel_knn: int = 30
         voxel_smoothing: int = 30
-        voxel_tv: float = 0.0
-        voxel_correction: float = 0.0
+        voxel_tv: float = 0.0  # GART: λ·TV of the correction grid
+        voxel_correction: float = 0.0  # GART: λ·magnitude of the correction grid
         latent_bones: int = 0
-        latent_tv: float = 0.0
+        latent_tv: float = 0.0  # GART: λ·TV of the latent-bone weight channels
+        latent_magnitude: float = 0.0  # GART: λ·magnitude of the latent-bone weight channels
         # triplane
         triplane_resolution: int = 256
         triplane_channels: int = 32
         triplane_prefit_steps: int = 200
         lbs_knn: int = 6
-        lbs_loss: float = 0.0  # HUGS: λ·MSE(weights, mean weights of the k nearest vertices)
+        lbs_loss: float = 0.0  # HUGS: λ·MSE(weights, top-k target of the k nearest vertices)
         # pose
         pose_refiner: bool = False  # GauHuman
         # regularisers on the canonical Gaussians
-        knn_std: float = 0.0  # GART: std of quats, scales, opacities and SH over the k nearest
+        # GART: λ·std over each Gaussian's k nearest (itself included) of its raw quaternion,
+        # scale, opacity, SH DC and higher SH coefficients
+        knn_std_q: float = 0.0
+        knn_std_s: float = 0.0
+        knn_std_o: float = 0.0
+        knn_std_color: float = 0.0
+        knn_std_sh: float = 0.0
         knn_std_k: int = 3
         small_scale: float = 0.0  # GART: λ·mean(max scale²)
 
     def __init__(self, cfg: Any, body: torch.nn.Module):
         super().__init__(cfg, body)
         choices = {"weights": ("nearest", "voxel", "triplane"), "shape_output": ("covariance", "quaternion"),
-                   "init_scale": ("knn", "area", "edge"), "init_rotation": ("identity", "normal"),
-                   "init_color": ("random", "grey")}  # fmt: skip
+                   "init_scale": ("knn", "area", "edge"), "init_rotation": ("identity", "normal")}  # fmt: skip
         for key, allowed in choices.items():
             if getattr(cfg, key) not in allowed:
                 raise AvatarkitError(f"deformer.{key} must be one of {list(allowed)}, got {getattr(cfg, key)!r}")
+        color = cfg.init_color
+        if color != "random" and not (isinstance(color, (int, float)) and 0 <= color <= 1):
+            raise AvatarkitError(f"deformer.init_color must be 'random' or a grey level in [0, 1], got {color!r}")
+        if cfg.init_count and cfg.subdivisions:
+            raise AvatarkitError("deformer.init_count and deformer.subdivisions both set; set one of them to 0")
         if cfg.latent_bones and cfg.weights != "voxel":
             raise AvatarkitError("deformer.latent_bones needs deformer.weights=voxel (their weights are voxel channels)")
         self._prepared = False
@@ -190,6 +232,10 @@ class LBS(Deformer):
         f = self.body.faces.cpu().numpy()
         for _ in range(cfg.subdivisions):
             v, f = trimesh.remesh.subdivide(v, f)
+        if cfg.init_count:
+            memory.require(memory.gaussian_state_bytes(cfg.init_count, sh_degree), f"{cfg.init_count} Gaussians",
+                           "deformer.init_count")  # fmt: skip
+            v, f = subdivide_to_count(v, f, cfg.init_count)
         n = len(v)
         memory.require(memory.gaussian_state_bytes(n, sh_degree), f"{n} Gaussians", "deformer.subdivisions")
         normals, areas = vertex_normals_and_areas(v, f)
@@ -209,7 +255,8 @@ class LBS(Deformer):
         rot = frames_from_normals(normals) if cfg.init_rotation == "normal" else np.eye(3)[None].repeat(n, 0)
         g = torch.Generator().manual_seed(0)
         dtype = torch.float32
-        colors = torch.rand(n, 1, 3, generator=g) if cfg.init_color == "random" else torch.full((n, 1, 3), 0.5)
+        color = cfg.init_color
+        colors = torch.rand(n, 1, 3, generator=g) if color == "random" else torch.full((n, 1, 3), float(color))
         params = {
             "means": torch.as_tensor(v, dtype=dtype),
             "quats": rotmat_to_quat(torch.as_tensor(rot, dtype=dtype)),
@@ -283,28 +330,45 @@ class LBS(Deformer):
             if cfg.voxel_tv:
                 terms["voxel_tv"] = cfg.voxel_tv * sw.total_variation(src.correction)
             if cfg.voxel_correction:
-                terms["voxel_correction"] = cfg.voxel_correction * src.correction.pow(2).mean()
-            if cfg.latent_tv and src.extra is not None:
-                terms["latent_tv"] = cfg.latent_tv * sw.total_variation(src.extra)
+                terms["voxel_correction"] = cfg.voxel_correction * sw.magnitude(src.correction)
+            if src.extra is not None:
+                if cfg.latent_tv:
+                    terms["latent_tv"] = cfg.latent_tv * sw.total_variation(src.extra)
+                if cfg.latent_magnitude:
+                    terms["latent_magnitude"] = cfg.latent_magnitude * sw.magnitude(src.extra)
         if cfg.lbs_loss:
             x = gaussians["means"]
-            target = sw.knn_weights(self.tree, self.body.lbs_weights.float(), x, cfg.lbs_knn)
+            target = sw.topk_weights(self.tree, self.body.lbs_weights.float(), x, cfg.lbs_knn)
             terms["lbs"] = cfg.lbs_loss * F.mse_loss(self.weights(x)[:, : target.shape[1]], target)
-        if cfg.knn_std:
-            terms["knn_std"] = cfg.knn_std * self._knn_std(gaussians)
+        terms |= self._knn_std(gaussians)
         if cfg.small_scale:
             terms["small_scale"] = cfg.small_scale * gaussians["scales"].exp().max(-1).values.pow(2).mean()
         return terms
 
-    def _knn_std(self, gaussians: GaussianSet) -> Tensor:
-        """Mean std over each Gaussian's k nearest neighbours of its attributes (GART)."""
+    def _knn_std(self, gaussians: GaussianSet) -> dict[str, Tensor]:
+        """GART's smoothness terms: the std over each Gaussian's k nearest (itself included) of
+        each attribute, averaged over Gaussians and channels, one weighted term per attribute."""
+        cfg = self.cfg
+        attrs = {"knn_std_q": (cfg.knn_std_q, lambda: gaussians["quats"]),
+                 "knn_std_s": (cfg.knn_std_s, lambda: gaussians["scales"].exp()),
+                 "knn_std_o": (cfg.knn_std_o, lambda: torch.sigmoid(gaussians["opacities"])),
+                 "knn_std_color": (cfg.knn_std_color, lambda: gaussians["sh_dc"].flatten(1)),
+                 "knn_std_sh": (cfg.knn_std_sh, lambda: gaussians["sh_rest"].flatten(1))}  # fmt: skip
+        attrs = {name: (w, get) for name, (w, get) in attrs.items() if w}
+        if not attrs:
+            return {}
         x = gaussians["means"].detach().cpu().double().numpy()
-        k = min(self.cfg.knn_std_k + 1, len(x))
+        k = min(cfg.knn_std_k, len(x))
+        if k < 2:  # a std needs two samples
+            return {}
         _, idx = cKDTree(x).query(x, k=k)
         idx = torch.as_tensor(np.asarray(idx).reshape(len(x), k))
-        attrs = torch.cat([F.normalize(gaussians["quats"], dim=-1), gaussians["scales"].exp(),
-                           torch.sigmoid(gaussians["opacities"]), gaussians["sh_dc"].flatten(1)], 1)  # fmt: skip
-        return attrs[idx].std(1).mean()
+        terms = {}
+        for name, (w, get) in attrs.items():
+            values = get()
+            if values.shape[1]:  # no higher SH at degree 0: no term, as GART sets it to zero
+                terms[name] = w * values[idx].std(1).mean()
+        return terms
 
 
 @DEFORMERS.register("pose_residual")

@@ -3,11 +3,13 @@
 * ``nearest`` (GauHuman): the nearest body vertex's weights, corrected by an MLP that adds
   log-offsets, so w' = softmax(log(w + 1e-9) + Δ(x)).
 * ``voxel`` (GART): trilinear lookup in a frozen voxel grid of body weights spread by
-  inverse-distance k-NN and smoothing, plus a learned additive correction grid.
+  inverse-distance k-NN and diffusion, plus a learned additive correction grid; left
+  unnormalised, as GART leaves them.
 * ``triplane`` (HUGS): a decoder reading a learned triplane feature, softmax(logits / 0.1),
   pulled toward the weights of the nearest body vertices by a loss.
 
-Every source maps canonical points [N, 3] to weights [N, J] that sum to one.
+Every source maps canonical points [N, 3] to weights [N, J]; ``nearest`` and ``triplane``
+sum to one.
 """
 
 from __future__ import annotations
@@ -44,38 +46,74 @@ def mlp(sizes: list[int], act: type[nn.Module] = nn.ReLU) -> nn.Sequential:
 
 
 class Bounds(nn.Module):
-    """An axis-aligned box around the canonical body that grids and planes span.
+    """An axis-aligned box that grids and planes span, mapped to [-1, 1] per axis.
 
     Args:
-        vertices: canonical body vertices. [V, 3]
-        padding: the box is this factor larger than the body's bounding box.
+        centre: the box centre. [3]
+        half_size: half its size along x, y, z. [3]
     """
 
-    def __init__(self, vertices: Tensor, padding: float):
+    def __init__(self, centre: Tensor, half_size: Tensor):
         super().__init__()
+        self.register_buffer("centre", centre.float(), persistent=False)
+        self.register_buffer("half_size", half_size.float().clamp_min(1e-6), persistent=False)
+
+    @classmethod
+    def gart(cls, vertices: Tensor, depth_ratio: float) -> Bounds:
+        """GART's voxel box: a cube 1.2× the body's largest extent, its z side ÷ ``depth_ratio``. [V, 3]"""
         lo, hi = vertices.min(0).values, vertices.max(0).values
-        centre, half = (lo + hi) / 2, (hi - lo) / 2 * padding
-        self.register_buffer("centre", centre, persistent=False)
-        self.register_buffer("half_size", half.clamp_min(1e-6), persistent=False)
+        half = (hi - lo).max() / 2 * 1.2
+        return cls((lo + hi) / 2, torch.stack([half, half, half / depth_ratio]))
+
+    @classmethod
+    def cube(cls, vertices: Tensor, half: float) -> Bounds:
+        """A cube of the given half size about the body's box centre, grown to 1.1× the body if it is larger."""
+        lo, hi = vertices.min(0).values, vertices.max(0).values
+        return cls((lo + hi) / 2, torch.full((3,), max(half, 1.1 * float((hi - lo).max()) / 2)))
 
     def normalise(self, x: Tensor) -> Tensor:
         """Points to [-1, 1] box coordinates (grid_sample's convention). [N, 3]"""
         return (x - self.centre) / self.half_size
 
-    def cell_centres(self, shape: tuple[int, int, int]) -> Tensor:
-        """Centres of a [D, H, W] grid (D along z, H along y, W along x). [D·H·W, 3]"""
+    def nodes(self, shape: tuple[int, int, int]) -> Tensor:
+        """Nodes of a [D, H, W] grid whose corner nodes lie on the box's corners (D along z,
+        H along y, W along x; grid_sample with ``align_corners=True``). [D·H·W, 3] z-major"""
         D, H, W = shape
-        axes = [(torch.arange(n, dtype=self.centre.dtype) + 0.5) / n * 2 - 1 for n in (W, H, D)]
-        x, y, z = torch.meshgrid(*axes, indexing="xy")  # each [H, W, D]
-        grid = torch.stack([x, y, z], -1).permute(2, 0, 1, 3).reshape(-1, 3)  # [D·H·W, 3] z-major
-        return grid * self.half_size + self.centre
+        z, y, x = torch.meshgrid(*[torch.linspace(-1, 1, n) for n in (D, H, W)], indexing="ij")
+        return torch.stack([x, y, z], -1).reshape(-1, 3) * self.half_size + self.centre
 
 
 def sample_grid(volume: Tensor, coords: Tensor) -> Tensor:
-    """Trilinear lookup. volume [C, D, H, W], coords in [-1, 1] (x, y, z) [N, 3] → [N, C]"""
+    """Trilinear lookup between grid nodes. volume [C, D, H, W], coords in [-1, 1] (x, y, z) [N, 3] → [N, C]"""
     g = coords.to(volume.dtype)[None, :, None, None]  # [1, N, 1, 1, 3]
-    out = F.grid_sample(volume[None], g, mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(volume[None], g, mode="bilinear", padding_mode="border", align_corners=True)
     return out[0, :, :, 0, 0].T
+
+
+class OffsetNet(nn.Module):
+    """GauHuman's LBS-offset MLP: 4 ReLU layers of ``width`` with the encoded input
+    concatenated again after the third, then a linear layer to J; PyTorch's default init.
+
+    Args:
+        in_dim: size of the encoded position.
+        out_dim: J, the body's joints.
+        width: hidden width.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, width: int = 128):
+        super().__init__()
+        self.hidden = nn.ModuleList([nn.Linear(in_dim, width), nn.Linear(width, width), nn.Linear(width, width),
+                                     nn.Linear(width + in_dim, width)])  # fmt: skip
+        self.out = nn.Linear(width, out_dim)
+
+    def forward(self, h: Tensor) -> Tensor:
+        """Log-weight offsets of encoded positions. [N, in_dim] → [N, J]"""
+        z = h
+        for i, layer in enumerate(self.hidden):
+            z = torch.relu(layer(z))
+            if i == 2:  # the skip: the encoding joins the third layer's output
+                z = torch.cat([h, z], -1)
+        return self.out(z)
 
 
 class NearestWeights(nn.Module):
@@ -85,16 +123,15 @@ class NearestWeights(nn.Module):
         vertices: canonical body vertices. [V, 3]
         weights: their skinning weights. [V, J]
         offset_mlp: learn the log-offsets (False: plain nearest-vertex weights).
-        freqs, width, depth: the MLP's positional encoding and size.
+        freqs: frequencies of the position's encoding (10: 63 inputs).
     """
 
-    def __init__(self, vertices: Tensor, weights: Tensor, offset_mlp: bool, freqs: int = 10, width: int = 128,
-                 depth: int = 4):  # fmt: skip
+    def __init__(self, vertices: Tensor, weights: Tensor, offset_mlp: bool, freqs: int = 10):
         super().__init__()
         self.tree = cKDTree(vertices.detach().double().cpu().numpy())
         self.register_buffer("vertex_weights", weights.float(), persistent=False)
         self.freqs = freqs
-        self.offsets = zero_last(mlp([3 + 6 * freqs] + [width] * depth + [weights.shape[1]])) if offset_mlp else None
+        self.offsets = OffsetNet(3 + 6 * freqs, weights.shape[1]) if offset_mlp else None
 
     def forward(self, x: Tensor) -> Tensor:
         _, idx = self.tree.query(x.detach().double().cpu().numpy())
@@ -105,31 +142,52 @@ class NearestWeights(nn.Module):
         return torch.softmax(torch.log(w + 1e-9) + delta, -1)
 
 
+def diffusion_pass(grid: Tensor) -> Tensor:
+    """One of GART's smoothing passes: every interior cell moves 30% of the way to the mean of
+    its 6 face neighbours (w ← (w − mean)·0.7 + mean; boundary cells keep their value), then
+    every cell is renormalised to sum to one over the channels. [C, D, H, W]"""
+    mean = (grid[:, 2:, 1:-1, 1:-1] + grid[:, :-2, 1:-1, 1:-1] + grid[:, 1:-1, 2:, 1:-1] + grid[:, 1:-1, :-2, 1:-1]
+            + grid[:, 1:-1, 1:-1, 2:] + grid[:, 1:-1, 1:-1, :-2]) / 6  # fmt: skip
+    out = grid.clone()
+    out[:, 1:-1, 1:-1, 1:-1] = (grid[:, 1:-1, 1:-1, 1:-1] - mean) * 0.7 + mean
+    return out / out.sum(0, keepdim=True)
+
+
 def diffused_weight_grid(bounds: Bounds, shape: tuple[int, int, int], vertices: Tensor, weights: Tensor, k: int,
                          passes: int) -> Tensor:  # fmt: skip
-    """GART's base grid: inverse-distance k-NN body weights, then box smoothing, renormalised.
+    """GART's base grid: inverse-distance weights of the k nearest body vertices at every node
+    (distances clamped to [1e-4, 1] m), then ``passes`` of :func:`diffusion_pass`.
 
     Returns:
-        Weights per cell. [J, D, H, W]
+        Weights per node. [J, D, H, W]
     """
-    cells = bounds.cell_centres(shape).double().numpy()  # [D·H·W, 3]
-    dist, idx = cKDTree(vertices.detach().double().cpu().numpy()).query(cells, k=k)  # [M, k]
-    inv = 1.0 / np.maximum(dist, 1e-8)
+    nodes = bounds.nodes(shape).double().numpy()  # [D·H·W, 3]
+    dist, idx = cKDTree(vertices.detach().double().cpu().numpy()).query(nodes, k=k)  # [M, k]
+    inv = 1.0 / np.clip(dist, 1e-4, 1.0).reshape(len(nodes), -1)
+    idx = idx.reshape(len(nodes), -1)
     w = (weights.double().cpu().numpy()[idx] * (inv / inv.sum(1, keepdims=True))[..., None]).sum(1)  # [M, J]
     grid = torch.as_tensor(w, dtype=torch.float32).T.reshape(-1, *shape)  # [J, D, H, W]
     for _ in range(passes):
-        grid = F.avg_pool3d(grid[None], 3, stride=1, padding=1, count_include_pad=False)[0]
-        grid = grid / grid.sum(0, keepdim=True).clamp_min(1e-8)
+        grid = diffusion_pass(grid)
     return grid
 
 
 def total_variation(volume: Tensor) -> Tensor:
-    """Mean squared difference of neighbouring cells along each axis. volume [C, D, H, W]"""
-    return sum(volume.diff(dim=d).pow(2).mean() for d in (1, 2, 3))
+    """GART's TV: the mean absolute difference of neighbouring cells along each axis, averaged
+    over the three axes. volume [C, D, H, W]"""
+    return sum(volume.diff(dim=d).abs().mean() for d in (1, 2, 3)) / 3
+
+
+def magnitude(volume: Tensor) -> Tensor:
+    """GART's magnitude term: the L2 norm over channels, averaged over cells. volume [C, D, H, W]"""
+    return volume.norm(dim=0).mean()
 
 
 class VoxelWeights(nn.Module):
     """GART: frozen diffused body weights in a voxel grid plus a learned additive correction.
+
+    Weights are used as sampled, unnormalised, as GART uses them: the base sums to one, the
+    correction and the extra channels add to that.
 
     Args:
         vertices, weights: canonical body vertices [V, 3] and their weights [V, J].
@@ -142,8 +200,8 @@ class VoxelWeights(nn.Module):
     def __init__(self, vertices: Tensor, weights: Tensor, resolution: int, knn: int, passes: int, extra_channels: int,
                  extra_init: float):  # fmt: skip
         super().__init__()
-        self.bounds = Bounds(vertices, 1.2)
         shape = (max(1, resolution // 4), resolution, resolution)
+        self.bounds = Bounds.gart(vertices, shape[1] / shape[0])
         self.register_buffer("base", diffused_weight_grid(self.bounds, shape, vertices, weights, knn, passes),
                              persistent=False)  # fmt: skip
         J = weights.shape[1]
@@ -160,8 +218,29 @@ class VoxelWeights(nn.Module):
         parts = [base + sample_grid(self.correction, u)]
         if self.extra is not None:
             parts.append(sample_grid(self.extra, u))
-        w = torch.cat(parts, -1).clamp_min(0).to(x.dtype)
-        return w / w.sum(-1, keepdim=True).clamp_min(1e-8)
+        return torch.cat(parts, -1).to(x.dtype)
+
+
+class SkinningDecoder(nn.Module):
+    """HUGS's deformation head: two GELU layers, a weight-normed layer, GELU, a linear layer to
+    J logits and GELU on the logits; PyTorch's default init.
+
+    Args:
+        in_dim: the triplane feature size.
+        out_dim: J.
+        width: hidden width.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, width: int = 128):
+        super().__init__()
+        self.net = mlp([in_dim, width, width], nn.GELU)
+        self.skinning_linear = nn.utils.parametrizations.weight_norm(nn.Linear(width, width))
+        self.skinning = nn.Linear(width, out_dim)
+
+    def forward(self, f: Tensor) -> Tensor:
+        """Logits. [N, in_dim] → [N, J]"""
+        h = F.gelu(self.net(f))
+        return F.gelu(self.skinning(F.gelu(self.skinning_linear(h))))
 
 
 class TriplaneWeights(nn.Module):
@@ -169,8 +248,9 @@ class TriplaneWeights(nn.Module):
 
     Args:
         vertices, weights: canonical body vertices [V, 3] and their weights [V, J].
-        resolution, channels: each of the three planes is [channels, resolution, resolution].
-        width: the decoder's hidden width (two layers).
+        resolution, channels: each of the three planes is [channels, resolution, resolution],
+            spanning HUGS's ±1 m cube (centred on the body here).
+        width: the decoder's hidden width.
         prefit_steps: Adam steps fitting the decoder to the body weights at the canonical
             vertices before training (HUGS pre-fits its heads, see docs/methods.md).
     """
@@ -180,17 +260,17 @@ class TriplaneWeights(nn.Module):
     def __init__(self, vertices: Tensor, weights: Tensor, resolution: int, channels: int, width: int,
                  prefit_steps: int):  # fmt: skip
         super().__init__()
-        self.bounds = Bounds(vertices, 1.1)
+        self.bounds = Bounds.cube(vertices, 1.0)
         g = torch.Generator().manual_seed(0)
-        self.planes = nn.Parameter(0.1 * torch.randn(3, channels, resolution, resolution, generator=g))
-        self.decoder = mlp([3 * channels, width, width, weights.shape[1]], nn.GELU)
+        self.planes = nn.Parameter(torch.randn(3, channels, resolution, resolution, generator=g))
+        self.decoder = SkinningDecoder(3 * channels, weights.shape[1], width)
         self.prefit(vertices.detach().float(), weights.detach().float(), prefit_steps)
 
     def features(self, x: Tensor) -> Tensor:
         """Concatenated xy, xz, yz plane features. [N, 3C]"""
         u = self.bounds.normalise(x).to(self.planes.dtype)  # [N, 3]
         pairs = torch.stack([u[:, [0, 1]], u[:, [0, 2]], u[:, [1, 2]]])[:, :, None]  # [3, N, 1, 2]
-        f = F.grid_sample(self.planes, pairs, mode="bilinear", padding_mode="border", align_corners=False)
+        f = F.grid_sample(self.planes, pairs, mode="bilinear", padding_mode="border", align_corners=True)
         return f[..., 0].permute(2, 0, 1).reshape(x.shape[0], -1)  # [N, 3C]
 
     def forward(self, x: Tensor) -> Tensor:
@@ -207,9 +287,15 @@ class TriplaneWeights(nn.Module):
             opt.step()
 
 
-def knn_weights(tree: cKDTree, vertex_weights: Tensor, x: Tensor, k: int) -> Tensor:
-    """Mean skinning weights of the k nearest body vertices (HUGS's LBS target). [N, J]"""
-    _, idx = tree.query(x.detach().double().cpu().numpy(), k=k)
+def topk_weights(tree: cKDTree, vertex_weights: Tensor, x: Tensor, k: int) -> Tensor:
+    """HUGS's LBS target: the weights of the k nearest body vertices, blended by exp(−d²) (d in
+    m) over those whose weights are within an L1 distance of 0.02·ln(1/0.9) ≈ 0.0021 of the
+    nearest one's (HUGS's confidence exp(−Σ|w − w₀|/(2·0.1²)) > 0.9). [N, J]"""
+    d, idx = tree.query(x.detach().double().cpu().numpy(), k=k)
+    d = torch.as_tensor(np.asarray(d).reshape(len(x), -1), device=x.device)
     idx = torch.as_tensor(np.asarray(idx).reshape(len(x), -1), device=x.device)
-    return vertex_weights[idx].mean(1).to(x.dtype)
-
+    w = vertex_weights[idx].double()  # [N, k, J]
+    confident = torch.exp(-(w - w[:, :1]).abs().sum(-1) / (2 * 0.1**2)) > 0.9  # [N, k]; the nearest always is
+    blend = torch.exp(-(d**2)) * confident
+    blend = blend / blend.sum(1, keepdim=True)
+    return (blend[..., None] * w).sum(1).to(x.dtype)

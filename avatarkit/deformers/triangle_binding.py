@@ -12,7 +12,7 @@ from avatarkit import memory
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.pose_networks import FloaterRotation, pose_features
 from avatarkit.errors import AvatarkitError
-from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
 
 
@@ -84,8 +84,9 @@ class TriangleBinding(Deformer):
             "quats": torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(n, 1),
             "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype),
             "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype)),
-            # Random DC colour, as the official initialisation.
-            "sh_dc": (torch.rand(n, 1, 3, generator=g, dtype=dtype) - 0.5) / SH_C0,
+            # The official code stores U(0, 1)/255 as the SH DC coefficient (not as a colour):
+            # colours start at 0.5 + SH_C0·U(0, 1/255), a grey within 0.0012 of 0.5.
+            "sh_dc": torch.rand(n, 1, 3, generator=g, dtype=dtype) / 255,
             "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
         }
         binding = torch.arange(F).repeat_interleave(self.cfg.gaussians_per_face)  # [N]

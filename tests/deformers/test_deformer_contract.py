@@ -28,7 +28,8 @@ VARIANTS = {
                                             "canonical_pose": "big"}),
     "lbs-voxel-latent": ("lbs", {"weights": "voxel", "voxel_resolution": 16, "voxel_smoothing": 2,
                                  "latent_bones": 2, "canonical_pose": "da", "sh_in_frame": True,
-                                 "voxel_tv": 0.3, "voxel_correction": 0.3, "latent_tv": 0.5, "knn_std": 0.01,
+                                 "voxel_tv": 0.3, "voxel_correction": 0.3, "latent_tv": 0.5, "latent_magnitude": 0.3,
+                                 **{f"knn_std_{a}": 0.01 for a in ("q", "s", "o", "color", "sh")},
                                  "small_scale": 0.05}),
     "lbs-triplane": ("lbs", {"weights": "triplane", "triplane_resolution": 16, "triplane_channels": 4,
                              "triplane_prefit_steps": 5, "canonical_pose": "star", "shape_output": "quaternion",
@@ -134,7 +135,8 @@ def test_gradients_reach_every_trainable_tensor(body, variant):
 def test_regularisers_are_present_where_configured(body):
     deformer, gs, shape = make(body, "lbs-voxel-latent")
     terms = deformer.regularisers(gs, body(**shape), torch.ones(len(gs), dtype=torch.bool))
-    assert set(terms) == {"voxel_tv", "voxel_correction", "latent_tv", "knn_std", "small_scale"}
+    assert set(terms) == {"voxel_tv", "voxel_correction", "latent_tv", "latent_magnitude", "small_scale",
+                          *(f"knn_std_{a}" for a in ("q", "s", "o", "color", "sh"))}  # fmt: skip
     deformer, gs, shape = make(body, "lbs-triplane")
     assert set(deformer.regularisers(gs, body(**shape), torch.ones(len(gs), dtype=torch.bool))) == {"lbs"}
 

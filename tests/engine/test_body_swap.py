@@ -19,9 +19,9 @@ from avatarkit.engine.trainer import Trainer
 from builders import FAST, compose_run, method_names
 
 BODY_MODELS = ["native", "anny", "cage"]
-#: Deformer sizes shrunk for a two-step run, where the method has them (a twice-subdivided
-#: Anny body is 220k Gaussians; a 256² triplane prefit takes a minute on two cores).
-TINY_DEFORMER = {"subdivisions": 0, "triplane_resolution": 32, "triplane_prefit_steps": 2, "voxel_resolution": 16}
+#: Deformer sizes shrunk for a two-step run, where the method has them (HUGS starts
+#: from 110k Gaussians; a 256² triplane prefit takes a minute on two cores).
+TINY_DEFORMER = {"init_count": 0, "triplane_resolution": 32, "triplane_prefit_steps": 2, "voxel_resolution": 16}
 
 
 def tiny_run(method: str, body: str) -> dict:

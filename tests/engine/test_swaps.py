@@ -14,7 +14,7 @@ from builders import FAST, compose_run, fast, method_names
 
 CONF = Path(__file__).resolve().parents[2] / "avatarkit" / "conf"
 PRESETS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml")) for group in ("deformer", "densifier")}
-SMALL = {"hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
+SMALL = {"hugs": ["deformer.init_count=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
          "gart": ["deformer.voxel_resolution=16", "deformer.voxel_smoothing=2"]}  # fmt: skip
 
 #: (method, group, preset) → what the error must say.

@@ -8,4 +8,4 @@ shape_output: covariance
 init_scale: knn
 init_rotation: identity
 init_opacity: 0.1
-init_color: random
+init_color: 0.4980392     # 127/255: the official random SH DC in [0, 1/255) through its uint8 point-cloud file
