@@ -200,6 +200,7 @@ class LBS(Deformer):
         self.register_buffer("canon_vertices", verts, persistent=False)
         self.register_buffer("canon_inverse", torch.linalg.inv(canon.joint_transforms[0].detach().float()),
                              persistent=False)  # [J, 4, 4]  fmt: skip
+        self.register_buffer("rest_root", rest.joints[0, 0].detach().float(), persistent=False)  # [3]
         self.tree = cKDTree(verts.double().numpy())
         W = self.body.lbs_weights.detach().float()
         J = W.shape[1]
@@ -304,6 +305,11 @@ class LBS(Deformer):
         M = (W @ T[:, :3, :].reshape(T.shape[0], 12)).view(-1, 3, 4)  # [N, 3, 4]
         R, t = M[..., :3], M[..., 3]
         means = (R @ x[..., None])[..., 0] + t
+        if self.cfg.weights == "voxel":
+            # GART's weights need not sum to one, and it adds the global translation once after
+            # blending; the body's transforms carry it, so Σw·transl is replaced by transl.
+            transl = posed.joints[0, 0] - self.rest_root.to(means.dtype)  # the root turns about itself
+            means = means - (W.sum(-1, keepdim=True) - 1) * transl
         frames = R @ quat_to_rotmat(F.normalize(gaussians["quats"], dim=-1))
         return means, frames, gaussians["scales"].exp(), gaussians["opacities"].squeeze(-1)
 

@@ -362,3 +362,17 @@ def test_initial_colours_are_the_official_ones(body):
     tb = DEFORMERS.build(preset("triangle_binding"), body=body)
     params, _ = tb.initial(body(betas=torch.zeros(1, 10)), sh_degree=0)
     assert 0 <= params["sh_dc"].min() and params["sh_dc"].max() < 1 / 255 and params["sh_dc"].std() > 0
+
+
+def test_gart_adds_the_global_translation_once(body):
+    """GART: μ = Σ(w·T)·μ_c + trans, with weights that need not sum to one."""
+    deformer = prepared(body, preset("gart", voxel_resolution=16, voxel_smoothing=1))
+    params, attrs = deformer.initial(None, sh_degree=1)
+    gs = GaussianSet(params, attrs)
+    with torch.no_grad():
+        deformer.weight_source.correction.fill_(0.02)  # weights sum to 1 + 24·0.02 + 4·1e-4
+        pose = {"betas": torch.zeros(1, 10), "body_pose": 0.3 * torch.ones(1, 69), "global_orient": torch.tensor([[0.1, 0.4, 0.0]])}
+        transl = torch.tensor([[0.3, -0.2, 1.5]])
+        moved = deformer(gs, body(**pose, transl=transl)).means
+        still = deformer(gs, body(**pose)).means
+    torch.testing.assert_close(moved - still, transl.expand_as(moved), rtol=0, atol=1e-5)
