@@ -4,6 +4,7 @@ weights: triplane
 canonical_pose: star
 shape_output: quaternion
 init_count: 110210        # SMPL's 6,890 vertices subdivided twice (n_subdivision: 2), whatever the template
+subdivisions: 0           # whole-mesh subdivisions instead (with init_count=0)
 init_scale: edge
 init_rotation: normal
 init_opacity: 0.1
