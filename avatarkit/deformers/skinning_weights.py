@@ -292,10 +292,10 @@ def topk_weights(tree: cKDTree, vertex_weights: Tensor, x: Tensor, k: int) -> Te
     m) over those whose weights are within an L1 distance of 0.02·ln(1/0.9) ≈ 0.0021 of the
     nearest one's (HUGS's confidence exp(−Σ|w − w₀|/(2·0.1²)) > 0.9). [N, J]"""
     d, idx = tree.query(x.detach().double().cpu().numpy(), k=k)
-    d = torch.as_tensor(np.asarray(d).reshape(len(x), -1), device=x.device)
+    d = torch.as_tensor(np.asarray(d).reshape(len(x), -1), dtype=vertex_weights.dtype, device=x.device)
     idx = torch.as_tensor(np.asarray(idx).reshape(len(x), -1), device=x.device)
-    w = vertex_weights[idx].double()  # [N, k, J]
+    w = vertex_weights[idx]  # [N, k, J]
     confident = torch.exp(-(w - w[:, :1]).abs().sum(-1) / (2 * 0.1**2)) > 0.9  # [N, k]; the nearest always is
     blend = torch.exp(-(d**2)) * confident
     blend = blend / blend.sum(1, keepdim=True)
-    return (blend[..., None] * w).sum(1).to(x.dtype)
+    return torch.einsum("nk,nkj->nj", blend, w).to(x.dtype)
