@@ -181,6 +181,8 @@ class LBS(Deformer):
         color = cfg.init_color
         if color != "random" and not (isinstance(color, (int, float)) and 0 <= color <= 1):
             raise AvatarkitError(f"deformer.init_color must be 'random' or a grey level in [0, 1], got {color!r}")
+        if cfg.init_count < 0:
+            raise AvatarkitError(f"deformer.init_count must be ≥ 0, got {cfg.init_count}")
         if cfg.init_count and cfg.subdivisions:
             raise AvatarkitError("deformer.init_count and deformer.subdivisions both set; set one of them to 0")
         if cfg.latent_bones and cfg.weights != "voxel":

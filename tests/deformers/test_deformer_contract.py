@@ -230,3 +230,12 @@ def test_floaters_turn_about_the_face_point_below_them(body):
     expected = anchor + ((still.means - anchor) @ R.T)
     assert torch.allclose(turned.means[floating], expected[floating], atol=1e-5)
     assert (turned.means[floating] - still.means[floating]).norm(dim=-1).max() > 1e-3
+
+
+@pytest.mark.parametrize("cfg,message", [({"init_color": "grey"}, "init_color must be 'random' or a grey level"),
+                                         ({"init_color": 1.5}, "init_color must be 'random' or a grey level"),
+                                         ({"init_count": -1}, "init_count must be ≥ 0"),
+                                         ({"init_count": 100, "subdivisions": 1}, "init_count and deformer.subdivisions")])
+def test_bad_initialisation_settings_fail_in_one_line(body, cfg, message):
+    with pytest.raises(AvatarkitError, match=message):
+        DEFORMERS.build({"name": "lbs", **cfg}, body=body)

@@ -205,7 +205,7 @@ def interpolation_bound(verts: np.ndarray, weights: np.ndarray, reach: np.ndarra
 
 
 def test_voxel_weights_at_the_vertices_are_the_bodys_within_the_interpolation_error(body):
-    """The base grid without diffusion, looked up at the body's own vertices (GART's 64³ grid).
+    """The base grid without diffusion, looked up at the body's own vertices (GART's 16×64×64 grid).
 
     Tolerance, per vertex: a lookup is a convex combination of the 8 corner nodes of its
     cell (within one cell diagonal δ); each node's value is a convex combination of its 30
