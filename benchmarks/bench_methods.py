@@ -11,7 +11,7 @@ Extra overrides per method go after `--set METHOD=OVERRIDE` (repeatable) and are
 under the table.
 
     python benchmarks/bench_methods.py [--methods gaussianavatars gart hugs gauhuman] \\
-        [--subjects default synth_body_sparse] [--own-length] [--set hugs=train.iterations=600] \\
+        [--subjects default synth_body_sparse] [--own-length] [--set hugs=deformer.init_count=55000] \\
         [--out outputs/bench_methods]
 """
 
