@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from avatarkit.cli import reports_errors
-from avatarkit.engine import checkpoint
+from avatarkit.engine import checkpoint, run_config
 from avatarkit.engine.avatar import find_run, load_run
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import table as tables
@@ -61,13 +61,22 @@ def print_results(results: dict[str, Any]) -> None:
 
 
 def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames: int) -> bool:
-    """Whether the run's results file for ``protocol`` matches its newest checkpoint and these settings."""
+    """Whether the run's results file for ``protocol`` was measured on its newest checkpoint
+    (same name, step and SHA-256), its current config.yaml and these settings."""
     path = results_path(run_dir, protocol.name)
     if not path.is_file():
         return False
-    saved = json.loads(path.read_text())
+    try:
+        saved = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return False  # a damaged results file is measured again
+    if not isinstance(saved, dict):
+        return False
     ckpt = checkpoint.latest(run_dir)
-    return (saved.get("checkpoint") == str(ckpt.relative_to(run_dir)) and saved.get("protocol") == protocol.to_dict()
+    return (saved.get("checkpoint") == str(ckpt.relative_to(run_dir)) and saved.get("checkpoint_step") == checkpoint.step_of(ckpt)
+            and saved.get("checkpoint_sha256") == checkpoint.sha256(ckpt)
+            and saved.get("config_sha256") == run_config.sha256(run_dir)
+            and saved.get("protocol") == protocol.to_dict()
             and set(splits) <= set(saved.get("splits", {})) and saved.get("max_frames") == max_frames)  # fmt: skip
 
 

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from pathlib import Path
 from typing import Any
 
 import hydra
-import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from avatarkit.cli import reports_errors
-from avatarkit.engine import checkpoint
+from avatarkit.commands.run_folder import RunLock, remove_refused
+from avatarkit.engine import checkpoint, run_config
 from avatarkit.engine.avatar import find_run
 from avatarkit.engine.losses import LossConfig
 from avatarkit.engine.schedule import PaperSchedule
@@ -25,27 +24,44 @@ from avatarkit.export.source import start_training_from
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="train")
 @reports_errors
 def main(cfg: DictConfig) -> float:
-    """Trains and returns the final training PSNR, the objective for Hydra sweepers."""
+    """Trains and returns the final training PSNR, the objective for Hydra sweepers.
+
+    The run folder is locked while this process trains in it; bad input found while
+    setting up removes what this invocation created and nothing else.
+    """
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.resume:
         # The run continues in its own folder with its own config; this invocation's is dropped.
-        _remove_if_only_setup_files(run_dir)
-        run_dir = find_run(str(cfg.resume), cfg.outputs)
-        trainer = Trainer(yaml.safe_load((run_dir / "config.yaml").read_text()), run_dir)
-        trainer.load_state(checkpoint.load(checkpoint.latest(run_dir)))
-    else:
         try:
-            plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-            check_config(plain)
-            trainer = Trainer(plain, run_dir)
-            if cfg.init_from:
-                start_training_from(trainer, Path(str(cfg.init_from)))
+            resumed = find_run(str(cfg.resume), cfg.outputs)
         except Exception:
-            _remove_if_only_setup_files(run_dir)
+            remove_refused(run_dir)
             raise
-    stats = trainer.fit()
+        if not _same(run_dir, resumed):
+            remove_refused(run_dir)
+        with RunLock(resumed):
+            trainer = Trainer(run_config.read(resumed), resumed)
+            trainer.load_state(checkpoint.load(checkpoint.latest(resumed)))
+            stats = trainer.fit()
+        run_dir = resumed
+    else:
+        with RunLock(run_dir):  # a folder another process trains in is refused, and left alone
+            try:
+                plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+                check_config(plain)
+                trainer = Trainer(plain, run_dir)
+                if cfg.init_from:
+                    start_training_from(trainer, Path(str(cfg.init_from)))
+            except Exception:
+                remove_refused(run_dir)
+                raise
+            stats = trainer.fit()
     print(f"run: {run_dir}")
     return stats.get("psnr", float("nan"))
+
+
+def _same(a: Path, b: Path) -> bool:
+    return a.exists() and b.exists() and a.resolve() == b.resolve()
 
 
 #: Top-level keys of a run config besides the sections checked against their dataclasses.
@@ -77,20 +93,3 @@ def check_config(cfg: dict[str, Any]) -> None:
     seed = cfg.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise AvatarkitError(f"seed must be an integer, got {seed!r}")
-
-
-def _remove_if_only_setup_files(run_dir: Path) -> None:
-    """Bad input found while setting up leaves no run folder behind.
-
-    Only a folder holding nothing but what Hydra and this command wrote before training
-    is removed, so a run directory pointed at an existing folder is never emptied.
-    """
-    setup_files = {".hydra", "train.log", "config.yaml"}
-    if run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= setup_files:
-        for name in setup_files:
-            path = run_dir / name
-            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
-        run_dir.rmdir()
-        for parent in list(run_dir.parents)[:2]:  # <method>/<subject>/ when they held only this run
-            if parent.is_dir() and not any(parent.iterdir()):
-                parent.rmdir()

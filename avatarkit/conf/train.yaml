@@ -68,6 +68,9 @@ render:
   far_plane: 100.0
 
 hydra:
+  callbacks:
+    run_folder:  # refuses a non-empty run folder before Hydra writes into it
+      _target_: avatarkit.commands.run_folder.RunFolderGuard
   run:
     dir: ${outputs}/${hydra:runtime.choices.method}/${hydra:runtime.choices.data}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 
 
@@ -78,6 +79,6 @@ def write_mask(path: Path, mask: np.ndarray) -> None:
 
 
 def _write(path: Path, data: np.ndarray) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), data):
-        raise AvatarkitError(f"{path}: could not be written")
+    with replacing(Path(path)) as tmp:
+        if not cv2.imwrite(str(tmp), data):
+            raise AvatarkitError(f"{path}: could not be written")

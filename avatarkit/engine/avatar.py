@@ -130,6 +130,7 @@ class LoadedRun:
     avatar: Avatar
     rasterizer: Any
     step: int
+    checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
 
 
 def find_run(run: str, outputs: str = "outputs") -> Path:
@@ -148,16 +149,14 @@ def find_run(run: str, outputs: str = "outputs") -> Path:
 
 def load_run(run_dir: Path) -> LoadedRun:
     """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
-    import yaml
-
-    from avatarkit.engine import checkpoint
+    from avatarkit.engine import checkpoint, run_config
     from avatarkit.rasterizers import RASTERIZERS
 
-    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    cfg = run_config.read(run_dir)
     data, body, deformer = build_components(cfg)
     state = checkpoint.load(checkpoint.latest(run_dir))
     gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     deformer.prepare(subject_shape(data))
     deformer.load_state_dict(state["deformer"])
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
-    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"])
+    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"], state["loaded_from"])

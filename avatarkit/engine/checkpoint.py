@@ -1,15 +1,21 @@
-"""Checkpoints written atomically and read without executing code."""
+"""Checkpoints written atomically and read without executing code or trusting their sizes."""
 
 from __future__ import annotations
 
-import os
-import tempfile
+import hashlib
+import io
+import re
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
+from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
+
+#: ``step-<digits>.pt``: what :func:`latest` considers; other names in the folder are ignored.
+NAME = re.compile(r"step-(\d+)\.pt")
 
 
 def save(path: Path, state: dict[str, Any]) -> None:
@@ -17,41 +23,58 @@ def save(path: Path, state: dict[str, Any]) -> None:
 
     A crash at any moment leaves either the previous file or the new one, never a torn one.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    with replacing(Path(path), fsync=True) as tmp:
+        torch.save(state, tmp)
 
 
 def load(path: Path) -> dict[str, Any]:
-    """Reads a checkpoint with ``weights_only=True``: tensors and plain data only."""
+    """Reads a checkpoint with ``weights_only=True``: tensors and plain data only.
+
+    Every tensor must fit its stored bytes (no zero-stride giants), the Gaussians must
+    agree on their count and SH size, and the trained values (Gaussians, deformer) must
+    be finite. The state gains ``loaded_from``: the file and the SHA-256 of the bytes read.
+    """
+    path = Path(path)
     if not path.is_file():
         raise AvatarkitError(f"{path}: checkpoint not found")
+    data = path.read_bytes()
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch reports refused globals and torn files alike
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise AvatarkitError(f"{path}: not a loadable avatarkit checkpoint ({first})") from exc
+        raise AvatarkitError(f"{path}: not a loadable avatarkit checkpoint ({load_failure(exc)})") from exc
     if not isinstance(state, dict):
         raise AvatarkitError(f"{path}: a checkpoint holds a dict of training state, found {type(state).__name__}")
+    check_tensors(state, str(path), finite=False)
+    if "gaussians" in state:
+        sh_degree = state.get("sh_degree", 3)
+        if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 4:
+            raise AvatarkitError(f"{path}: 'sh_degree' must be an integer 0..4, found {sh_degree!r}")
+        check_gaussians(state["gaussians"], sh_degree, str(path))
+        check_tensors({"gaussians": state["gaussians"], "deformer": state.get("deformer", {})}, str(path))
+    state["loaded_from"] = {"file": str(path), "sha256": hashlib.sha256(data).hexdigest()}
     return state
 
 
+def sha256(path: Path) -> str:
+    """SHA-256 of a checkpoint file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def step_of(path: Path) -> int:
+    """The step a checkpoint's name gives (``step-0000300.pt`` -> 300)."""
+    match = NAME.fullmatch(Path(path).name)
+    if match is None:
+        raise AvatarkitError(f"{path}: not a checkpoint name (expected step-<number>.pt)")
+    return int(match.group(1))
+
+
 def latest(run_dir: Path) -> Path:
-    """The newest checkpoint of a run."""
-    ckpts = sorted((run_dir / "checkpoints").glob("step-*.pt"))
+    """The newest checkpoint of a run, by the step in its name."""
+    ckpts = [p for p in (Path(run_dir) / "checkpoints").glob("step-*.pt") if NAME.fullmatch(p.name)]
     if not ckpts:
-        raise AvatarkitError(f"{run_dir}: no checkpoints under checkpoints/ (expected step-*.pt)")
-    return ckpts[-1]
+        raise AvatarkitError(f"{run_dir}: no checkpoints under checkpoints/ (expected step-<number>.pt)")
+    return max(ckpts, key=step_of)

@@ -13,9 +13,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from avatarkit import atomic
 from avatarkit.data.base import Frame
 from avatarkit.data.images import read_rgb, write_mask, write_rgba
-from avatarkit.engine import checkpoint
+from avatarkit.engine import checkpoint, run_config
 from avatarkit.engine.avatar import LoadedRun, body_args
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
@@ -212,15 +213,14 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
             results_splits[split + TTO_SUFFIX] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, tto=True,
                                                                 memory=memory)  # fmt: skip
     timed = [s for s in results_splits.values() if s["render_s"]]
-    ckpt = checkpoint.latest(run_dir)
+    record = run_record(run, run_dir)
     results = {
         "format": RESULTS_FORMAT,
         "method": run.cfg.get("method_name"),
         "subject": run.cfg.get("subject"),
         "seed": run.cfg.get("seed"),
         "run": str(run_dir),
-        "checkpoint": str(ckpt.relative_to(run_dir)) if ckpt.is_relative_to(run_dir) else str(ckpt),
-        "checkpoint_step": run.step,
+        **record,
         "max_frames": max_frames,
         "protocol": protocol.to_dict(),
         "lpips": lpips_record,
@@ -236,13 +236,24 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         "splits": results_splits,
     }
     path = results_path(run_dir, protocol.name)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(path)
+    atomic.write_text(path, json.dumps(results, indent=2))
     if pred_dir is not None:
         info = {k: results[k] for k in ("method", "subject", "run", "checkpoint", "protocol")}
-        (pred_dir / "info.json").write_text(json.dumps(info, indent=2))
+        atomic.write_text(pred_dir / "info.json", json.dumps(info, indent=2))
     return results
+
+
+def run_record(run: LoadedRun, run_dir: Path) -> dict[str, Any]:
+    """What was evaluated: the checkpoint file read (not the newest at the end), its step and
+    SHA-256, and the SHA-256 of the run's config.yaml."""
+    loaded = run.checkpoint or {}
+    ckpt = Path(loaded["file"]) if loaded.get("file") else checkpoint.latest(run_dir)
+    return {
+        "checkpoint": str(ckpt.relative_to(run_dir)) if ckpt.is_relative_to(run_dir) else str(ckpt),
+        "checkpoint_step": run.step,
+        "checkpoint_sha256": loaded.get("sha256") or checkpoint.sha256(ckpt),
+        "config_sha256": run_config.sha256(run_dir),
+    }
 
 
 def _warm_up(run: LoadedRun, splits: list[str]) -> None:

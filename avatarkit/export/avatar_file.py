@@ -18,15 +18,16 @@ The file is a ``torch.save`` archive of plain tensors, strings and numbers, read
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
+from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
 
 FORMAT = "avatarkit-avatar-1"
 #: Keys every avatar file holds, and the types they must have.
@@ -86,31 +87,28 @@ def write(path: Path, state: dict[str, Any]) -> None:
     """Writes an avatar file atomically (temporary file, fsync, rename)."""
     missing = sorted(set(REQUIRED) - set(state))
     assert not missing, missing
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with replacing(Path(path), fsync=True) as tmp:
+        torch.save(state, tmp)
+
+
+#: Largest image side a stored camera may ask to render.
+MAX_IMAGE_SIDE = 16384
 
 
 def read(path: Path) -> dict[str, Any]:
-    """Reads and checks an avatar file; tensors and plain data only (``weights_only=True``)."""
+    """Reads and checks an avatar file; tensors and plain data only (``weights_only=True``).
+
+    Tensors must fit the bytes the file holds, the Gaussians must agree on their count,
+    match the stored SH degree and stay within the run's ``densifier.max_gaussians``, and
+    every float value must be finite.
+    """
     path = Path(path)
     if not path.is_file():
         raise AvatarkitError(f"{path}: avatar file not found")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # refused globals, torn archives and foreign files alike
-        raise AvatarkitError(f"{path}: not a loadable avatarkit avatar file ({_reason(exc)})") from exc
+        raise AvatarkitError(f"{path}: not a loadable avatarkit avatar file ({load_failure(exc)})") from exc
     if not isinstance(state, dict):
         raise AvatarkitError(f"{path}: an avatar file holds a dict, found {type(state).__name__}")
     if state.get("format") != FORMAT:
@@ -118,31 +116,41 @@ def read(path: Path) -> dict[str, Any]:
     for key, kind in REQUIRED.items():
         if not isinstance(state.get(key), kind):
             raise AvatarkitError(f"{path}: '{key}' must be a {kind.__name__}, found {type(state.get(key)).__name__}")
-    gaussians = state["gaussians"]
-    for key in ("params", "attrs"):
-        group = gaussians.get(key)
-        if not isinstance(group, dict) or not all(isinstance(v, torch.Tensor) for v in group.values()):
-            raise AvatarkitError(f"{path}: 'gaussians.{key}' must map names to tensors")
-    sizes = {k: v.shape[0] if v.dim() else None for k, v in [*gaussians["params"].items(), *gaussians["attrs"].items()]}
-    if not gaussians["params"] or len(set(sizes.values())) != 1:
-        raise AvatarkitError(f"{path}: per-Gaussian tensors must share their first dimension, found {sizes}")
+    check_tensors(state, str(path))
+    if not 0 <= state["sh_degree"] <= 4:
+        raise AvatarkitError(f"{path}: 'sh_degree' must be 0..4, found {state['sh_degree']}")
+    cap = _max_gaussians(state["config"], path)
+    check_gaussians(state["gaussians"], state["sh_degree"], str(path), cap)
     T = state["timesteps"].shape[0]
     for name, value in state["body_params"].items():
         if not isinstance(value, torch.Tensor) or value.dim() != 2 or value.shape[0] != T:
             raise AvatarkitError(f"{path}: body_params '{name}' must be a [{T}, D] tensor")
-        if not bool(torch.isfinite(value).all()):
-            raise AvatarkitError(f"{path}: body_params '{name}' has NaN/Inf values")
     for split, cams in state["cameras"].items():
-        if not isinstance(cams, dict) or set(cams) != {"K", "w2c", "size", "timestep", "camera"}:
-            raise AvatarkitError(f"{path}: cameras '{split}' must hold K, w2c, size, timestep and camera")
+        _check_cameras(cams, f"{path}: cameras '{split}'")
     return state
 
 
-def _reason(exc: Exception) -> str:
-    """torch.load's refusal in one line, without its advice to load unsafely."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if lines and lines[0].startswith("Weights only load failed"):
-        at = next((i for i, line in enumerate(lines) if "WeightsUnpickler error" in line), len(lines) - 1)
-        detail = lines[at + 1] if at + 1 < len(lines) else "refused"
-        return f"not tensors and plain data only, or not a torch archive: {detail}"
-    return lines[0] if lines else type(exc).__name__
+def _max_gaussians(config: str, path: Path) -> int:
+    """The cap the stored run config's densifier sets (0: none)."""
+    try:
+        cfg = yaml.safe_load(config)
+    except yaml.YAMLError as exc:
+        raise AvatarkitError(f"{path}: 'config' is not valid YAML ({exc.__class__.__name__})") from exc
+    if not isinstance(cfg, dict) or not all(isinstance(cfg.get(k), dict) for k in ("body_model", "deformer")):
+        raise AvatarkitError(f"{path}: 'config' must be a run config with 'body_model' and 'deformer' sections")
+    cap = (cfg.get("densifier") or {}).get("max_gaussians", 0) if isinstance(cfg.get("densifier"), dict) else 0
+    return cap if isinstance(cap, int) and not isinstance(cap, bool) and cap > 0 else 0
+
+
+def _check_cameras(cams: Any, where: str) -> None:
+    """A split's cameras: K [C, 3, 3], w2c [C, 4, 4], size [C, 2] within bounds, timestep and camera [C]."""
+    shapes = {"K": (3, 3), "w2c": (4, 4), "size": (2,), "timestep": (), "camera": ()}
+    if not isinstance(cams, dict) or set(cams) != set(shapes) or not all(isinstance(v, torch.Tensor) for v in cams.values()):
+        raise AvatarkitError(f"{where} must hold K, w2c, size, timestep and camera tensors")
+    C = cams["K"].shape[0] if cams["K"].dim() else -1
+    for key, tail in shapes.items():
+        if tuple(cams[key].shape) != (C, *tail):
+            raise AvatarkitError(f"{where}: '{key}' is {list(cams[key].shape)}, expected [{C}{''.join(f', {d}' for d in tail)}]")
+    if C and not (1 <= int(cams["size"].min()) and int(cams["size"].max()) <= MAX_IMAGE_SIDE):
+        raise AvatarkitError(f"{where}: image sizes must lie in 1..{MAX_IMAGE_SIDE}, found "
+                             f"{int(cams['size'].min())}..{int(cams['size'].max())}")  # fmt: skip

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 
 MESH_FORMATS = ("obj", "ply", "glb")
@@ -24,7 +25,5 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     if kind not in MESH_FORMATS:
         raise AvatarkitError(f"{path}: mesh format '{kind}' is not one of {list(MESH_FORMATS)}")
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    mesh.export(str(tmp), file_type=kind)
-    tmp.replace(path)
+    with replacing(path) as tmp:
+        mesh.export(str(tmp), file_type=kind)

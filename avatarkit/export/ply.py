@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.bake import bake
 from avatarkit.gaussians import Gaussians, inverse_sigmoid
@@ -61,10 +62,8 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     vertex = np.empty(n, dtype=[(name, "<f4") for name in names])
     for i, name in enumerate(names):
         vertex[name] = values[:, i]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(tmp))
-    tmp.replace(path)
+    with replacing(Path(path)) as tmp:
+        PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(tmp))
     return n
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarkit.atomic import write_bytes
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.bake import bake
 from avatarkit.gaussians import SH_C0, Gaussians
@@ -53,8 +54,5 @@ def encode_splat(gs: Gaussians, sh_degree: int) -> np.ndarray:
 def write_splat(path: Path, gs: Gaussians, sh_degree: int) -> int:
     """Writes a ``.splat`` file; returns how many Gaussians were written."""
     records = encode_splat(gs, sh_degree)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(records.tobytes())
-    tmp.replace(path)
+    write_bytes(Path(path), records.tobytes())
     return len(records)

@@ -1,0 +1,97 @@
+"""Writing files and folders whole or not at all: a temporary name beside the target, then a rename.
+
+A reader never sees a half-written file, a failed writer leaves no temporary behind, and
+the target is only replaced once the new content is complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from avatarkit.errors import AvatarkitError
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextmanager
+def replacing(path: Path, fsync: bool = False) -> Iterator[Path]:
+    """A temporary file beside ``path`` that replaces it when the block ends without an error.
+
+    The temporary keeps ``path``'s suffix, so writers that pick a format by the name
+    (OpenCV, trimesh) write the right one.
+
+    Args:
+        path: the file to write.
+        fsync: flush the file and its folder to disk (checkpoints, avatar files).
+
+    Yields:
+        The temporary path to write to; removed if the block raises.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would hide the file from other users
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if fsync:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def write_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
+    """Writes ``data`` to ``path`` through a temporary file and a rename."""
+    with replacing(path, fsync) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` through a temporary file and a rename."""
+    with replacing(path) as tmp:
+        tmp.write_text(text)
+
+
+@contextmanager
+def new_folder(path: Path) -> Iterator[Path]:
+    """A temporary folder beside ``path`` that is renamed to ``path`` when the block succeeds.
+
+    ``path`` must not exist or be an empty folder: a folder with content was not made by
+    this invocation and is never replaced.
+
+    Yields:
+        The temporary folder to fill; removed with its content if the block raises.
+    """
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise AvatarkitError(f"{path}: exists and is not an empty folder; give a new folder (nothing was written)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        if path.is_dir():
+            path.rmdir()  # empty, checked above; rmdir fails rather than delete anything that appeared since
+        os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
