@@ -115,8 +115,7 @@ def preprocess(settings: PreprocessSettings) -> Path:
     """Runs every stage and returns the written capture folder."""
     _check(settings)
     out = Path(settings.out).expanduser()
-    if out.exists() and not settings.overwrite and any(out.iterdir()):
-        raise AvatarkitError(f"out: {out} exists and is not empty; add overwrite=true to replace it")
+    _check_out(out, settings)
     sources = discover(Path(settings.input), "input")
     names = [s.name for s in sources]
     mask_sources = _mask_sources(settings, names)
@@ -139,16 +138,57 @@ def preprocess(settings: PreprocessSettings) -> Path:
             report = {"settings": asdict(settings), "cameras": written, "frames": frames,
                       "masks": "user" if mask_sources else ("background subtraction" if plates else "none"),
                       "calibration": calibration}  # fmt: skip
-            (tmp / "preprocess.json").write_text(json.dumps(report, indent=1, default=str))
+            (tmp / REPORT).write_text(json.dumps(report, indent=1, default=str))
             shutil.rmtree(tmp / "work", ignore_errors=True)
-            if out.exists():
-                shutil.rmtree(out)
-            os.rename(tmp, out)
+            _replace(out, tmp)
             bar.update(1)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+#: The file every capture this command writes holds; ``overwrite=true`` replaces only such a folder.
+REPORT = "preprocess.json"
+
+
+def _check_out(out: Path, settings: PreprocessSettings) -> None:
+    """``out`` must be new or empty, or a capture this command wrote (with ``overwrite=true``),
+    and apart from every input: equal to, inside or above one, replacing it would delete it."""
+    target = out.resolve()
+    for key in ("input", "masks", "background", "cameras", "calibration_images"):
+        value = getattr(settings, key)
+        if not value:
+            continue
+        source = Path(value).expanduser().resolve()
+        if target == source or target in source.parents or source in target.parents:
+            how = "is" if target == source else "lies above" if target in source.parents else "lies inside"
+            raise AvatarkitError(f"out={out} {how} {key}={value}; write the capture to a folder apart from the inputs")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise AvatarkitError(f"out={out}: exists and is not a folder")
+    if not any(out.iterdir()):
+        return
+    if not settings.overwrite:
+        raise AvatarkitError(f"out={out}: exists and is not empty; add overwrite=true to replace a capture written before")
+    if not (out / REPORT).is_file():
+        raise AvatarkitError(f"out={out}: overwrite=true replaces only a capture avatarkit wrote (with {REPORT}); "
+                             "this folder has none, so it is left alone")  # fmt: skip
+
+
+def _replace(out: Path, tmp: Path) -> None:
+    """Renames the finished ``tmp`` to ``out``; an earlier capture there moves aside first and is removed last."""
+    old = None
+    if out.exists():
+        if any(out.iterdir()):
+            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            os.rename(out, old)
+        else:
+            out.rmdir()
+    os.rename(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def _mask_sources(settings: PreprocessSettings, names: list[str]) -> dict[str, Source]:

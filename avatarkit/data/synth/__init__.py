@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from avatarkit.atomic import new_folder
 from avatarkit.data.synth.format import SynthFormat, SynthSpec, cached_subject
 from avatarkit.data.synth.subject import make_subject
 from avatarkit.errors import AvatarkitError
@@ -52,14 +53,18 @@ def synth_main(
             raise AvatarkitError(f"synth layout '{layout}' holds SMPL bodies; use kind=body (heads: layout=nersemble)")
         if out is None:
             raise AvatarkitError(f"synth layout '{layout}' needs out=DIR")
-        path = write_layout(out, layout, seed, resolution, n_cameras, n_frames, variant)
+        with new_folder(Path(out)) as tmp:  # a failed run leaves no half-written subject
+            write_layout(tmp, layout, seed, resolution, n_cameras, n_frames, variant)
+        path = Path(out)
         print(f"synthetic body in the {layout} layout in {path} ({time.perf_counter() - start:.1f} s)")
         return path
     kind = kind or "head"
     if out is None:
         path = cached_subject(SynthSpec(kind, seed, resolution, n_cameras, n_frames, variant))
     else:
-        path = make_subject(out, kind, seed, resolution, n_cameras, n_frames, variant)
+        with new_folder(Path(out)) as tmp:
+            make_subject(tmp, kind, seed, resolution, n_cameras, n_frames, variant)
+        path = Path(out)
     print(f"synthetic {kind} subject in {path} ({time.perf_counter() - start:.1f} s)")
     return path
 
