@@ -22,8 +22,10 @@ from avatarkit.errors import AvatarkitError
 
 try:  # numpy >= 2 moved the module; files name the old one
     from numpy._core import multiarray as _multiarray
+    from numpy._core import numeric as _numeric
 except ImportError:  # pragma: no cover - numpy 1.x
     from numpy.core import multiarray as _multiarray  # type: ignore[no-redef]
+    from numpy.core import numeric as _numeric  # type: ignore[no-redef]
 
 
 class ChumpyData:
@@ -57,7 +59,12 @@ _NUMPY_NAMES = {
     ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
+    # Protocol 5 pickles an array's bytes as a buffer that ``_frombuffer`` views (no copy).
+    ("numpy.core.numeric", "_frombuffer"): _numeric._frombuffer,
+    ("numpy._core.numeric", "_frombuffer"): _numeric._frombuffer,
 }
+#: Python 3 writes ``bytes`` at protocols 0-2 as ``_codecs.encode(text, "latin1")``.
+_LATIN1 = {"latin1", "latin-1", "iso-8859-1", "iso8859-1", "l1"}
 _SPARSE_MODULES = ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse.csr", "scipy.sparse._csr",
                    "scipy.sparse.coo", "scipy.sparse._coo", "scipy.sparse._arrays")  # fmt: skip
 _SPARSE_NAMES = {"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"}
@@ -89,12 +96,22 @@ class SafeUnpickler(pickle.Unpickler):
             return getattr(scipy.sparse, name)
         if (module, name) in _PLAIN_NAMES:
             return super().find_class(module, name)
+        if (module, name) == ("_codecs", "encode"):
+            return self._latin1_bytes
         if module == "chumpy" or module.startswith("chumpy."):
             return ChumpyData
         raise AvatarkitError(
             f"{self.path}: refused to load class {module}.{name}: model pickles may only hold "
             "numpy arrays, scipy sparse matrices and chumpy arrays"
         )
+
+
+    def _latin1_bytes(self, text: Any, encoding: Any = "utf-8", errors: Any = "strict") -> bytes:
+        """``_codecs.encode`` as the pickler calls it for bytes: text to latin-1, nothing else."""
+        if not isinstance(text, str) or not isinstance(encoding, str) or encoding.lower() not in _LATIN1:
+            raise AvatarkitError(f"{self.path}: refused _codecs.encode({type(text).__name__}, {encoding!r}): "
+                                 "model pickles encode bytes as latin-1 text only")  # fmt: skip
+        return text.encode("latin1")
 
 
 def load_pickle(path: Path) -> dict[str, Any]:

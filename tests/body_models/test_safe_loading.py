@@ -109,3 +109,74 @@ def test_missing_file_and_folder(tmp_path):
         build("flame", model_path=str(tmp_path / "nope.pkl"))
     with pytest.raises(AvatarkitError, match="no smpl model file in this folder"):
         build("smpl", model_path=str(tmp_path))
+
+
+# ---------------------------------------------------------------------------------------
+# Files written by Python 3: every pickle protocol, as converted (chumpy-free) files circulate.
+
+
+def _python3_pickle(source, path, protocol: int):
+    """The npz's arrays (a scipy sparse regressor, a bytes entry) pickled by Python 3 at ``protocol``."""
+    data = dict(np.load(source))
+    data["J_regressor"] = scipy.sparse.csc_matrix(data["J_regressor"])
+    data["bs_style"], data["note"] = "lbs", b"\x00\xffbytes"  # bytes: _codecs.encode at protocols 0-2
+    with open(path, "wb") as f:
+        pickle.dump(data, f, protocol=protocol)
+    return path
+
+
+@pytest.mark.parametrize("protocol", range(6))
+def test_python3_pickles_of_every_protocol_load(tmp_path, smpl_files, protocol):
+    path = _python3_pickle(smpl_files["npz"], tmp_path / f"smpl_p{protocol}.pkl", protocol)
+    globals_used = {arg for op, arg, _ in pickletools.genops(io.BytesIO(path.read_bytes())) if op.name == "GLOBAL"}
+    if protocol <= 2:
+        assert "_codecs encode" in globals_used  # what the issue's files need
+    data = load_pickle(path)
+    assert data["note"] == b"\x00\xffbytes"
+    npz = np.load(smpl_files["npz"])
+    for key in ("v_template", "shapedirs", "posedirs", "weights"):
+        np.testing.assert_array_equal(data[key], npz[key])
+    np.testing.assert_array_equal(data["J_regressor"].toarray(), npz["J_regressor"])
+
+
+@pytest.mark.parametrize("encoding", ["utf-8", "rot13", "zlib_codec"])
+def test_codecs_encode_only_as_latin1(tmp_path, encoding):
+    path = tmp_path / "codec.pkl"
+    path.write_bytes(b"\x80\x02}q\x00X\x01\x00\x00\x00aq\x01c_codecs\nencode\nq\x02X\x02\x00\x00\x00xyq\x03X"
+                     + bytes([len(encoding), 0, 0, 0]) + encoding.encode() + b"q\x04\x86q\x05Rq\x06s.")
+    with pytest.raises(AvatarkitError, match=f"codec.pkl: refused _codecs.encode.*{encoding}"):
+        load_pickle(path)
+
+
+def test_codecs_decode_is_refused(tmp_path):
+    path = tmp_path / "decode.pkl"
+    path.write_bytes(b"\x80\x02c_codecs\ndecode\nq\x00.")
+    with pytest.raises(AvatarkitError, match="refused to load class _codecs.decode"):
+        load_pickle(path)
+
+
+def _file_styles(tmp_path, files, kind):
+    """Every style of model file holding the same arrays: npz, official (chumpy) pkl, Python 3 pkl 0-5."""
+    styles = {"npz": files["npz"], "official_chumpy_pkl": files["pkl"]}
+    for protocol in range(6):
+        styles[f"python3_protocol_{protocol}"] = _python3_pickle(files["npz"], tmp_path / f"{kind}_p{protocol}.pkl", protocol)
+    return styles
+
+
+def test_float64_matches_smplx_on_every_file_style(tmp_path, smpl_files, flame_files):
+    """After ``.double()`` the forward matches smplx's float64 model to 1e-10 whatever the file's style."""
+    import torch
+    from smplx_ref import FLAME_SIZES, SMPL_SIZES, random_inputs, smplx_flame, smplx_smpl
+
+    refs = {"smpl": smplx_smpl(smpl_files["npz"], torch.float64),
+            "flame": smplx_flame(flame_files["npz"], tmp_path / "smplx", torch.float64)}  # fmt: skip
+    sizes = {"smpl": SMPL_SIZES, "flame": FLAME_SIZES}
+    joints = {"smpl": 24, "flame": 5}
+    for kind, files in (("smpl", smpl_files), ("flame", flame_files)):
+        inputs = {k: v.detach() for k, v in random_inputs(sizes[kind], 4, torch.float64).items()}
+        ref = refs[kind](**inputs)
+        for style, path in _file_styles(tmp_path, files, kind).items():
+            ours = build(kind, model_path=str(path)).double()(**inputs)
+            err = max((ours.vertices - ref.vertices).abs().max().item(),
+                      (ours.joints - ref.joints[:, : joints[kind]]).abs().max().item())  # fmt: skip
+            assert err <= 1e-10, f"{kind} {style}: max error {err:.3g}"
