@@ -2,8 +2,9 @@
 
 Each record is position (3 × float32), linear scale (3 × float32), RGBA (4 × uint8: the SH
 DC colour and the activated opacity, × 255) and the rotation (4 × uint8: the unit wxyz
-quaternion as q·128 + 128). Records are sorted largest first by scale_0·scale_1·scale_2 ·
-opacity, the order antimatter15's converter writes and its viewer streams.
+quaternion as q·128 + 128), the bytes rounded to the nearest step. Records are sorted
+largest first by scale_0·scale_1·scale_2 · opacity, the order antimatter15's converter
+writes and its viewer streams.
 """
 
 from __future__ import annotations
@@ -45,10 +46,15 @@ def encode_splat(gs: Gaussians, sh_degree: int) -> np.ndarray:
     records = np.empty(len(means), RECORD)
     records["position"] = means
     records["scale"] = scales
-    records["rgba"] = np.clip(np.concatenate([rgb, opac[:, None]], 1) * 255, 0, 255).astype(np.uint8)
-    records["rot"] = np.clip(q * 128 + 128, 0, 255).astype(np.uint8)
+    records["rgba"] = quantise(np.concatenate([rgb, opac[:, None]], 1) * 255)
+    records["rot"] = quantise(q * 128 + 128)
     order = np.argsort(-(scales.prod(1) * opac), kind="stable")
     return records[order]
+
+
+def quantise(values: np.ndarray) -> np.ndarray:
+    """Nearest uint8, clipped to 0..255 (a plain cast would truncate: a -0.5 step bias)."""
+    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
 
 
 def write_splat(path: Path, gs: Gaussians, sh_degree: int) -> int:

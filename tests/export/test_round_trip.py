@@ -19,9 +19,9 @@ from avatarkit.export.source import dataset_pose, open_source
 from tiny_avatars import psnr, render_plain
 
 SH_C0 = 0.28209479177387814
-#: .splat stores colour and opacity as 8 bits (truncated) and rotations as 8-bit
-#: quaternion components: each colour is off by up to 1/255 (mean 0.5/255, about 55 dB on
-#: its own), opacity the same, rotations by up to ~0.5°. It also drops view-dependent
+#: .splat stores colour and opacity as 8 bits (rounded) and rotations as 8-bit
+#: quaternion components: each colour is off by up to 0.5/255, opacity the same,
+#: rotations by up to ~0.5°. It also drops view-dependent
 #: colour, which the tiny avatar does not have yet (its SH rest terms are still 0).
 #: Measured: 57-59 dB here; 50-51 dB for a 2,000-step head against its DC-only render.
 #: 45 dB keeps a margin for other subjects and still fails any decoding error (a swapped
@@ -97,10 +97,10 @@ def test_exported_ply_and_splat_render_like_the_avatar(tiny_run, tmp_path):
     np.testing.assert_allclose(splat["means"][mine], ply["means"][theirs], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(splat["scales"][mine], ply["scales"][theirs], rtol=1e-5)
     rgba = np.concatenate([0.5 + SH_C0 * ply["sh"][theirs, 0], ply["opacities"][theirs, None]], 1)
-    want = np.clip(rgba * 255, 0, 255).astype(np.uint8)
+    want = np.clip(np.rint(rgba * 255), 0, 255).astype(np.uint8)
     assert np.abs(splat["bytes"][mine, 24:28].astype(int) - want).max() <= 1  # float32 vs float64 at a boundary
     q = ply["quats"][theirs]
-    assert np.abs(splat["bytes"][mine, 28:32].astype(int) - np.clip(q * 128 + 128, 0, 255).astype(np.uint8)).max() <= 1
+    assert np.abs(splat["bytes"][mine, 28:32].astype(int) - np.clip(np.rint(q * 128 + 128), 0, 255).astype(np.uint8)).max() <= 1
     # ... in the spec's order: largest scale_0·scale_1·scale_2·opacity first.
     size = np.empty(len(mine))
     size[mine] = (ply["scales"].prod(1) * ply["opacities"])[theirs]  # each record's unquantised size
