@@ -49,11 +49,9 @@ def resolve(model_path: str, kind: str, candidates: Sequence[str]) -> Path:
 
 def _read(path: Path) -> dict[str, Any]:
     if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                return {key: npz[key] for key in npz.files}
-        except Exception as exc:  # torn zips, and object arrays (they need pickle, which is refused)
-            raise AvatarkitError(f"{path}: unreadable npz model file ({exc})") from exc
+        from avatarkit.data.npyfiles import load_npz  # headers checked before any array is read
+
+        return load_npz(path)
     if path.suffix == ".pkl":
         return load_pickle(path)
     raise AvatarkitError(f"{path}: model files must end in .pkl or .npz")

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.data.images import read_mask, read_rgb
+from avatarkit.data.images import image_size, read_mask, read_rgb
 from avatarkit.errors import AvatarkitError
 from avatarkit.registry import Registry
 
@@ -167,10 +167,14 @@ class DatasetFormat(ABC):
             self._check_params(t)
 
     def _check_frame(self, frame: Frame) -> None:
-        rgb, alpha = read_rgb(frame.image_path, self.background)
-        h, w = rgb.shape[:2]
+        w, h = image_size(frame.image_path)  # from the header: a wrong size is refused before decoding
         if (w, h) != (frame.width, frame.height):
             raise AvatarkitError(f"{frame.image_path}: image is {w}x{h}, the dataset says {frame.width}x{frame.height}")
+        if frame.mask_path is not None and Path(frame.mask_path).suffix != ".npy":
+            mw, mh = image_size(frame.mask_path)
+            if (mw, mh) != (w, h):
+                raise AvatarkitError(f"{frame.mask_path}: mask is {mw}x{mh}, its image {frame.image_path.name} is {w}x{h}")
+        read_rgb(frame.image_path, self.background)
         if frame.mask_path is not None:
             mask = read_mask(frame.mask_path)
             if mask.shape != (h, w):
@@ -190,6 +194,27 @@ class DatasetFormat(ABC):
 
 
 DATASETS: Registry[DatasetFormat] = Registry("dataset", DatasetFormat)
+
+
+#: How far a camera rotation may be from orthonormal: max |RᵀR − I| (float32 files reach 1e-6).
+ROTATION_TOLERANCE = 1e-3
+
+
+def check_rotation(R: np.ndarray, where: str, key: str) -> None:
+    """Refuses a camera rotation that shears, scales or reflects.
+
+    Args:
+        R: the 3x3 block of a camera transform. [3, 3]
+        where: the file (and frame), for messages.
+        key: the key it came from.
+    """
+    R = np.asarray(R, np.float64)
+    error = float(np.abs(R.T @ R - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        raise AvatarkitError(f"{where}: '{key}' rotation is not orthonormal (max |RᵀR − I| = {error:.3g}, tolerance "
+                             f"{ROTATION_TOLERANCE:g}); expected a rigid camera transform")  # fmt: skip
+    if np.linalg.det(R) < 0:
+        raise AvatarkitError(f"{where}: '{key}' rotation is a reflection (determinant < 0); expected a rigid camera transform")
 
 
 def fov_to_focal(angle: float, size: float) -> float:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from avatarkit.data.base import SPLITS, DatasetFormat, Frame
-from avatarkit.data.images import read_mask, read_rgb
+from avatarkit.data.images import image_size, read_mask, read_rgb
 from avatarkit.data.npyfiles import load_npy
 from avatarkit.errors import AvatarkitError
 
@@ -148,6 +148,9 @@ class CapturedFormat(DatasetFormat):
         return rgb, mask
 
     def _check_frame(self, frame: Frame) -> None:
+        w, h = image_size(frame.image_path)  # from the header: a wrong size is refused before decoding
+        if (w, h) != (frame.width, frame.height):
+            raise AvatarkitError(f"{frame.image_path}: image is {w}x{h}, the dataset says {frame.width}x{frame.height}")
         rgb, mask = self._read_raw(frame)
         h, w = rgb.shape[:2]
         if (w, h) != (frame.width, frame.height):
@@ -172,11 +175,3 @@ def check_background(values) -> tuple[float, float, float]:
         raise AvatarkitError(f"data.background: {list(values)} must be 3 values in 0..1")
     return bg  # type: ignore[return-value]
 
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file, read by decoding it."""
-    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if data is None:
-        what = "file missing" if not Path(path).is_file() else "cannot be decoded (truncated or not an image)"
-        raise AvatarkitError(f"{path}: {what}")
-    return int(data.shape[1]), int(data.shape[0])

@@ -2,21 +2,82 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 
 
+#: Largest image accepted: 2^27 pixels (16384 × 8192), 32768 a side. Sizes are read from
+#: the file's header and checked before any pixel is decoded.
+MAX_PIXELS = 1 << 27
+MAX_SIDE = 1 << 15
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the file's header, without decoding; refused past the bounds.
+
+    Args:
+        path: PNG, JPEG or any format Pillow identifies, or OpenEXR.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AvatarkitError(f"{path}: file missing")
+    try:
+        size = _header_size(path)
+    except AvatarkitError:
+        raise
+    except Image.DecompressionBombError as exc:
+        raise AvatarkitError(f"{path}: the header declares an image over {MAX_PIXELS} pixels ({exc})") from exc
+    except Exception as exc:  # unidentified or unreadable headers alike
+        raise AvatarkitError(f"{path}: cannot be decoded (truncated or not an image)") from exc
+    w, h = size
+    if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE and w * h <= MAX_PIXELS):
+        raise AvatarkitError(f"{path}: the header declares {w}x{h} pixels; images may have at most {MAX_PIXELS} "
+                             f"pixels and {MAX_SIDE} a side")  # fmt: skip
+    return size
+
+
+def _header_size(path: Path) -> tuple[int, int]:
+    if path.suffix.lower() == ".exr":
+        import OpenEXR
+
+        lo, hi = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
+        return int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own bound applies below
+        with Image.open(path) as im:  # reads the header only
+            return im.size
+
+
+def _jpeg_complete(path: Path) -> bool:
+    """Whether a JPEG ends with its end-of-image marker (libjpeg only warns on a cut file)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(0, f.tell() - 4096))
+        tail = f.read().rstrip(b"\x00")  # some writers pad after the marker
+    return tail.endswith(b"\xff\xd9")
+
+
 def _decode(path: Path) -> np.ndarray:
-    """The file's pixels as float32 in 0..1, channels in file order. [H, W] or [H, W, C]"""
+    """The file's pixels as float32 in 0..1, channels in file order. [H, W] or [H, W, C]
+
+    The header's size is checked first; a file that then decodes to another size, or a
+    JPEG cut short, is refused.
+    """
+    w, h = image_size(path)
+    if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(path):
+        raise AvatarkitError(f"{path}: cannot be decoded (truncated: the JPEG has no end-of-image marker)")
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None:
-        what = "file missing" if not Path(path).is_file() else "cannot be decoded (truncated or not an image)"
-        raise AvatarkitError(f"{path}: {what}")
+        raise AvatarkitError(f"{path}: cannot be decoded (truncated or not an image)")
+    if data.shape[:2] != (h, w):
+        raise AvatarkitError(f"{path}: decodes to {data.shape[1]}x{data.shape[0]}, its header says {w}x{h}; damaged")
     if data.dtype == np.uint8:
         return data.astype(np.float32) / 255.0
     if data.dtype == np.uint16:

@@ -13,16 +13,19 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame, fov_to_focal
+from avatarkit.data.base import DATASETS, ROTATION_TOLERANCE, SPLITS, DatasetFormat, Frame, check_rotation, fov_to_focal
+from avatarkit.data.images import image_size
+from avatarkit.data.npyfiles import load_npz
 from avatarkit.errors import AvatarkitError
 
 # Flips the y and z camera axes: OpenGL/Blender (y up, z back) <-> OpenCV (y down, z forward).
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 _MODEL_SUFFIXES = (".npz", ".pkl")
+#: Largest array a per-timestep parameter file may hold (a FLAME static offset is 60 KB).
+PARAM_FILE_BYTES = 64 << 20
 
 
 def opengl_c2w_to_opencv_w2c(c2w: np.ndarray) -> np.ndarray:
@@ -104,8 +107,9 @@ def _camera_to_world(value: Any, where: str) -> np.ndarray:
         raise AvatarkitError(f"{where}: 'transform_matrix' has shape {c2w.shape}, expected 4x4")
     if not np.isfinite(c2w).all():
         raise AvatarkitError(f"{where}: 'transform_matrix' holds NaN/Inf values")
-    if abs(np.linalg.det(c2w[:3, :3])) < 1e-8:
-        raise AvatarkitError(f"{where}: 'transform_matrix' is singular; expected a rigid camera-to-world transform")
+    check_rotation(c2w[:3, :3], where, "transform_matrix")
+    if np.abs(c2w[3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOLERANCE:
+        raise AvatarkitError(f"{where}: 'transform_matrix' last row is {c2w[3].tolist()}, expected [0, 0, 0, 1]")
     return c2w
 
 
@@ -117,22 +121,10 @@ def _resolve(root: Path, rel: str) -> Path:
     return path
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    """(width, height) read from the image itself, for jsons that do not list them."""
-    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if data is None:
-        raise AvatarkitError(f"{path}: json lists no 'w'/'h' and the image cannot be read")
-    return data.shape[1], data.shape[0]
-
-
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise AvatarkitError(f"{path}: body parameter file missing")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: np.asarray(data[k]) for k in data.files}
-    except Exception as exc:  # zip and pickle errors alike mean a damaged file
-        raise AvatarkitError(f"{path}: cannot be read as npz ({exc})") from exc
+    return load_npz(path, max_bytes=PARAM_FILE_BYTES)
 
 
 def _vector(data: dict[str, np.ndarray], key: str, size: int | None, path: Path, default: bool) -> np.ndarray:
@@ -312,7 +304,7 @@ class NersembleFormat(DatasetFormat):
         mask = _resolve(self.root, _path_value(entry, "fg_mask_path", where)) if entry.get("fg_mask_path") else None
         w, h = _get(entry, top, "w"), _get(entry, top, "h")
         if w is None or h is None:
-            w, h = _image_size(image)
+            w, h = image_size(image)  # the json lists none: the image header's
         w = _number(w, "w", where, positive=True, integer=True)
         h = _number(h, "h", where, positive=True, integer=True)
         c2w = _camera_to_world(entry["transform_matrix"], where)

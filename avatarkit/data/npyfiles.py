@@ -8,7 +8,9 @@ file cannot run code; anything else is refused with the file's name.
 
 from __future__ import annotations
 
+import math
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -33,11 +35,54 @@ class _DataUnpickler(SafeUnpickler):
             ) from None
 
 
-def load_npy(path: Path) -> Any:
+#: Largest array a data file may declare unless its reader says otherwise.
+MAX_ARRAY_BYTES = 1 << 30
+#: Deflate cannot expand data by more than about 1032:1; a member that claims more lies.
+_MAX_DEFLATE_RATIO = 1100
+
+
+def _read_header(f: Any) -> tuple[tuple[int, ...], bool, np.dtype]:
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(f)
+    return np.lib.format.read_array_header_2_0(f, max_header_size=10000)
+
+
+def check_declared(where: str, shape: tuple[int, ...], dtype: np.dtype, available: int, max_bytes: int,
+                   expected: tuple[int | None, ...] | None = None) -> None:  # fmt: skip
+    """Refuses an array header whose size the file cannot hold, that exceeds ``max_bytes``, or
+    whose shape is not ``expected`` (None entries match any size), before anything is allocated.
+
+    Args:
+        where: the file (and key), for messages.
+        shape, dtype: what the header declares.
+        available: bytes the file (or zip member) holds after the header.
+        max_bytes: the reader's bound.
+        expected: the shape the reader needs, or None.
+    """
+    if expected is not None and (len(shape) != len(expected) or any(e is not None and e != s for e, s in zip(expected, shape))):
+        shown = "[" + ", ".join("N" if e is None else str(e) for e in expected) + "]"
+        raise AvatarkitError(f"{where}: the header declares shape {list(shape)}, expected {shown}")
+    if dtype.hasobject:
+        return  # pickled objects: their bytes are in the file, read by the restricted unpickler
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > available:
+        raise AvatarkitError(f"{where}: the header declares {list(shape)} {dtype} ({nbytes} bytes), the file holds "
+                             f"only {available}; truncated or damaged")  # fmt: skip
+    if nbytes > max_bytes:
+        raise AvatarkitError(f"{where}: the header declares {list(shape)} {dtype} ({nbytes} bytes), more than the "
+                             f"{max_bytes} bytes this file may hold")  # fmt: skip
+
+
+def load_npy(path: Path, expected: tuple[int | None, ...] | None = None, max_bytes: int = MAX_ARRAY_BYTES) -> Any:
     """The contents of a ``.npy`` file: an array, or the object a pickled 0-d array holds.
+
+    The header is checked against the file's size, ``max_bytes`` and ``expected`` first.
 
     Args:
         path: the file.
+        expected: the array's shape (None entries: any size), or None for any.
+        max_bytes: the largest array accepted.
 
     Returns:
         The array; for object arrays of one element (a pickled dict), that element.
@@ -47,11 +92,8 @@ def load_npy(path: Path) -> Any:
         raise AvatarkitError(f"{path}: file missing")
     try:
         with open(path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            else:
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            shape, fortran, dtype = _read_header(f)
+            check_declared(str(path), shape, dtype, path.stat().st_size - f.tell(), max_bytes, expected)
             if not dtype.hasobject:
                 f.seek(0)
                 return np.load(f, allow_pickle=False)
@@ -65,11 +107,49 @@ def load_npy(path: Path) -> Any:
     return array
 
 
-def load_npz(path: Path) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` file; object arrays (pickles) are refused."""
+def npz_headers(path: Path, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Each array's declared shape and dtype, read from its header only, every size checked.
+
+    A member's declared size must fit what it can hold (its stored bytes, or what deflate
+    can expand them to) and its array header must fit the member.
+    """
+    path = Path(path)
+    headers = {}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                where = f"{path} member '{info.filename}'"
+                limit = info.compress_size * (_MAX_DEFLATE_RATIO if info.compress_type != zipfile.ZIP_STORED else 1)
+                if info.file_size > limit + 1024:
+                    raise AvatarkitError(f"{where}: declares {info.file_size} bytes from {info.compress_size} stored; damaged")
+                with archive.open(info) as f:
+                    shape, _, dtype = _read_header(f)
+                    header = f.tell()
+                check_declared(f"{path} key '{key}'", shape, dtype, info.file_size - header, max_bytes)
+                headers[key] = (shape, dtype)
+    except AvatarkitError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, NotImplementedError) as exc:
+        raise AvatarkitError(f"{path}: cannot be read as npz ({type(exc).__name__}: {exc})") from exc
+    return headers
+
+
+def load_npz(path: Path, expected: dict[str, tuple[int | None, ...]] | None = None,
+             max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]:  # fmt: skip
+    """Every array of an ``.npz`` file, headers checked first; object arrays (pickles) are refused.
+
+    Args:
+        path: the file.
+        expected: shapes of keys the reader needs (None entries: any size); others any shape.
+        max_bytes: the largest array accepted.
+    """
     path = Path(path)
     if not path.is_file():
         raise AvatarkitError(f"{path}: file missing")
+    for key, (shape, dtype) in npz_headers(path, max_bytes).items():
+        if expected and key in expected:
+            check_declared(f"{path} key '{key}'", shape, dtype, math.prod(shape) * dtype.itemsize, max_bytes, expected[key])
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: np.asarray(data[k]) for k in data.files}

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.data.base import DATASETS, SPLITS, Frame
+from avatarkit.data.base import DATASETS, SPLITS, Frame, check_rotation
 from avatarkit.data.captured import CapturedFormat, opencv_to_avatarkit_K, readonly
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.data.npyfiles import load_npz
@@ -183,8 +183,7 @@ def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
     if w2c.shape not in ((4, 4), (3, 4)):
         raise AvatarkitError(f"{path}: 'extrinsic' has shape {list(w2c.shape)}, expected [4, 4] world-to-camera")
     w2c = np.vstack([w2c[:3], [0, 0, 0, 1]])
-    if abs(np.linalg.det(w2c[:3, :3]) - 1.0) > 1e-3:
-        raise AvatarkitError(f"{path}: 'extrinsic' rotation has determinant {np.linalg.det(w2c[:3, :3]):.4f}, expected a rotation")
+    check_rotation(w2c[:3, :3], str(path), "extrinsic")
     sizes = []
     for key in ("width", "height"):
         value = numeric(data[key], key, path).reshape(-1)

@@ -20,7 +20,8 @@ from typing import Any, Optional
 import numpy as np
 
 from avatarkit.data.base import DATASETS, SPLITS, Frame
-from avatarkit.data.captured import CapturedFormat, Lens, image_size, opencv_to_avatarkit_K, readonly
+from avatarkit.data.captured import CapturedFormat, Lens, opencv_to_avatarkit_K, readonly
+from avatarkit.data.images import image_size
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.data.npyfiles import load_npy
 from avatarkit.data.smpl_params import numeric, pelvis_joint, shape_vector, zju_to_smplx

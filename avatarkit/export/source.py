@@ -19,6 +19,7 @@ from torch import Tensor
 
 from avatarkit.body_models import BODY_MODELS
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
+from avatarkit.data.npyfiles import load_npz
 from avatarkit.deformers import DEFORMERS
 from avatarkit.engine.avatar import Avatar, body_args, find_run, load_run
 from avatarkit.errors import AvatarkitError
@@ -252,11 +253,7 @@ def read_pose_file(path: Path, source: AvatarSource) -> tuple[list[Pose], list[s
     path = Path(path)
     if not path.is_file():
         raise AvatarkitError(f"{path}: pose file not found")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: np.asarray(npz[k]) for k in npz.files}
-    except Exception as exc:
-        raise AvatarkitError(f"{path}: not a readable npz of arrays ({exc})") from exc
+    arrays = load_npz(path)
     accepted = body_arg_names(source.avatar.body)
     unknown = sorted(set(arrays) - set(accepted))
     if unknown:
