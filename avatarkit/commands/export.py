@@ -12,7 +12,7 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import MESH_FORMATS, write_mesh
 from avatarkit.export.bake import bake
 from avatarkit.export.ply import write_ply
-from avatarkit.export.source import open_source, save_avatar, select_pose
+from avatarkit.export.source import open_source, plain_name, save_avatar, select_pose
 from avatarkit.export.splat import write_splat
 
 FORMATS = ("ply", "splat", "mesh", "avatar")
@@ -45,7 +45,8 @@ def main(cfg: DictConfig) -> None:
     if cfg.mesh_format not in MESH_FORMATS:
         raise AvatarkitError(f"mesh_format must be one of {list(MESH_FORMATS)}, got {cfg.mesh_format!r}")
     source = open_source(str(cfg.run), cfg.outputs, body_model_path=cfg.body_model_path)
-    name = f"{source.cfg.get('method_name') or 'avatar'}_{source.cfg.get('subject') or 'subject'}"
+    # Names from inside the avatar's config are names, never paths.
+    name = f"{plain_name(source.cfg.get('method_name'), 'avatar')}_{plain_name(source.cfg.get('subject'), 'subject')}"
     default_dir = source.out_dir("export")
     several = len(formats) > 1
     posed = [f for f in formats if f != "avatar"]

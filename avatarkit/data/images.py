@@ -32,8 +32,6 @@ def image_size(path: Path) -> tuple[int, int]:
         size = _header_size(path)
     except AvatarkitError:
         raise
-    except Image.DecompressionBombError as exc:
-        raise AvatarkitError(f"{path}: the header declares an image over {MAX_PIXELS} pixels ({exc})") from exc
     except Exception as exc:  # unidentified or unreadable headers alike
         raise AvatarkitError(f"{path}: cannot be decoded (truncated or not an image)") from exc
     w, h = size
@@ -51,8 +49,15 @@ def _header_size(path: Path) -> tuple[int, int]:
         return int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own bound applies below
-        with Image.open(path) as im:  # reads the header only
-            return im.size
+        try:
+            with Image.open(path) as im:  # reads the header only
+                return im.size
+        except Image.DecompressionBombError:
+            # Pillow refuses to say how large; its format's own reader (what Image.open runs
+            # before its check) does, so the message can name the size.
+            fmt = Image.registered_extensions().get(path.suffix.lower())
+            with open(path, "rb") as f:
+                return Image.OPEN[fmt][0](f, str(path)).size
 
 
 def _jpeg_complete(path: Path) -> bool:
@@ -141,5 +146,9 @@ def write_mask(path: Path, mask: np.ndarray) -> None:
 
 def _write(path: Path, data: np.ndarray) -> None:
     with replacing(Path(path)) as tmp:
-        if not cv2.imwrite(str(tmp), data):
+        try:
+            written = cv2.imwrite(str(tmp), data)
+        except cv2.error as exc:  # no writer for the suffix
+            raise AvatarkitError(f"{path}: could not be written ({str(exc).strip().splitlines()[-1]})") from exc
+        if not written:
             raise AvatarkitError(f"{path}: could not be written")

@@ -8,6 +8,7 @@ body-model arguments in smplx names, one row per frame) or the canonical (rest) 
 from __future__ import annotations
 
 import inspect
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,16 @@ def open_source(
         source.rasterizer = RASTERIZERS.build({"name": rasterizer})
     source.avatar.eval()
     return source
+
+
+def plain_name(value: Any, fallback: str) -> str:
+    """A value read from a file made safe as part of a file name: letters, digits, ``._+-``.
+
+    Separators, ``..`` and anything else are replaced, so a crafted ``method_name`` such as
+    ``../../x`` cannot place an output outside its folder.
+    """
+    text = re.sub(r"[^A-Za-z0-9._+-]", "_", str(value or "")).lstrip(".")
+    return text or fallback
 
 
 def body_arg_names(body: torch.nn.Module) -> list[str]:
