@@ -58,6 +58,9 @@ def one_line(exc: BaseException) -> str:
     """An exception's message on one line, without Hydra's search-path listing."""
     text = str(exc).split("\nConfig search path")[0]
     text = " ".join(part.strip() for part in text.replace("\t", " ").splitlines() if part.strip())
+    override = getattr(exc, "override", None)  # Hydra's parse errors name only the character
+    if isinstance(override, str) and override not in text:
+        text = f"override '{override}': {text}"
     return text or type(exc).__name__
 
 

@@ -285,7 +285,7 @@ class NersembleFormat(DatasetFormat):
         if not isinstance(entries, list):
             raise AvatarkitError(f"{path}: expected a 'frames' list at the top level")
         parsed = [self._parse_frame(e, top, split, f"{path} frames[{i}]") for i, e in enumerate(entries)]
-        return self._assign_timesteps(parsed)
+        return self._assign_timesteps(parsed, path)
 
     def _parse_frame(self, entry: Any, top: dict, split: str, where: str) -> tuple[Frame, Path]:
         if not isinstance(entry, dict):
@@ -321,7 +321,7 @@ class NersembleFormat(DatasetFormat):
         )
         return frame, self.root / _path_value(entry, param_key, where)
 
-    def _assign_timesteps(self, parsed: list[tuple[Frame, Path]]) -> list[Frame]:
+    def _assign_timesteps(self, parsed: list[tuple[Frame, Path]], json_path: Path) -> list[Frame]:
         """Registers each frame's parameter file under its timestep.
 
         Splits that number their timesteps from 0 again for other poses (as
@@ -336,7 +336,8 @@ class NersembleFormat(DatasetFormat):
                 frame = replace(frame, timestep=frame.timestep + shift)
             known = self._param_files.setdefault(frame.timestep, param_path)
             if known != param_path:
-                raise AvatarkitError(f"{param_path}: timestep {frame.timestep} also names {known}")
+                raise AvatarkitError(f"{json_path}: 'timestep_index' {frame.timestep} names both {known} and {param_path}; "
+                                     "each timestep has one parameter file")  # fmt: skip
             frames.append(frame)
         return frames
 

@@ -148,7 +148,11 @@ def test_frame_key(copy: Path, split: str, key: str, mutation: str):
     try:
         validate(copy)
     except AvatarkitError as exc:
-        assert str(exc).strip() and "\n" not in str(exc).strip()
+        message = str(exc).strip()
+        assert message and "\n" not in message, message
+        # The cause: the key, or a string value that names a file which is not there.
+        causes = [f"'{key}'"] + ([_VALUES[mutation]] if isinstance(_VALUES[mutation], str) else [])
+        assert any(c in message for c in causes), f"none of {causes} named in: {message}"
         return
     assert (key, mutation) in _MAY_PASS, f"{path}: '{key}' set to {mutation} was accepted"
 
@@ -582,12 +586,14 @@ from builders import FAST, compose_run
 from avatarkit.commands.train import check_config
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
+import resource
 cfg = compose_run([*FAST, sys.argv[1]])
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 try:
     check_config(cfg)
     Trainer(cfg, Path("/nonexistent/run"))
 except AvatarkitError as exc:
-    print(exc)
+    print(f"{exc}\t{(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024}")
     sys.exit(0)
 sys.exit(1)
 """
@@ -595,18 +601,22 @@ sys.exit(1)
 
 @pytest.mark.parametrize("override", sorted(_ABSURD))
 def test_absurd_size_refused_before_allocating(override: str):
-    # Probed in a memory-capped child: a size that slips through would allocate here.
+    # Probed in a memory-capped child: a size that slipped through would allocate here.
     result = subprocess.run([sys.executable, "-c", _PROBE, override], cwd=REPO, preexec_fn=_limit_memory,
                             capture_output=True, text=True, timeout=120)  # fmt: skip
-    if result.returncode != 0 or _ABSURD[override] not in result.stdout:
-        pytest.xfail("memory estimate pending")
+    assert result.returncode == 0, f"not refused with an AvatarkitError: {result.stdout}{result.stderr[-2000:]}"
+    message, grew_mb = result.stdout.strip().rsplit("\t", 1)
+    assert "\n" not in message and _ABSURD[override] in message, message
+    # Setting up (dataset, body model) takes ~160 MB; either size would need terabytes.
+    assert float(grew_mb) < 1024, f"peak RSS grew by {grew_mb} MB before the refusal"
 
 
 # ---------------------------------------------------------------------------------------
 # The command line, a representative subset in subprocesses.
 
 
-def _cli_cases(tmp: Path, subject: Path) -> dict[str, list[str]]:
+def _cli_cases(tmp: Path, subject: Path) -> dict[str, tuple[list[str], str]]:
+    """Each case's command line and what its one line must name."""
     broken = Path(shutil.copytree(subject, tmp / "broken", ignore=shutil.ignore_patterns("body_model")))
     first_listed(broken, "train", "file_path").write_bytes(b"\x89PNG\r\n")
     bad_model = tmp / "evil.pkl"
@@ -617,28 +627,29 @@ def _cli_cases(tmp: Path, subject: Path) -> dict[str, list[str]]:
     bad_ckpt = Path(shutil.copytree(no_ckpt, tmp / "run_with_bad_checkpoint"))
     (bad_ckpt / "checkpoints").mkdir()
     (bad_ckpt / "checkpoints" / "step-000004.pt").write_bytes(b"garbage")
+    image = first_listed(broken, "train", "file_path")
     return {
-        "unknown_key": ["train", *FAST, "bogus=1"],
-        "unknown_method": ["train", "method=nope"],
-        "unknown_rasterizer_option": ["train", *FAST, "rasterizer=nope"],
-        "unknown_deformer_name": ["train", *FAST, "deformer.name=nope"],
-        "unknown_deformer_key": ["train", *FAST, "+deformer.bogus=1"],
-        "unknown_train_key": ["train", *FAST, "+train.bogus=1"],
-        "iterations_not_int": ["train", *FAST, "train.iterations=abc"],
-        "negative_image_scale": ["train", *FAST, "train.image_scale=-1"],
-        "seed_not_int": ["train", *FAST, "seed=x"],
-        "on_nonfinite_unknown": ["train", *FAST, "train.on_nonfinite=maybe"],
-        "malformed_override": ["train", *FAST, "train.iterations=["],
-        "nersemble_missing_root": ["train", "debug=tiny", "data=nersemble", "data.root=/missing"],
-        "nersemble_broken_image": ["train", "debug=tiny", "data=nersemble", f"data.root={broken}"],
-        "model_file_runs_code": ["train", *FAST, f"body_model.model_path={bad_model}"],
-        "unknown_body_model_option": ["train", *FAST, "body_model=nope"],
-        "eval_missing_run": ["eval", "run=/missing"],
-        "export_without_checkpoints": ["export", f"run={no_ckpt}"],
-        "eval_bad_checkpoint": ["eval", f"run={bad_ckpt}"],
-        "synth_unknown_kind": ["synth", "kind=dragon", f"out={tmp / 'synth_out'}"],
-        "list_with_arguments": ["list", "extra"],
-        "unknown_command": ["frobnicate"],
+        "unknown_key": (["train", *FAST, "bogus=1"], "bogus"),
+        "unknown_method": (["train", "method=nope"], "method/nope"),
+        "unknown_rasterizer_option": (["train", *FAST, "rasterizer=nope"], "rasterizer/nope"),
+        "unknown_deformer_name": (["train", *FAST, "deformer.name=nope"], "nope"),
+        "unknown_deformer_key": (["train", *FAST, "+deformer.bogus=1"], "bogus"),
+        "unknown_train_key": (["train", *FAST, "+train.bogus=1"], "bogus"),
+        "iterations_not_int": (["train", *FAST, "train.iterations=abc"], "train.iterations"),
+        "negative_image_scale": (["train", *FAST, "train.image_scale=-1"], "train.image_scale"),
+        "seed_not_int": (["train", *FAST, "seed=x"], "seed"),
+        "on_nonfinite_unknown": (["train", *FAST, "train.on_nonfinite=maybe"], "train.on_nonfinite"),
+        "malformed_override": (["train", *FAST, "train.iterations=["], "train.iterations=["),
+        "nersemble_missing_root": (["train", "debug=tiny", "data=nersemble", "data.root=/missing"], "/missing"),
+        "nersemble_broken_image": (["train", "debug=tiny", "data=nersemble", f"data.root={broken}"], str(image)),
+        "model_file_runs_code": (["train", *FAST, f"body_model.model_path={bad_model}"], str(bad_model)),
+        "unknown_body_model_option": (["train", *FAST, "body_model=nope"], "body_model/nope"),
+        "eval_missing_run": (["eval", "run=/missing"], "/missing"),
+        "export_without_checkpoints": (["export", f"run={no_ckpt}"], str(no_ckpt)),
+        "eval_bad_checkpoint": (["eval", f"run={bad_ckpt}"], "step-000004.pt"),
+        "synth_unknown_kind": (["synth", "kind=dragon", f"out={tmp / 'synth_out'}"], "dragon"),
+        "list_with_arguments": (["list", "extra"], "extra"),
+        "unknown_command": (["frobnicate"], "frobnicate"),
     }
 
 
@@ -658,7 +669,7 @@ _CLI_NAMES = ["unknown_key", "unknown_method", "unknown_rasterizer_option", "unk
 
 @pytest.mark.parametrize("case", _CLI_NAMES)
 def test_cli_reports_one_line(case: str, subject: Path, tmp_path: Path):
-    args = _cli_cases(tmp_path, subject)[case]
+    args, cause = _cli_cases(tmp_path, subject)[case]
     env = {k: v for k, v in os.environ.items() if k not in ("HYDRA_FULL_ERROR", "AVATARKIT_DEBUG")}
     result = subprocess.run([sys.executable, "-m", "avatarkit", *args], cwd=tmp_path, env=env, capture_output=True,
                             text=True, timeout=120, preexec_fn=_limit_memory)  # fmt: skip
@@ -666,6 +677,7 @@ def test_cli_reports_one_line(case: str, subject: Path, tmp_path: Path):
     assert result.returncode != 0, result.stdout + result.stderr
     assert "Traceback" not in result.stderr, result.stderr
     assert len(lines) == 1, result.stderr
+    assert cause in lines[0], f"{cause!r} not named in: {lines[0]}"
     assert not (tmp_path / "code_ran").exists(), "a model file ran code"
     outputs = tmp_path / "outputs"
     left = [p for p in outputs.rglob("*") if p.is_file()] if outputs.exists() else []
