@@ -10,9 +10,11 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from avatarkit import memory
 from avatarkit.cli import reports_errors
 from avatarkit.data.base import Frame
-from avatarkit.data.images import write_rgba
+from avatarkit.data.images import MAX_SIDE, write_rgba
+from avatarkit.engine.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up
@@ -58,6 +60,17 @@ def shots(source: AvatarSource, cfg: DictConfig) -> tuple[str, list[tuple[Pose |
     return f"compare_{cfg.split}", [(None, f) for f in frames], []
 
 
+def check_size(todo: list[tuple[Pose | None, Frame]], n: int, scale: float, compare: bool) -> None:
+    """Refuses, naming ``scale``, a render larger than an image may be or than memory holds."""
+    if not todo:
+        return
+    W, H = max((scaled_camera(f, scale)[2:] for _, f in todo), key=lambda wh: wh[0] * wh[1])
+    if W > MAX_SIDE or H > MAX_SIDE:
+        raise AvatarkitError(f"scale={scale:g} renders {W}x{H} images, more than {MAX_SIDE} a side; lower scale")
+    image = W * H * 4 * 4 * (3 if compare else 2)  # colour+depth, its copies, the ground truth beside it
+    memory.require(memory.rasterizer_bytes(n, W, H) + image, f"rendering {n} Gaussians at {W}×{H}", "scale")
+
+
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
 @reports_errors
 def main(cfg: DictConfig) -> None:
@@ -75,6 +88,7 @@ def main(cfg: DictConfig) -> None:
         print(f"note: {note}")
     if cfg.max_frames and int(cfg.max_frames) > 0:
         todo = todo[: int(cfg.max_frames)]
+    check_size(todo, len(source.avatar.gaussians), float(cfg.scale), cfg.mode == "compare")
     out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
     video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
     posed: dict[int, object] = {}

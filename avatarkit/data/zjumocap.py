@@ -206,6 +206,9 @@ def _read_annots(path: Path) -> tuple[list[dict[str, np.ndarray]], list[list[str
     missing = [k for k in ("K", "R", "T") if k not in cams]
     if missing:
         raise AvatarkitError(f"{path}: cams key(s) {missing} missing; keys present: {sorted(map(str, cams))}")
+    for key in ("K", "R", "T", "D"):
+        if key in cams and not isinstance(cams[key], (list, tuple, np.ndarray)):
+            raise AvatarkitError(f"{path}: cams '{key}' must list one entry per camera, found {type(cams[key]).__name__}")
     n = len(cams["K"])
     for key in ("R", "T", "D"):
         if key in cams and len(cams[key]) != n:
@@ -235,7 +238,7 @@ def _read_annots(path: Path) -> tuple[list[dict[str, np.ndarray]], list[list[str
     frames = []
     for t, entry in enumerate(ims):
         paths = entry.get("ims") if isinstance(entry, dict) else None
-        if paths is None or isinstance(paths, str):
+        if not isinstance(paths, (list, tuple, np.ndarray)):
             raise AvatarkitError(f"{path}: ims[{t}] must be {{'ims': [image path per camera]}}, got {entry!r:.80}")
         paths = [str(p).replace("\\", "/") for p in paths]
         if len(paths) != n:

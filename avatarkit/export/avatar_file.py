@@ -26,6 +26,7 @@ import torch
 import yaml
 
 from avatarkit.atomic import replacing
+from avatarkit.data.base import check_rotation
 from avatarkit.errors import AvatarkitError
 from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
 
@@ -115,8 +116,12 @@ def read(path: Path) -> dict[str, Any]:
         raise AvatarkitError(f"{path}: 'format' must be '{FORMAT}', found {state.get('format')!r}")
     for key, kind in REQUIRED.items():
         if not isinstance(state.get(key), kind):
-            raise AvatarkitError(f"{path}: '{key}' must be a {kind.__name__}, found {type(state.get(key)).__name__}")
+            article = "an" if kind.__name__[0] in "aeiou" else "a"
+            raise AvatarkitError(f"{path}: '{key}' must be {article} {kind.__name__}, found {type(state.get(key)).__name__}")
     check_tensors(state, str(path))
+    bg = state["background"]
+    if len(bg) != 3 or not all(isinstance(c, float) and 0.0 <= c <= 1.0 for c in bg):
+        raise AvatarkitError(f"{path}: 'background' must be 3 numbers in 0..1, found {bg!r:.80}")
     if not 0 <= state["sh_degree"] <= 4:
         raise AvatarkitError(f"{path}: 'sh_degree' must be 0..4, found {state['sh_degree']}")
     cap = _max_gaussians(state["config"], path)
@@ -151,6 +156,8 @@ def _check_cameras(cams: Any, where: str) -> None:
     for key, tail in shapes.items():
         if tuple(cams[key].shape) != (C, *tail):
             raise AvatarkitError(f"{where}: '{key}' is {list(cams[key].shape)}, expected [{C}{''.join(f', {d}' for d in tail)}]")
+    for i, w2c in enumerate(cams["w2c"]):
+        check_rotation(w2c[:3, :3].numpy(), f"{where} camera {i}", "w2c")
     if C and not (1 <= int(cams["size"].min()) and int(cams["size"].max()) <= MAX_IMAGE_SIDE):
         raise AvatarkitError(f"{where}: image sizes must lie in 1..{MAX_IMAGE_SIDE}, found "
                              f"{int(cams['size'].min())}..{int(cams['size'].max())}")  # fmt: skip

@@ -217,7 +217,8 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
         deformer.load_state_dict(state["deformer"])
         gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     except Exception as exc:  # shape or key mismatches in the stored state
-        raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {exc}") from exc
+        detail = " ".join(str(exc).split())  # torch's report spans lines
+        raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {detail}") from exc
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
     timesteps = [int(t) for t in state["timesteps"]]
     params = {t: {k: v[i].numpy() for k, v in state["body_params"].items()} for i, t in enumerate(timesteps)}

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from avatarkit.data.base import check_rotation
 from avatarkit.data.captured import avatarkit_to_opencv_K
 from avatarkit.data.colmap import read_model, write_model
 from avatarkit.errors import AvatarkitError
@@ -271,9 +272,25 @@ def _read_calibration(path: Path) -> dict[str, Calibrated]:
     if K.shape != (len(names), 3, 3) or w2c.shape != (len(names), 4, 4):
         n = len(names)
         raise AvatarkitError(f"{path}: K must be [{n}, 3, 3] and w2c [{n}, 4, 4], got {list(K.shape)}, {list(w2c.shape)}")
+    if not (np.isfinite(K).all() and np.isfinite(w2c).all()):
+        raise AvatarkitError(f"{path}: 'K' and 'w2c' must be finite")
+    for i, name in enumerate(names):
+        check_rotation(w2c[i, :3, :3], f"{path} camera '{name}'", "w2c")
     dist = np.asarray(data["dist"], np.float64) if "dist" in data else np.zeros((len(names), 4))
-    sizes = [(int(data["width"][i]), int(data["height"][i])) if "width" in data else (0, 0) for i in range(len(names))]
+    sizes = _calibration_sizes(data, path, len(names))
     return {n: Calibrated(K[i], dist[i], w2c[i], *sizes[i]) for i, n in enumerate(names)}
+
+
+def _calibration_sizes(data: dict[str, np.ndarray], path: Path, n: int) -> list[tuple[int, int]]:
+    """Per-camera (width, height) of a calibration npz; (0, 0) each when it lists none."""
+    if "width" not in data and "height" not in data:
+        return [(0, 0)] * n
+    for key in ("width", "height"):
+        value = data.get(key)
+        if value is None or value.dtype.kind not in "iu" or value.shape != (n,) or (value <= 0).any():
+            found = "missing" if value is None else f"{value.dtype} {list(value.shape)}"
+            raise AvatarkitError(f"{path}: '{key}' must be [{n}] positive integers (one per camera), found {found}")
+    return [(int(w), int(h)) for w, h in zip(data["width"], data["height"])]
 
 
 def _write_frames(settings, sources, cameras, mask_sources, plates, tmp: Path) -> tuple[dict, int]:
