@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import math
 import os
 import sys
 from typing import Any, Callable
@@ -47,6 +48,28 @@ def reports_errors(task: Callable[..., Any]) -> Callable[..., Any]:
             raise CommandFailed(exc) from exc
 
     return wrapper
+
+
+def check_settings(cfg: Any, integers: tuple[str, ...] = (), numbers: tuple[str, ...] = (),
+                   optional: tuple[str, ...] = ()) -> None:  # fmt: skip
+    """Refuses a command's numeric setting that is not a number, naming the setting.
+
+    Args:
+        cfg: the command's config.
+        integers: keys that must hold integers.
+        numbers: keys that must hold finite numbers.
+        optional: keys that may also be null.
+    """
+    from avatarkit.errors import AvatarkitError
+
+    for key in (*integers, *numbers):
+        value = cfg.get(key)
+        if value is None and key in optional:
+            continue
+        kinds = (int,) if key in integers else (int, float)
+        if isinstance(value, bool) or not isinstance(value, kinds) or (isinstance(value, float) and not math.isfinite(value)):
+            what = "an integer" if key in integers else "a finite number"
+            raise AvatarkitError(f"{key} must be {what}{' or null' if key in optional else ''}, got {value!r}")
 
 
 def usage() -> str:

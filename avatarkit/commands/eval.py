@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
-from avatarkit.cli import reports_errors
+from avatarkit.cli import check_settings, reports_errors
 from avatarkit.engine import checkpoint, run_config
 from avatarkit.engine.avatar import find_run, load_run
 from avatarkit.errors import AvatarkitError
@@ -34,6 +34,7 @@ SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "test_tto": "novel pos
 @reports_errors
 def main(cfg: DictConfig) -> None:
     plain = OmegaConf.to_container(cfg, resolve=True)
+    check_settings(plain, integers=("max_frames",))
     protocol = Protocol.from_dict(plain["protocol"])
     if plain.get("runs"):
         aggregate(plain, protocol)

@@ -7,7 +7,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, ListConfig
 
-from avatarkit.cli import reports_errors
+from avatarkit.cli import check_settings, reports_errors
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import MESH_FORMATS, write_mesh
 from avatarkit.export.bake import bake
@@ -41,6 +41,7 @@ def out_path(fmt: str, cfg: DictConfig, default_dir: Path, stem: str, avatar_nam
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="export")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    check_settings(cfg, integers=("pose_index", "timestep"), optional=("timestep",))
     formats = formats_of(cfg.format)
     if cfg.mesh_format not in MESH_FORMATS:
         raise AvatarkitError(f"mesh_format must be one of {list(MESH_FORMATS)}, got {cfg.mesh_format!r}")

@@ -11,7 +11,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from avatarkit import memory
-from avatarkit.cli import reports_errors
+from avatarkit.cli import check_settings, reports_errors
 from avatarkit.data.base import Frame
 from avatarkit.data.images import MAX_SIDE, write_rgba
 from avatarkit.engine.avatar import scaled_camera
@@ -74,6 +74,8 @@ def check_size(todo: list[tuple[Pose | None, Frame]], n: int, scale: float, comp
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    check_settings(cfg, integers=("pose_index", "frames", "max_frames", "camera", "timestep"), numbers=("scale", "fps"),
+                   optional=("camera", "timestep"))  # fmt: skip
     if cfg.mode not in MODES:
         raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
     if not (cfg.video or cfg.png or cfg.exr):

@@ -8,7 +8,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from avatarkit.cli import reports_errors
+from avatarkit.cli import check_settings, reports_errors
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.ply import read_ply
 from avatarkit.export.source import open_source, sequence
@@ -19,6 +19,7 @@ from avatarkit.rasterizers.base import default_backend
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="view")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    check_settings(cfg, integers=("port", "max_size", "expressions", "camera"), numbers=("fps",), optional=("camera",))
     try:
         from avatarkit.viewer.server import AvatarViewer, ViewerSettings
     except ImportError as exc:  # viser is an optional extra
