@@ -109,8 +109,14 @@ def load_failure(exc: Exception) -> str:
     if not text.startswith("Weights only load failed"):
         lines = [line.strip() for line in text.splitlines() if line.strip()]
         return lines[0] if lines else type(exc).__name__
-    detail = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler error:" in text else ""
-    detail = " ".join(detail.split("Check the documentation")[0].split())
+    body = text.split("Check the documentation")[0]
+    if "WeightsUnpickler error:" in body:
+        body = body.split("WeightsUnpickler error:", 1)[1]
+    else:  # the reason follows torch's paragraph on weights_only
+        body = body.split("trusted source.", 1)[-1]
+    detail = " ".join(body.split())
     detail = re.sub(r" was not an allowed global by default\..*", " is not allowed", detail)
+    detail = re.sub(r"^Trying to load unsupported GLOBAL (\S+) whose module (\S+) is blocked\.?$",
+                    r"global \1 is not allowed (module \2 is blocked)", detail)  # fmt: skip
     detail = re.sub(r"^Unsupported operand \d+$", "not a torch archive, or a pickle with opcodes torch refuses", detail)
     return f"holds something other than tensors and plain data ({detail or 'refused'})"

@@ -481,3 +481,74 @@ def test_failed_writers_leave_nothing(tmp_path: Path):
             (folder / "half.png").write_bytes(b"x")
             raise RuntimeError("stopped")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# ---------------------------------------------------------------------------------------
+# Messages that named no cause, each reproduced: the vague text is gone, the cause named.
+
+
+def test_yaml_error_names_the_file_and_line(run: Path, tmp_path: Path):
+    from avatarkit.engine import run_config
+
+    run_dir = Path(shutil.copytree(run, tmp_path / "run"))
+    (run_dir / "config.yaml").write_text("data: {name: synth\nbody_model: [\n")
+    with pytest.raises(AvatarkitError) as info:
+        run_config.read(run_dir)
+    one_line(info.value, str(run_dir / "config.yaml"), "line")
+    (run_dir / "config.yaml").write_text("5\n")  # was: 'int' object is not subscriptable
+    with pytest.raises(AvatarkitError) as info:
+        run_config.read(run_dir)
+    assert "subscriptable" not in one_line(info.value, str(run_dir / "config.yaml"), "found int")
+
+
+def test_singular_camera_in_an_avatar_file_names_it(avatar_state: dict, tmp_path: Path):
+    from avatarkit.export import avatar_file
+
+    cams = {k: v.clone() for k, v in avatar_state["cameras"]["val"].items()}
+    cams["w2c"][0] = 0.0  # was: Singular matrix, when rendering it
+    path = tmp_path / "singular.avatar"
+    torch.save({**avatar_state, "cameras": {**avatar_state["cameras"], "val": cams}}, path)
+    with pytest.raises(AvatarkitError) as info:
+        avatar_file.read(path)
+    assert "Singular" not in one_line(info.value, str(path), "cameras 'val' camera 0", "'w2c'")
+
+
+def test_non_integer_settings_name_the_setting(tmp_path: Path):
+    from avatarkit.cli import check_settings
+    from avatarkit.preprocess.pipeline import _read_calibration
+
+    with pytest.raises(AvatarkitError) as info:  # was: invalid literal for int() with base 10: 'abc'
+        check_settings({"pose_index": "abc"}, integers=("pose_index",))
+    one_line(info.value, "pose_index", "'abc'")
+    path = tmp_path / "cameras.npz"
+    np.savez(path, names=np.array(["cam00"]), K=np.eye(3)[None], w2c=np.eye(4)[None], width=np.array(["wide"]),
+             height=np.array([480]))  # fmt: skip
+    with pytest.raises(AvatarkitError) as info:
+        _read_calibration(path)
+    assert "invalid literal" not in one_line(info.value, str(path), "'width'")
+
+
+def test_a_render_too_large_names_the_setting():
+    from avatarkit.commands.render import check_size
+    from avatarkit.data.base import Frame
+
+    frame = Frame(Path("x.png"), None, np.eye(3), np.eye(4), 512, 512, 0, 0, "val")
+    for scale in (100.0, 30.0):  # over the side bound; within it but over the memory (was: Allocation failed)
+        with pytest.raises(AvatarkitError) as info:
+            check_size([(None, frame)], 10**7, scale, compare=False)
+        one_line(info.value, "lower scale" if scale == 30.0 else "scale=100")
+
+
+def test_checkpoint_refusal_drops_torchs_advice(tmp_path: Path):
+    from avatarkit.engine import checkpoint
+
+    class RunsCode:
+        def __reduce__(self):
+            return (os.system, ("true",))
+
+    path = tmp_path / "step-0000001.pt"
+    torch.save({"step": 1, "payload": RunsCode()}, path)
+    with pytest.raises(AvatarkitError) as info:
+        checkpoint.load(path)
+    message = one_line(info.value, str(path), "not allowed")
+    assert "weights_only" not in message and "add_safe_globals" not in message, message
