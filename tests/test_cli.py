@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -40,7 +42,7 @@ def test_bad_input_gives_one_line_and_nonzero_exit(args, needle, tmp_path):
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, proc.stderr
     assert needle in lines[0] and "Traceback" not in proc.stderr
-    assert not (tmp_path / "outputs").exists() or not any((tmp_path / "outputs").rglob("*.pt"))
+    assert not (tmp_path / "outputs").exists(), list((tmp_path / "outputs").rglob("*"))  # a refused run leaves nothing
 
 
 def test_debug_flag_shows_the_traceback(tmp_path):
@@ -62,9 +64,15 @@ def test_train_eval_export_from_the_command_line(tmp_path):
     assert train.returncode == 0, train.stderr
     runs = list((tmp_path / "outputs" / "gaussianavatars" / "synth_head").iterdir())
     assert len(runs) == 1 and (runs[0] / "config.yaml").is_file() and (runs[0] / "metrics.jsonl").is_file()
+    assert not (runs[0] / "train.lock").exists()  # released when training ends
     ev = avatarkit("eval", "run=last", "max_frames=2", cwd=tmp_path)
     assert ev.returncode == 0, ev.stderr
     assert "novel view" in ev.stdout and "novel pose" in ev.stdout and (runs[0] / "results.json").is_file()
+    record = json.loads((runs[0] / "results.json").read_text())
+    ckpt = runs[0] / record["checkpoint"]
+    assert record["checkpoint_step"] == int(ckpt.stem.split("-")[1])
+    assert record["checkpoint_sha256"] == hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    assert record["config_sha256"] == hashlib.sha256((runs[0] / "config.yaml").read_bytes()).hexdigest()
     ex = avatarkit("export", f"run={runs[0]}", cwd=tmp_path)
     assert ex.returncode == 0, ex.stderr
     assert list((runs[0] / "export").glob("*.ply"))

@@ -155,16 +155,21 @@ def test_codecs_decode_is_refused(tmp_path):
         load_pickle(path)
 
 
-def _file_styles(tmp_path, files, kind):
-    """Every style of model file holding the same arrays: npz, official (chumpy) pkl, Python 3 pkl 0-5."""
+def _file_styles(tmp_path, files, kind, protocols):
+    """Styles of model file holding the same arrays: npz, official (chumpy) pkl, Python 3 pickles."""
     styles = {"npz": files["npz"], "official_chumpy_pkl": files["pkl"]}
-    for protocol in range(6):
+    for protocol in protocols:
         styles[f"python3_protocol_{protocol}"] = _python3_pickle(files["npz"], tmp_path / f"{kind}_p{protocol}.pkl", protocol)
     return styles
 
 
 def test_float64_matches_smplx_on_every_file_style(tmp_path, smpl_files, flame_files):
-    """After ``.double()`` the forward matches smplx's float64 model to 1e-10 whatever the file's style."""
+    """After ``.double()`` the forward matches smplx's float64 model to 1e-10 whatever the file's style.
+
+    SMPL is tried at every protocol; FLAME (smplx needs its full 400-component space, so
+    each copy is large) at 2 and 5, the protocols that take ``_codecs.encode`` and
+    ``_frombuffer``.
+    """
     import torch
     from smplx_ref import FLAME_SIZES, SMPL_SIZES, random_inputs, smplx_flame, smplx_smpl
 
@@ -172,10 +177,10 @@ def test_float64_matches_smplx_on_every_file_style(tmp_path, smpl_files, flame_f
             "flame": smplx_flame(flame_files["npz"], tmp_path / "smplx", torch.float64)}  # fmt: skip
     sizes = {"smpl": SMPL_SIZES, "flame": FLAME_SIZES}
     joints = {"smpl": 24, "flame": 5}
-    for kind, files in (("smpl", smpl_files), ("flame", flame_files)):
+    for kind, files, protocols in (("smpl", smpl_files, range(6)), ("flame", flame_files, (2, 5))):
         inputs = {k: v.detach() for k, v in random_inputs(sizes[kind], 4, torch.float64).items()}
         ref = refs[kind](**inputs)
-        for style, path in _file_styles(tmp_path, files, kind).items():
+        for style, path in _file_styles(tmp_path, files, kind, protocols).items():
             ours = build(kind, model_path=str(path)).double()(**inputs)
             err = max((ours.vertices - ref.vertices).abs().max().item(),
                       (ours.joints - ref.joints[:, : joints[kind]]).abs().max().item())  # fmt: skip
