@@ -18,6 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from avatarkit.cli import CommandFailed
 from avatarkit.errors import AvatarkitError
 
 #: Folders this process found missing and Hydra was about to create, outermost last.
@@ -67,8 +68,6 @@ class RunFolderGuard(Callback):
 
     @staticmethod
     def _check(config: DictConfig, key: str) -> None:
-        from avatarkit.cli import CommandFailed
-
         HydraConfig.instance().set_config(config)  # the folder interpolates hydra:runtime.choices
         try:
             check_new(Path(str(OmegaConf.select(config, key))), OmegaConf.select(config, "resume"))
