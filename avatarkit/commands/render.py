@@ -71,28 +71,9 @@ def check_size(todo: list[tuple[Pose | None, Frame]], n: int, scale: float, comp
     memory.require(memory.rasterizer_bytes(n, W, H) + image, f"rendering {n} Gaussians at {W}×{H}", "scale")
 
 
-@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
-@reports_errors
-def main(cfg: DictConfig) -> None:
-    check_settings(cfg, integers=("pose_index", "frames", "max_frames", "camera", "timestep"), numbers=("scale", "fps"),
-                   optional=("camera", "timestep"))  # fmt: skip
-    if cfg.mode not in MODES:
-        raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
-    if not (cfg.video or cfg.png or cfg.exr):
-        raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
-    if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
-        raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
-    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
-    name, todo, notes = shots(source, cfg)
-    if cfg.mode == "compare":
-        source.data()  # fail before rendering when the ground truth is not there
-    for note in notes:
-        print(f"note: {note}")
-    if cfg.max_frames and int(cfg.max_frames) > 0:
-        todo = todo[: int(cfg.max_frames)]
-    check_size(todo, len(source.avatar.gaussians), float(cfg.scale), cfg.mode == "compare")
-    out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
-    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+def render_frames(source: AvatarSource, todo: list[tuple[Pose | None, Frame]], cfg: DictConfig, out: Path,
+                  video: VideoWriter | None) -> list[float]:  # fmt: skip
+    """Renders every shot into the video and the PNG/EXR files; returns PSNRs against ground truth (compare)."""
     posed: dict[int, object] = {}
     psnrs = []
     for i, (pose, frame) in enumerate(tqdm(todo, desc="render", dynamic_ncols=True, leave=False)):
@@ -119,6 +100,37 @@ def main(cfg: DictConfig) -> None:
             write_rgba(out / "png" / f"{i:05d}.png", rgba)
         if cfg.exr:
             write_depth_exr(out / "exr" / f"{i:05d}.exr", view.depth, view.alpha, view.K, view.w2c)
+    return psnrs
+
+
+@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
+@reports_errors
+def main(cfg: DictConfig) -> None:
+    check_settings(cfg, integers=("pose_index", "frames", "max_frames", "camera", "timestep"), numbers=("scale", "fps"),
+                   optional=("camera", "timestep"))  # fmt: skip
+    if cfg.mode not in MODES:
+        raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
+    if not (cfg.video or cfg.png or cfg.exr):
+        raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
+    if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
+        raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
+    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
+    name, todo, notes = shots(source, cfg)
+    if cfg.mode == "compare":
+        source.data()  # fail before rendering when the ground truth is not there
+    for note in notes:
+        print(f"note: {note}")
+    if cfg.max_frames and int(cfg.max_frames) > 0:
+        todo = todo[: int(cfg.max_frames)]
+    check_size(todo, len(source.avatar.gaussians), float(cfg.scale), cfg.mode == "compare")
+    out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
+    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+    try:
+        psnrs = render_frames(source, todo, cfg, out, video)
+    except BaseException:
+        if video is not None:
+            video.discard()  # no half-written video
+        raise
     if video is not None:
         video.close()
         print(f"wrote {video.frames} frames at {cfg.fps:g} fps to {video.path}")

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
+from avatarkit.atomic import replacing
+
 #: What the camera attributes mean, written into every file.
 CAMERA_CONVENTION = "OpenCV pinhole: x right, y down, z forward; K maps camera points to pixels, w2c world to camera"
 
@@ -37,8 +39,5 @@ def write_depth_exr(path: Path, depth: np.ndarray, alpha: np.ndarray, K: np.ndar
         "height": int(H),
         "cameraConvention": CAMERA_CONVENTION,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.exr")
-    with OpenEXR.File(header, {"Z": depth, "A": alpha}) as f:
+    with replacing(Path(path)) as tmp, OpenEXR.File(header, {"Z": depth, "A": alpha}) as f:
         f.write(str(tmp))
-    tmp.replace(path)

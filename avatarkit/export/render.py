@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -93,6 +94,7 @@ class VideoWriter:
 
     def __init__(self, path: Path, fps: float):
         self.path, self.fps = path, fps
+        self._tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")  # renamed by close()
         self._writer: cv2.VideoWriter | None = None
         self._size: tuple[int, int] | None = None
         self.frames = 0
@@ -105,7 +107,7 @@ class VideoWriter:
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._size = (image.shape[1], image.shape[0])
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, self._size)
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, self._size)
             if not self._writer.isOpened():
                 raise AvatarkitError(f"{self.path}: OpenCV cannot open an MP4 writer (mp4v) here")
         if (image.shape[1], image.shape[0]) != self._size:
@@ -114,5 +116,15 @@ class VideoWriter:
         self.frames += 1
 
     def close(self) -> None:
+        """Finishes the file and puts it in place."""
         if self._writer is not None:
             self._writer.release()
+            os.replace(self._tmp, self.path)
+            self._writer = None
+
+    def discard(self) -> None:
+        """Drops a video that will not be finished."""
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        self._tmp.unlink(missing_ok=True)
