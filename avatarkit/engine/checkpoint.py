@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from avatarkit.atomic import replacing
+from avatarkit.engine import run_config
 from avatarkit.errors import AvatarkitError
 from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
 
@@ -49,10 +50,22 @@ def load(path: Path) -> dict[str, Any]:
         sh_degree = state.get("sh_degree", 3)
         if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 4:
             raise AvatarkitError(f"{path}: 'sh_degree' must be an integer 0..4, found {sh_degree!r}")
-        check_gaussians(state["gaussians"], sh_degree, str(path))
+        check_gaussians(state["gaussians"], sh_degree, str(path), _max_gaussians(path))
         check_tensors({"gaussians": state["gaussians"], "deformer": state.get("deformer", {})}, str(path))
     state["loaded_from"] = {"file": str(path), "sha256": hashlib.sha256(data).hexdigest()}
     return state
+
+
+def _max_gaussians(path: Path) -> int:
+    """The cap ``densifier.max_gaussians`` of the run the checkpoint belongs to (0: none or unknown)."""
+    run_dir = path.parent.parent
+    if path.parent.name != "checkpoints" or not (run_dir / "config.yaml").is_file():
+        return 0
+    try:
+        cap = (run_config.read(run_dir).get("densifier") or {}).get("max_gaussians", 0)
+    except (AvatarkitError, AttributeError):
+        return 0  # the config's own problems are reported where the config is used
+    return cap if isinstance(cap, int) and not isinstance(cap, bool) and cap > 0 else 0
 
 
 def sha256(path: Path) -> str:

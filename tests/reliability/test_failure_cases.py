@@ -215,6 +215,30 @@ def test_stride_zero_avatar_is_refused_before_allocating(avatar_state: dict, tmp
     assert out["grew_mb"] < RSS_SLACK_MB, out
 
 
+@pytest.mark.parametrize("which", ["avatar", "checkpoint"])
+def test_more_gaussians_than_the_config_allows_are_refused(avatar_state: dict, run: Path, tmp_path: Path, which: str):
+    import yaml
+
+    from avatarkit.engine import checkpoint
+    from avatarkit.export import avatar_file
+
+    if which == "avatar":
+        cfg = yaml.safe_load(avatar_state["config"])
+        cfg["densifier"]["max_gaussians"] = 10
+        path = tmp_path / "capped.avatar"
+        torch.save({**avatar_state, "config": yaml.safe_dump(cfg)}, path)
+        load = avatar_file.read
+    else:
+        run_dir = Path(shutil.copytree(run, tmp_path / "run"))
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        cfg["densifier"]["max_gaussians"] = 10
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg))
+        path, load = checkpoint.latest(run_dir), checkpoint.load
+    with pytest.raises(AvatarkitError) as info:
+        load(path)
+    one_line(info.value, str(path), "densifier.max_gaussians=10")
+
+
 # ---------------------------------------------------------------------------------------
 # 4. A PNG declaring 30000x30000 was decoded before the size check.
 
