@@ -9,6 +9,7 @@ run in a child process capped at 4 GB of address space and report its peak resid
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -287,14 +288,9 @@ def test_npz_header_declaring_1e12_values_is_refused(copy: Path):
     arrays = dict(np.load(path))
     with zipfile.ZipFile(path, "w") as archive:
         for key, value in arrays.items():
-            data = _npy_declaring((1, 10**12), value) if key == "expr" else None
-            if data is None:
-                import io
-
-                buf = io.BytesIO()
-                np.save(buf, value)
-                data = buf.getvalue()
-            archive.writestr(f"{key}.npy", data)
+            buffer = io.BytesIO()
+            np.save(buffer, value)
+            archive.writestr(f"{key}.npy", _npy_declaring((1, 10**12), value) if key == "expr" else buffer.getvalue())
     out = probe("from avatarkit.data.base import DATASETS",
                 f"DATASETS.build({{'name': 'nersemble', 'root': {str(copy)!r}}}).validate()")  # fmt: skip
     assert out["error"] is not None and path.name in out["error"] and "'expr'" in out["error"], out
