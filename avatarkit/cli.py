@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import math
 import os
 import sys
 from typing import Any, Callable
@@ -49,6 +50,28 @@ def reports_errors(task: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def check_settings(cfg: Any, integers: tuple[str, ...] = (), numbers: tuple[str, ...] = (),
+                   optional: tuple[str, ...] = ()) -> None:  # fmt: skip
+    """Refuses a command's numeric setting that is not a number, naming the setting.
+
+    Args:
+        cfg: the command's config.
+        integers: keys that must hold integers.
+        numbers: keys that must hold finite numbers.
+        optional: keys that may also be null.
+    """
+    from avatarkit.errors import AvatarkitError
+
+    for key in (*integers, *numbers):
+        value = cfg.get(key)
+        if value is None and key in optional:
+            continue
+        kinds = (int,) if key in integers else (int, float)
+        if isinstance(value, bool) or not isinstance(value, kinds) or (isinstance(value, float) and not math.isfinite(value)):
+            what = "an integer" if key in integers else "a finite number"
+            raise AvatarkitError(f"{key} must be {what}{' or null' if key in optional else ''}, got {value!r}")
+
+
 def usage() -> str:
     rows = "\n".join(f"  {name:<8} {help_}" for name, (_, help_) in COMMANDS.items())
     return f"usage: avatarkit <command> [key=value ...] [--debug]\n\ncommands:\n{rows}\n"
@@ -58,6 +81,9 @@ def one_line(exc: BaseException) -> str:
     """An exception's message on one line, without Hydra's search-path listing."""
     text = str(exc).split("\nConfig search path")[0]
     text = " ".join(part.strip() for part in text.replace("\t", " ").splitlines() if part.strip())
+    override = getattr(exc, "override", None)  # Hydra's parse errors name only the character
+    if isinstance(override, str) and override not in text:
+        text = f"override '{override}': {text}"
     return text or type(exc).__name__
 
 

@@ -10,9 +10,11 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from avatarkit.cli import reports_errors
+from avatarkit import memory
+from avatarkit.cli import check_settings, reports_errors
 from avatarkit.data.base import Frame
-from avatarkit.data.images import write_rgba
+from avatarkit.data.images import MAX_SIDE, write_rgba
+from avatarkit.engine.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up
@@ -58,25 +60,20 @@ def shots(source: AvatarSource, cfg: DictConfig) -> tuple[str, list[tuple[Pose |
     return f"compare_{cfg.split}", [(None, f) for f in frames], []
 
 
-@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
-@reports_errors
-def main(cfg: DictConfig) -> None:
-    if cfg.mode not in MODES:
-        raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
-    if not (cfg.video or cfg.png or cfg.exr):
-        raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
-    if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
-        raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
-    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
-    name, todo, notes = shots(source, cfg)
-    if cfg.mode == "compare":
-        source.data()  # fail before rendering when the ground truth is not there
-    for note in notes:
-        print(f"note: {note}")
-    if cfg.max_frames and int(cfg.max_frames) > 0:
-        todo = todo[: int(cfg.max_frames)]
-    out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
-    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+def check_size(todo: list[tuple[Pose | None, Frame]], n: int, scale: float, compare: bool) -> None:
+    """Refuses, naming ``scale``, a render larger than an image may be or than memory holds."""
+    if not todo:
+        return
+    W, H = max((scaled_camera(f, scale)[2:] for _, f in todo), key=lambda wh: wh[0] * wh[1])
+    if W > MAX_SIDE or H > MAX_SIDE:
+        raise AvatarkitError(f"scale={scale:g} renders {W}x{H} images, more than {MAX_SIDE} a side; lower scale")
+    image = W * H * 4 * 4 * (3 if compare else 2)  # colour+depth, its copies, the ground truth beside it
+    memory.require(memory.rasterizer_bytes(n, W, H) + image, f"rendering {n} Gaussians at {W}×{H}", "scale")
+
+
+def render_frames(source: AvatarSource, todo: list[tuple[Pose | None, Frame]], cfg: DictConfig, out: Path,
+                  video: VideoWriter | None) -> list[float]:  # fmt: skip
+    """Renders every shot into the video and the PNG/EXR files; returns PSNRs against ground truth (compare)."""
     posed: dict[int, object] = {}
     psnrs = []
     for i, (pose, frame) in enumerate(tqdm(todo, desc="render", dynamic_ncols=True, leave=False)):
@@ -103,6 +100,37 @@ def main(cfg: DictConfig) -> None:
             write_rgba(out / "png" / f"{i:05d}.png", rgba)
         if cfg.exr:
             write_depth_exr(out / "exr" / f"{i:05d}.exr", view.depth, view.alpha, view.K, view.w2c)
+    return psnrs
+
+
+@hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
+@reports_errors
+def main(cfg: DictConfig) -> None:
+    check_settings(cfg, integers=("pose_index", "frames", "max_frames", "camera", "timestep"), numbers=("scale", "fps"),
+                   optional=("camera", "timestep"))  # fmt: skip
+    if cfg.mode not in MODES:
+        raise AvatarkitError(f"mode must be one of {list(MODES)}, got {cfg.mode!r}")
+    if not (cfg.video or cfg.png or cfg.exr):
+        raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
+    if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
+        raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
+    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
+    name, todo, notes = shots(source, cfg)
+    if cfg.mode == "compare":
+        source.data()  # fail before rendering when the ground truth is not there
+    for note in notes:
+        print(f"note: {note}")
+    if cfg.max_frames and int(cfg.max_frames) > 0:
+        todo = todo[: int(cfg.max_frames)]
+    check_size(todo, len(source.avatar.gaussians), float(cfg.scale), cfg.mode == "compare")
+    out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
+    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+    try:
+        psnrs = render_frames(source, todo, cfg, out, video)
+    except BaseException:
+        if video is not None:
+            video.discard()  # no half-written video
+        raise
     if video is not None:
         video.close()
         print(f"wrote {video.frames} frames at {cfg.fps:g} fps to {video.path}")

@@ -8,6 +8,7 @@ body-model arguments in smplx names, one row per frame) or the canonical (rest) 
 from __future__ import annotations
 
 import inspect
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from torch import Tensor
 
 from avatarkit.body_models import BODY_MODELS
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
+from avatarkit.data.npyfiles import load_npz
 from avatarkit.deformers import DEFORMERS
 from avatarkit.engine.avatar import Avatar, body_args, find_run, load_run
 from avatarkit.errors import AvatarkitError
@@ -135,6 +137,16 @@ def open_source(
     return source
 
 
+def plain_name(value: Any, fallback: str) -> str:
+    """A value read from a file made safe as part of a file name: letters, digits, ``._+-``.
+
+    Separators, ``..`` and anything else are replaced, so a crafted ``method_name`` such as
+    ``../../x`` cannot place an output outside its folder.
+    """
+    text = re.sub(r"[^A-Za-z0-9._+-]", "_", str(value or "")).lstrip(".")
+    return text or fallback
+
+
 def body_arg_names(body: torch.nn.Module) -> list[str]:
     """The keyword arguments a body model's forward takes (a cage takes its source's)."""
     params = inspect.signature(body.forward).parameters
@@ -205,7 +217,8 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
         deformer.load_state_dict(state["deformer"])
         gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     except Exception as exc:  # shape or key mismatches in the stored state
-        raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {exc}") from exc
+        detail = " ".join(str(exc).split())  # torch's report spans lines
+        raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {detail}") from exc
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
     timesteps = [int(t) for t in state["timesteps"]]
     params = {t: {k: v[i].numpy() for k, v in state["body_params"].items()} for i, t in enumerate(timesteps)}
@@ -252,11 +265,7 @@ def read_pose_file(path: Path, source: AvatarSource) -> tuple[list[Pose], list[s
     path = Path(path)
     if not path.is_file():
         raise AvatarkitError(f"{path}: pose file not found")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: np.asarray(npz[k]) for k in npz.files}
-    except Exception as exc:
-        raise AvatarkitError(f"{path}: not a readable npz of arrays ({exc})") from exc
+    arrays = load_npz(path)
     accepted = body_arg_names(source.avatar.body)
     unknown = sorted(set(arrays) - set(accepted))
     if unknown:
