@@ -24,7 +24,7 @@ from avatarkit.engine import checkpoint, run_config
 from avatarkit.engine.avatar import find_run, load_run
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import table as tables
-from avatarkit.eval.evaluate import evaluate, results_path
+from avatarkit.eval.evaluate import eval_scale, evaluate, results_path
 from avatarkit.eval.protocol import Protocol
 
 SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "test_tto": "novel pose + TTO", "train": "train"}
@@ -41,7 +41,7 @@ def main(cfg: DictConfig) -> None:
         return
     run_dir = find_run(cfg.run, cfg.outputs)
     results = evaluate(load_run(run_dir), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol,
-                       plain["lpips"])  # fmt: skip
+                       plain["lpips"], plain["image_scale"])  # fmt: skip
     print_results(results)
     print(f"results: {results_path(run_dir, protocol.name)}")
 
@@ -61,7 +61,8 @@ def print_results(results: dict[str, Any]) -> None:
     Console().print(table)
 
 
-def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames: int) -> bool:
+def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames: int,
+               image_scale: float | None = None) -> bool:  # fmt: skip
     """Whether the run's results file for ``protocol`` was measured on its newest checkpoint
     (same name, step and SHA-256), its current config.yaml and these settings."""
     path = results_path(run_dir, protocol.name)
@@ -78,6 +79,7 @@ def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames:
             and saved.get("checkpoint_sha256") == checkpoint.sha256(ckpt)
             and saved.get("config_sha256") == run_config.sha256(run_dir)
             and saved.get("protocol") == protocol.to_dict()
+            and saved.get("image_scale") == eval_scale(run_config.read(run_dir), image_scale)
             and set(splits) <= set(saved.get("splits", {})) and saved.get("max_frames") == max_frames)  # fmt: skip
 
 
@@ -89,10 +91,11 @@ def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
     usable = []
     for run_dir in run_dirs:
         try:
-            if not (cfg["reuse"] and is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"])):
+            current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
+            if not (cfg["reuse"] and current):
                 print(f"evaluating {run_dir} (protocol {protocol.name})")
                 evaluate(load_run(run_dir), run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"],
-                         protocol, cfg["lpips"])  # fmt: skip
+                         protocol, cfg["lpips"], cfg["image_scale"])  # fmt: skip
             usable.append(run_dir)
         except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
             print(f"skipped {run_dir}: {exc}")

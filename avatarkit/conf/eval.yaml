@@ -16,6 +16,7 @@ reuse: true            # with runs=: keep results matching the newest checkpoint
 splits: [val, test]
 max_frames: 0          # 0: every frame of each split
 write_images: true
+image_scale: null      # images at this fraction of the dataset's size; null: the run's train.image_scale
 lpips:                 # weights are never downloaded; see docs/evaluation.md
   alex: null           # torchvision AlexNet state dict (alexnet-owt-7be5be79.pth); env AVATARKIT_LPIPS_ALEX
   vgg: null            # torchvision VGG16 state dict (vgg16-397923af.pth); env AVATARKIT_LPIPS_VGG

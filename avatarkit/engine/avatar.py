@@ -97,6 +97,13 @@ def scaled_camera(frame: Frame, scale: float) -> tuple[np.ndarray, np.ndarray, i
     return K, frame.w2c.astype(np.float32), W, H
 
 
+def resize_image(img: Tensor, scale: float) -> Tensor:
+    """Area-resizes an image to the size :func:`scaled_camera` gives. [H, W, C] -> [h, w, C]"""
+    H, W = img.shape[:2]
+    size = (max(1, round(H * scale)), max(1, round(W * scale)))
+    return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
+
+
 def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Deformer]:
     """Dataset, body model and deformer of a run config (plain dicts)."""
     data = DATASETS.build(cfg["data"])

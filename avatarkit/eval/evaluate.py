@@ -17,7 +17,7 @@ from avatarkit import atomic
 from avatarkit.data.base import Frame
 from avatarkit.data.images import read_rgb, write_mask, write_rgba
 from avatarkit.engine import checkpoint, run_config
-from avatarkit.engine.avatar import LoadedRun, body_args
+from avatarkit.engine.avatar import LoadedRun, body_args, resize_image, scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
 from avatarkit.eval.lpips import LPIPS, load_lpips
@@ -120,8 +120,13 @@ def lpips_value(model: LPIPS, pred: np.ndarray, gt: np.ndarray, rescale: bool) -
 
 
 def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Protocol, lpips: LPIPS | None,
-                   pred_dir: Path | None, tto: bool = False, memory: _MemoryPeak | None = None) -> dict[str, Any]:  # fmt: skip
-    """Metrics of every frame of a split, their means and stds, and the render speed."""
+                   pred_dir: Path | None, tto: bool = False, memory: _MemoryPeak | None = None,
+                   image_scale: float = 1.0) -> dict[str, Any]:  # fmt: skip
+    """Metrics of every frame of a split, their means and stds, and the render speed.
+
+    Renders and ground truth are at ``image_scale`` of the dataset's size, the ground truth
+    (and its mask) area-resized as training resizes it.
+    """
     background = protocol_background(run, protocol)
     bg_t = torch.tensor(background, dtype=torch.float32)
     render_cfg = dict(run.cfg["render"])
@@ -131,22 +136,27 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
     for frame in tqdm(frames, desc=f"eval {label}", dynamic_ncols=True, leave=False):
         name = f"{frame.timestep:05d}_{frame.camera:02d}"
         gt, mask = ground_truth(run, frame, background)
+        if image_scale != 1.0:
+            gt = resize_image(torch.from_numpy(gt), image_scale).numpy()
+            mask = None if mask is None else resize_image(torch.from_numpy(mask)[..., None], image_scale)[..., 0].numpy()
         params = body_args(run.data.body_params(frame.timestep), torch.float32)
         entry: dict[str, Any] = {"image": name, "timestep": frame.timestep, "camera": frame.camera}
         if tto:
-            params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32), bg_t, protocol.tto)
+            params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32), bg_t, protocol.tto,
+                                        image_scale)  # fmt: skip
             entry["tto_loss"] = [curve[0], curve[-1]] if curve else []
         with torch.no_grad():
             t0 = time.perf_counter()
             body_out = run.avatar.body(**params)
             out = run.avatar.render(run.rasterizer, run.avatar.deform(body_out), frame, bg_t, run.avatar.sh_degree,
-                                    render_cfg)  # fmt: skip
+                                    render_cfg, image_scale)  # fmt: skip
             seconds += time.perf_counter() - t0
         if memory is not None:
             memory.sample()
         pred = out.rgb.clamp(0, 1).double().numpy()
         if protocol.fill_outside_box:
-            box = metrics.box_mask(body_out.vertices[0].double().numpy(), frame.K, frame.w2c, pred.shape[1],
+            K = scaled_camera(frame, image_scale)[0].astype(np.float64)
+            box = metrics.box_mask(body_out.vertices[0].double().numpy(), K, frame.w2c, pred.shape[1],
                                    pred.shape[0], protocol.box_margin)  # fmt: skip
             pred[~box] = background
         if protocol.quantize:
@@ -177,7 +187,8 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
 
 
 def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, write_images: bool,
-             protocol: Protocol | None = None, lpips_weights: dict[str, str | None] | None = None) -> dict[str, Any]:  # fmt: skip
+             protocol: Protocol | None = None, lpips_weights: dict[str, str | None] | None = None,
+             image_scale: float | None = None) -> dict[str, Any]:  # fmt: skip
     """Evaluates ``splits`` and writes the protocol's results file (+ predictions) into the run folder.
 
     Args:
@@ -190,11 +201,14 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         protocol: how to measure (None: nerfbaselines' default protocol).
         lpips_weights: paths ``alex``, ``vgg`` (trunks) and ``heads``; None entries are looked
             up in the environment (see :func:`avatarkit.eval.lpips.load_lpips`).
+        image_scale: images at this fraction of the dataset's size (None: the run's
+            ``train.image_scale``, the resolution it was trained at, as the papers evaluate).
 
     Returns:
         What results.json holds.
     """
     protocol = protocol or Protocol()
+    scale = eval_scale(run.cfg, image_scale)
     weights = lpips_weights or {}
     lpips, lpips_record = None, {"net": None, "skipped": "the protocol has no LPIPS"}
     if protocol.lpips.net is not None:
@@ -208,10 +222,11 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
     for split in splits:
         frames = run.data.frames(split)
         frames = frames[:max_frames] if max_frames > 0 else frames
-        results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, memory=memory)
+        results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, memory=memory,
+                                               image_scale=scale)  # fmt: skip
         if protocol.tto.enabled and split in protocol.tto.splits:
             results_splits[split + TTO_SUFFIX] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, tto=True,
-                                                                memory=memory)  # fmt: skip
+                                                                memory=memory, image_scale=scale)  # fmt: skip
     timed = [s for s in results_splits.values() if s["render_s"]]
     record = run_record(run, run_dir)
     results = {
@@ -222,6 +237,7 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         "run": str(run_dir),
         **record,
         "max_frames": max_frames,
+        "image_scale": scale,
         "protocol": protocol.to_dict(),
         "lpips": lpips_record,
         "num_gaussians": len(run.avatar.gaussians),
@@ -241,6 +257,14 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         info = {k: results[k] for k in ("method", "subject", "run", "checkpoint", "protocol")}
         atomic.write_text(pred_dir / "info.json", json.dumps(info, indent=2))
     return results
+
+
+def eval_scale(run_cfg: dict[str, Any], image_scale: float | None) -> float:
+    """The image scale an evaluation uses: the given one, else the run's training scale."""
+    scale = (run_cfg.get("train") or {}).get("image_scale", 1.0) if image_scale is None else image_scale
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 16:
+        raise AvatarkitError(f"image_scale must be a number in (0, 16] (null: the run's train.image_scale), got {scale!r}")
+    return float(scale)
 
 
 def run_record(run: LoadedRun, run_dir: Path) -> dict[str, Any]:

@@ -13,7 +13,7 @@ from avatarkit.eval.protocol import TTOSettings
 
 
 def refine_pose(run: LoadedRun, frame: Frame, params: dict[str, Tensor], gt: Tensor, background: Tensor,
-                settings: TTOSettings) -> tuple[dict[str, Tensor], list[float]]:  # fmt: skip
+                settings: TTOSettings, image_scale: float = 1.0) -> tuple[dict[str, Tensor], list[float]]:  # fmt: skip
     """Optimises ``settings.params`` of ``params`` so the render of ``frame`` matches ``gt``.
 
     The loss is the run's own photometric training loss (its L1 and D-SSIM weights), the
@@ -26,6 +26,7 @@ def refine_pose(run: LoadedRun, frame: Frame, params: dict[str, Tensor], gt: Ten
         gt: the ground truth on ``background``. [H, W, 3]
         background: RGB the render is composited on. [3]
         settings: steps, learning rate, decay and which parameters move.
+        image_scale: the render's size as a fraction of the frame's (``gt`` is at that size).
 
     Returns:
         The refined parameters (all of them, detached) and the loss at every step.
@@ -46,7 +47,7 @@ def refine_pose(run: LoadedRun, frame: Frame, params: dict[str, Tensor], gt: Ten
     for _ in range(settings.steps):
         opt.zero_grad(set_to_none=True)
         gs = run.avatar.pose({**params, **free})
-        out = run.avatar.render(run.rasterizer, gs, frame, background, run.avatar.sh_degree, render_cfg)
+        out = run.avatar.render(run.rasterizer, gs, frame, background, run.avatar.sh_degree, render_cfg, image_scale)
         terms = photometric(loss_cfg, out.rgb, gt)
         loss = sum(terms.values()) if terms else (out.rgb - gt).abs().mean()
         loss.backward()

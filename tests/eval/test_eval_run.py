@@ -12,6 +12,7 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from avatarkit.data.images import read_rgb
 from avatarkit.engine.avatar import body_args, load_run
 from avatarkit.engine.trainer import Trainer
+from avatarkit.errors import AvatarkitError
 from avatarkit.eval import lpips as lp
 from avatarkit.eval import metrics
 from avatarkit.eval.evaluate import evaluate
@@ -25,7 +26,8 @@ from test_eval_protocols import preset
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     path = tmp_path_factory.mktemp("run")
-    Trainer(compose_run(["method=gaussianavatars", *FAST, "train.iterations=6"]), path).fit()
+    # Full-size 64² images: evaluation renders at the training scale, and LPIPS needs 32² or more.
+    Trainer(compose_run(["method=gaussianavatars", *FAST, "train.iterations=6", "train.image_scale=1.0"]), path).fit()
     return path
 
 
@@ -116,3 +118,19 @@ def test_refinement_recovers_a_translation_offset(run_dir):
     assert torch.equal(refined["global_orient"], params["global_orient"])  # only the named parameters move
     with pytest.raises(Exception, match="not body parameters of this run"):
         refine_pose(run, frame, start, target, bg, TTOSettings(params=("body_pose",)))
+
+
+def test_evaluation_renders_at_the_training_scale_unless_told(run_dir, tmp_path):
+    from avatarkit.commands.eval import is_current
+    from avatarkit.eval.evaluate import eval_scale
+
+    assert eval_scale({"train": {"image_scale": 0.5}}, None) == 0.5 and eval_scale({"train": {"image_scale": 0.5}}, 1) == 1.0
+    with pytest.raises(AvatarkitError, match=r"image_scale must be a number in \(0, 16\]"):
+        eval_scale({}, 0)
+    results = evaluate(load_run(run_dir), run_dir, ["val"], 1, True, Protocol(), image_scale=0.5)
+    assert results["image_scale"] == 0.5
+    pred, _ = read_rgb(run_dir / "predictions" / "val" / "color" / f"{results['splits']['val']['per_image'][0]['image']}.png",
+                       (1.0, 1.0, 1.0))  # fmt: skip
+    assert pred.shape[:2] == (32, 32)  # half of the 64² subject, which trained at full size
+    assert is_current(run_dir, Protocol(), ["val"], 1, 0.5) and not is_current(run_dir, Protocol(), ["val"], 1)
+    assert evaluate(load_run(run_dir), run_dir, ["val"], 1, False, Protocol())["image_scale"] == 1.0
