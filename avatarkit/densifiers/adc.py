@@ -14,10 +14,17 @@ is fixed here:
 3. split parents, merged pairs and pruned Gaussians are removed together, after
    ``protect`` had its veto. Survivors keep their order; newcomers follow them.
 
+A schedule with its own pruning clock (``Schedule.prune_every``, GART) also prunes alone,
+between densifications and after the last. Size thresholds are fractions of the camera
+extent, or of a fixed length (``extent``: HUGS's ``densify_extent`` 1.0, GART's 0.5).
+Densification starts strictly after ``densify_from``, as in every official code and gsplat.
+Screen-size pruning (``max_screen_size``) is what the 3DGS paper describes; in the code of
+3DGS, GaussianAvatars, HUGS and GauHuman it never fires (``densification_postfix`` zeroes
+``max_radii2D`` before the prune reads it), so their presets set it to 0.
+
 Compared with gsplat's ``DefaultStrategy`` (1.5.3, which tests/densifiers compare against on
 identical inputs): the mean-gradient threshold is inclusive here (3DGS's ``>=``, gsplat
-``>``); densification starts at ``densify_from`` inclusive (gsplat: after
-``refine_start_iter``); pixel gradients are scaled to NDC by (W/2, H/2) only, where gsplat
+``>``); pixel gradients are scaled to NDC by (W/2, H/2) only, where gsplat
 also multiplies by the number of cameras in the batch, because its loss averages over them
 (the trainer here renders one camera a step, so the two agree); clone/split size and
 world-size pruning use the rendered world-space scales (gsplat the stored ``exp(scales)``),
@@ -55,6 +62,7 @@ class ADC(Densifier):
         split_children: int = 2
         split_shrink: float = 1.6
         max_gaussians: int = 0  # 0: no cap
+        extent: float = 0.0  # > 0: size thresholds relative to this instead of the camera extent
 
     def __init__(self, cfg: Config):
         super().__init__(cfg)
@@ -62,13 +70,17 @@ class ADC(Densifier):
         self.count: Tensor | None = None  # [N]
         self.max_radii: Tensor | None = None  # [N]
 
+    def _extent(self, ctx: StepContext) -> float:
+        """The length that ``percent_dense`` and ``max_world_size`` are fractions of."""
+        return self.cfg.extent or ctx.extent
+
     def step_post_backward(self, ctx: StepContext) -> None:
         self._accumulate(ctx)
         s, step = ctx.schedule, ctx.step
-        if s.densify_from <= step < s.densify_until and step % s.densify_every == 0 and len(ctx.gaussians):
-            self._densify_and_prune(ctx)
-        reset = s.opacity_reset_every and step % s.opacity_reset_every == 0 and step < s.densify_until
-        if reset and self.cfg.reset_opacity > 0:
+        grow, prune = s.densifies(step), s.prunes(step)
+        if (grow or prune) and len(ctx.gaussians):
+            self._densify_and_prune(ctx, grow, prune)
+        if s.resets_opacity(step) and self.cfg.reset_opacity > 0:
             g = ctx.gaussians
             cap = inverse_sigmoid(torch.tensor(self.cfg.reset_opacity)).to(g["opacities"])
             g.reset("opacities", torch.minimum(g["opacities"].detach(), cap))
@@ -90,10 +102,33 @@ class ADC(Densifier):
         radius = ctx.radii.max(-1).values.float().amax(0)  # [N]
         self.max_radii = torch.maximum(self.max_radii, radius)
 
-    def _densify_and_prune(self, ctx: StepContext) -> None:
+    def _densify_and_prune(self, ctx: StepContext, grow: bool, prune: bool) -> None:
+        """Grows (clone, split, merge) and/or prunes; statistics restart after growth and
+        follow the survivors after a prune alone (GART's ``prune_points``)."""
+        g = ctx.gaussians
+        n0 = len(g)
+        remove = torch.zeros(n0, dtype=torch.bool, device=g["means"].device)  # [N]
+        if grow:
+            remove = self._grow(ctx)
+        grown = len(g) - n0
+        if prune:
+            remove |= self._prune_mask(ctx, torch.cat([self.max_radii, self.max_radii.new_zeros(grown)]))
+            extra = self._extra_prune(ctx)
+            if extra is not None:
+                remove |= extra
+        keep = ~self.protect(g, remove)
+        g.keep(keep)
+        if grow:
+            self._reset_stats()
+        else:
+            self.grad_sum, self.count, self.max_radii = self.grad_sum[keep], self.count[keep], self.max_radii[keep]
+
+    def _grow(self, ctx: StepContext) -> Tensor:
+        """Appends clones, split children and merged Gaussians; returns the originals that
+        leave (split parents, merged pairs), padded to the grown set. [N'] bool"""
         g = ctx.gaussians
         grads = self.grad_sum / self.count.clamp_min(1)  # [N]
-        big = ctx.world_scales.detach().amax(-1) > self.cfg.percent_dense * ctx.extent  # [N]
+        big = ctx.world_scales.detach().amax(-1) > self.cfg.percent_dense * self._extent(ctx)  # [N]
         clone, split, priority = self._select(ctx, grads, big)
         if self.cfg.max_gaussians:
             room = max(self.cfg.max_gaussians - len(g), 0)
@@ -105,14 +140,7 @@ class ADC(Densifier):
         g.extend(self._split_children(parents, split))
         if merged is not None:
             g.extend(merged)
-        grown = len(g) - n0
-        remove = torch.cat([split | merged_away, split.new_zeros(grown)])  # parents that leave
-        prune = self._prune_mask(ctx, torch.cat([self.max_radii, self.max_radii.new_zeros(grown)]))
-        extra = self._extra_prune(ctx)
-        if extra is not None:
-            prune |= extra
-        g.keep(~self.protect(g, remove | prune))
-        self._reset_stats()
+        return torch.cat([split | merged_away, split.new_zeros(len(g) - n0)])
 
     def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Which Gaussians clone and which split (disjoint), and who goes first under a cap.
@@ -170,7 +198,7 @@ class ADC(Densifier):
                 world = ctx.world_scales.detach().amax(-1)
                 n_new = len(g) - world.shape[0]
                 world = torch.cat([world, world.new_zeros(n_new)])
-                prune |= world > self.cfg.max_world_size * ctx.extent
+                prune |= world > self.cfg.max_world_size * self._extent(ctx)
         return prune
 
     def protect(self, gaussians, drop: Tensor) -> Tensor:

@@ -14,13 +14,34 @@ from avatarkit.registry import Registry
 
 @dataclass
 class Schedule:
-    """When densification acts, in training steps (already scaled to the run's length)."""
+    """When densification acts, in training steps taken (already scaled to the run's length).
+
+    Every official code densifies when ``densify_from < step < densify_until`` and
+    ``step % densify_every == 0`` (strictly after ``densify_from``). Pruning goes with
+    densification unless ``prune_every`` is set: then it follows its own clock,
+    ``prune_from < step`` and ``step % prune_every == 0``, with no end (GART).
+    """
 
     densify_from: int
     densify_until: int
     densify_every: int
     opacity_reset_every: int  # 0: never
-    prune_big_after: int  # screen/world-size pruning starts here
+    prune_big_after: int  # screen/world-size pruning after this step
+    prune_from: int = 0
+    prune_every: int = 0  # 0: prune only when densifying
+    opacity_reset_at: tuple[int, ...] = ()  # further resets after exactly these steps (GART)
+
+    def densifies(self, step: int) -> bool:
+        return self.densify_from < step < self.densify_until and step % self.densify_every == 0
+
+    def prunes(self, step: int) -> bool:
+        if not self.prune_every:
+            return self.densifies(step)
+        return self.prune_from < step and step % self.prune_every == 0
+
+    def resets_opacity(self, step: int) -> bool:
+        periodic = bool(self.opacity_reset_every) and step % self.opacity_reset_every == 0 and step < self.densify_until
+        return periodic or step in self.opacity_reset_at
 
 
 @dataclass

@@ -16,7 +16,9 @@ class LossConfig:
 
     l1: float = 0.8
     ssim: float = 0.2
-    xyz_local: float = 0.0  # GaussianAvatars: mean relu(|μ_local| - threshold)
+    mask_normalised: bool = False  # HUGS: L1 summed over the image ÷ the mask's sum; D-SSIM × the mask's area
+    box_crop_pad: int = 0  # GART: > 0 computes the losses on the mask's bounding box grown by this many pixels
+    xyz_local: float = 0.0  # GaussianAvatars: mean relu(|μ_local| - threshold), visible only
     xyz_local_threshold: float = 1.0
     scale_local: float = 0.0  # GaussianAvatars: mean relu(exp(s_local) - threshold), visible only
     scale_local_threshold: float = 0.6
@@ -65,18 +67,52 @@ def psnr(a: Tensor, b: Tensor) -> Tensor:
     return -10 * torch.log10(mse.clamp_min(1e-12))
 
 
-def photometric(cfg: LossConfig, pred: Tensor, gt: Tensor) -> dict[str, Tensor]:
-    """Weighted L1 and D-SSIM terms. pred, gt: [H, W, 3]"""
+def photometric(cfg: LossConfig, pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> dict[str, Tensor]:
+    """Weighted L1 and D-SSIM terms.
+
+    With ``cfg.mask_normalised`` (HUGS's human mode) the L1 is the absolute error summed
+    over every pixel and channel divided by the mask's sum (at least one pixel), and the
+    D-SSIM is multiplied by the mask's share of the image; the mask weighs, it does not select.
+
+    Args:
+        pred, gt: images. [H, W, 3]
+        mask: foreground in 0..1, needed with ``mask_normalised``. [H, W, 1]
+    """
     terms = {}
+    area = None
+    if cfg.mask_normalised:
+        assert mask is not None, "mask_normalised needs the mask"
+        area = mask.sum().clamp_min(1.0)
     if cfg.l1:
-        terms["l1"] = cfg.l1 * (pred - gt).abs().mean()
+        error = (pred - gt).abs()
+        terms["l1"] = cfg.l1 * (error.mean() if area is None else error.sum() / area)
     if cfg.ssim:
-        terms["ssim"] = cfg.ssim * (1 - ssim(pred, gt))
+        d_ssim = 1 - ssim(pred, gt)
+        terms["ssim"] = cfg.ssim * (d_ssim if area is None else d_ssim * area / (pred.shape[0] * pred.shape[1]))
     return terms
 
 
+def mask_box(mask: Tensor, pad: int) -> tuple[slice, slice]:
+    """GART's loss crop: rows and columns of the mask's bounding box, grown by ``pad`` pixels
+    and clipped to the image, the far edges exclusive (``[ymin − pad, ymax + pad)``); the whole
+    image where the mask is empty.
+
+    Args:
+        mask: foreground in 0..1. [H, W]
+        pad: pixels added on each side.
+    """
+    rows, cols = torch.where(mask.sum(1) > 0)[0], torch.where(mask.sum(0) > 0)[0]
+    if len(rows) == 0:
+        return slice(None), slice(None)
+    H, W = mask.shape
+    y0, y1 = max(0, int(rows.min()) - pad), min(H, int(rows.max()) + pad)
+    x0, x1 = max(0, int(cols.min()) - pad), min(W, int(cols.max()) + pad)
+    return slice(y0, y1), slice(x0, x1)
+
+
 def local_regularisers(cfg: LossConfig, means: Tensor, log_scales: Tensor, visible: Tensor) -> dict[str, Tensor]:
-    """GaussianAvatars' position and scale terms on face-local parameters.
+    """GaussianAvatars' position and scale terms on face-local parameters, over the Gaussians
+    of this render only (its ``visibility_filter``).
 
     Args:
         means: local offsets in units of the face scale. [N, 3]
@@ -84,8 +120,8 @@ def local_regularisers(cfg: LossConfig, means: Tensor, log_scales: Tensor, visib
         visible: Gaussians seen in this render. [N] bool
     """
     terms = {}
-    if cfg.xyz_local:
-        terms["xyz_local"] = cfg.xyz_local * F.relu(means.norm(dim=-1) - cfg.xyz_local_threshold).mean()
+    if cfg.xyz_local and visible.any():
+        terms["xyz_local"] = cfg.xyz_local * F.relu(means[visible].norm(dim=-1) - cfg.xyz_local_threshold).mean()
     if cfg.scale_local and visible.any():
         s = F.relu(log_scales[visible].exp() - cfg.scale_local_threshold)  # [M, 3]
         terms["scale_local"] = cfg.scale_local * s.norm(dim=-1).mean()

@@ -26,8 +26,8 @@ from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
 from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent, subject_shape
-from avatarkit.engine.losses import LossConfig, local_regularisers, photometric, psnr
-from avatarkit.engine.schedule import PaperSchedule, exponential_lr
+from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
+from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
 from avatarkit.errors import AvatarkitError
@@ -88,6 +88,7 @@ class LearningRates:
     eps: float = 1e-15
     body: float = 1e-4  # trainable parts of the body model (the cage's offsets)
     extra: dict[str, float] = field(default_factory=dict)  # deformer networks, by parameter prefix
+    extra_final: dict[str, float] = field(default_factory=dict)  # lr.extra groups that decay: their final rate
 
 
 def config_hash(cfg: dict[str, Any]) -> str:
@@ -108,7 +109,8 @@ class Trainer:
         self.settings = TrainSettings(**cfg["train"])
         self.lrs = LearningRates(**cfg["lr"])
         self.loss_cfg = LossConfig(**cfg["loss"])
-        self.schedule = PaperSchedule(**cfg["schedule"]).scaled(self.settings.iterations)
+        paper_schedule = PaperSchedule(**cfg["schedule"])
+        self.schedule = paper_schedule.scaled(self.settings.iterations)
         torch.manual_seed(cfg["seed"])
         self.rng = torch.Generator().manual_seed(cfg["seed"])
 
@@ -136,6 +138,7 @@ class Trainer:
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
         self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
+        self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
         self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
         # A body model without trainable parts (all but the cage) poses each timestep's mesh once.
@@ -174,11 +177,25 @@ class Trainer:
             group["lr"] *= self.settings.rollback_lr_factor
         tqdm.write(f"{fault}; rolled back to step {self.step}, learning rates × {self.lr_scale:g}", file=sys.stderr)
 
-    def _make_optimizer(self) -> torch.optim.Adam:
+    def _lr_curves(self, scheduled: set[str]) -> dict[str, tuple[float, float]]:
+        """(initial, final) rate of every group whose rate follows the schedule, by group name:
+        ``means`` (always) and each ``lr.extra`` prefix that decays or starts late."""
         lr = self.lrs
         scale = self.extent if lr.means_scale_by_extent else 1.0
-        rates = {"means": lr.means * scale, "quats": lr.quats, "scales": lr.scales, "opacities": lr.opacities,
-                 "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest}  # fmt: skip
+        extra = {**self.avatar.deformer.learning_rates, **lr.extra}
+        for what, names in (("lr.extra_final", set(lr.extra_final)), ("schedule", scheduled)):
+            unknown = sorted(names - set(extra) - {"means"})
+            if unknown:
+                raise AvatarkitError(f"{what} names learning-rate group(s) {unknown}; groups: {sorted({'means', *extra})}")
+        curves = {"means": (lr.means * scale, lr.means_final * scale)}
+        for key in (scheduled | set(lr.extra_final)) - {"means"}:
+            curves[key] = (extra[key], lr.extra_final.get(key, extra[key]))
+        return curves
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        lr = self.lrs
+        rates = {"means": self.lr_curves["means"][0], "quats": lr.quats, "scales": lr.scales,
+                 "opacities": lr.opacities, "sh_dc": lr.sh_dc, "sh_rest": lr.sh_rest}  # fmt: skip
         opt = self.avatar.gaussians.make_optimizer(rates, eps=lr.eps)
         # The deformer's own networks, and through it the body model's trainable parts (cage offsets).
         extra = {**self.avatar.deformer.learning_rates, **lr.extra}  # the config's override the part's defaults
@@ -187,14 +204,18 @@ class Trainer:
             if prefix is None and not name.startswith("body."):
                 raise AvatarkitError(f"no learning rate for deformer parameter '{name}' (set lr.extra.<prefix>)")
             rate = extra[prefix] if prefix is not None else lr.body
-            opt.add_param_group({"params": [p], "lr": rate, "name": f"deformer.{name}"})
+            group = {"params": [p], "lr": rate, "name": f"deformer.{name}"}
+            if prefix in self.lr_curves:
+                group["lr_group"] = prefix  # its rate follows the schedule (_update_lr)
+            opt.add_param_group(group)
         return opt
 
     def _update_lr(self) -> None:
-        lr = self.lrs
-        scale = self.extent if lr.means_scale_by_extent else 1.0
-        rate = exponential_lr(self.step, self.schedule.iterations, lr.means * scale, lr.means_final * scale)
-        self.avatar.gaussians.set_lr("means", rate * self.lr_scale)
+        """Sets this step's rate of every scheduled group (position, late-starting or decaying networks)."""
+        for group in self.optimizer.param_groups:
+            key = "means" if group["name"] == "means" else group.get("lr_group")
+            if key is not None:
+                group["lr"] = self.schedule.lr(key, self.step, *self.lr_curves[key]) * self.lr_scale
 
     def train_step(self) -> dict[str, float]:
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
@@ -216,11 +237,7 @@ class Trainer:
         out = self.avatar.render(self.rasterizer, gs, frame, background, sh_degree, self.render_cfg,
                                  self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
-        terms = photometric(self.loss_cfg, out.rgb, gt)
-        if self.loss_cfg.mask:
-            if fg is None:
-                raise AvatarkitError(f"{frame.image_path}: loss.mask needs a mask or an RGBA image")
-            terms["mask"] = self.loss_cfg.mask * (out.alpha - fg).pow(2).mean()
+        terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
         g = self.avatar.gaussians
         visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
@@ -244,6 +261,23 @@ class Trainer:
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
         stats |= {k: float(v.detach()) for k, v in terms.items()}
         return stats
+
+    def _image_terms(self, rgb: torch.Tensor, alpha: torch.Tensor, gt: torch.Tensor, fg: torch.Tensor | None,
+                     frame) -> dict[str, torch.Tensor]:  # fmt: skip
+        """The photometric and mask terms, on the mask's padded bounding box where the method
+        crops (GART). rgb, gt: [H, W, 3]; alpha, fg: [H, W, 1]"""
+        cfg = self.loss_cfg
+        needs = [k for k, on in (("mask", cfg.mask), ("mask_normalised", cfg.mask_normalised),
+                                 ("box_crop_pad", cfg.box_crop_pad > 0)) if on]  # fmt: skip
+        if needs and fg is None:
+            raise AvatarkitError(f"{frame.image_path}: loss.{needs[0]} needs a mask or an RGBA image")
+        if cfg.box_crop_pad > 0:
+            rows, cols = mask_box(fg[..., 0], cfg.box_crop_pad)
+            rgb, alpha, gt, fg = rgb[rows, cols], alpha[rows, cols], gt[rows, cols], fg[rows, cols]
+        terms = photometric(cfg, rgb, gt, fg)
+        if cfg.mask:
+            terms["mask"] = cfg.mask * (alpha - fg).pow(2).mean()
+        return terms
 
     def fit(self) -> dict[str, float]:
         """Runs to the end of the schedule; returns the last logged stats (train PSNR, ...).

@@ -99,8 +99,10 @@ def test_trains_from_each_format(layouts, name, tmp_path):
         for key, value in entry.items():
             overrides.append(f"data.splits.{split}.{key}={json.dumps(value).replace(' ', '')}")
     cfg = compose_run(overrides)
-    # The monocular presets train with unscaled position learning rates (one camera: extent 0).
-    assert cfg["lr"]["means_scale_by_extent"] is (name == "colmap")
+    # The monocular presets train with unscaled position learning rates (one camera: extent 0);
+    # colmap keeps the method's own choice.
+    method_choice = compose_run(_method())["lr"]["means_scale_by_extent"]
+    assert cfg["lr"]["means_scale_by_extent"] is (name == "colmap" and method_choice)
     trainer = Trainer(cfg, tmp_path)
     stats = trainer.fit()
     assert trainer.step == 2 and math.isfinite(stats["loss"])

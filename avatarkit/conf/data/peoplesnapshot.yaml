@@ -10,6 +10,9 @@ data:
     val: null
     test: null
   refined_poses: true     # poses/anim_nerf_{split}.npz where present
+  # White, as GART's PeopleSnapshot profiles have it (people_*.yaml leave DEFAULT_BG at its
+  # [1,1,1] default; training draws a random one) and the InstantAvatar protocol scores it.
+  # GauHuman's method config sets black, its code's background on every dataset.
   background: [1.0, 1.0, 1.0]
   cache_mb: 512
 # One camera: 3DGS's camera extent is 0 and would zero the position learning rate. GauHuman's

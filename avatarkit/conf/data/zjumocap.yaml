@@ -13,7 +13,10 @@ data:
   mask_dir: auto          # mask | mask_cihp | masks
   param_offset: 0         # CoreView_313/315 name images by a 1-based count: 1
   undistort: true
-  background: [1.0, 1.0, 1.0]
+  # Black, as every official body code has it on ZJU-MoCap: GART zju_3m.yaml DEFAULT_BG
+  # [0,0,0], GauHuman (no --white_background; its method config sets black everywhere);
+  # HUGS has no ZJU recipe and validates on black. GaussianAvatars has no body recipe.
+  background: [0.0, 0.0, 0.0]
   cache_mb: 512
 # Both protocols train on one camera: 3DGS's camera extent is 0 and would zero the position
 # learning rate. GauHuman's loader uses a radius of 1 for a single view; unscaled learning

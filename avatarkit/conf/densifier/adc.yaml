@@ -2,9 +2,10 @@ name: adc
 grad_threshold: 2.0e-4
 percent_dense: 0.01
 prune_opacity: 0.005
-max_screen_size: 20.0   # pixels; 0 disables
+max_screen_size: 0.0     # 3DGS-family code: densification_postfix zeroes max_radii2D before the prune, so it never fires
 max_world_size: 0.1     # x extent; 0 disables
 reset_opacity: 0.01     # opacity cap of the periodic reset; 0 disables the reset
 split_children: 2
 split_shrink: 1.6
 max_gaussians: 0        # 0: no cap
+extent: 0.0             # > 0: size thresholds relative to this length instead of the camera extent

@@ -1,38 +1,53 @@
 # @package _global_
 # GART (Lei et al., CVPR 2024): canonical Gaussians in the Da-pose, skinned through a voxel
 # grid of diffused SMPL weights with a learned correction and latent bones.
-# Numbers as the official code states them (PeopleSnapshot "2m" profile); see docs/methods.md.
+# Numbers as the official code states them: the 3000-step profiles people_2m.yaml and
+# zju_3m.yaml (they differ only in the k-NN std terms and the ZJU background), solver.py and
+# lib_gart/; see docs/methods.md. gart_1m / gart_30s are the shorter PeopleSnapshot profiles.
 defaults:
   - override /data: synth_body
   - override /deformer: gart
   - override /densifier: gart
 
 schedule:
-  paper_iterations: 3000
-  densify_from: 100
+  paper_iterations: 3000  # TOTAL_steps; the synthetic presets also run 3000 (train.iterations)
+  densify_from: 100       # DENSIFY_START, DENSIFY_END, DENSIFY_INTERVAL
   densify_until: 2500
   densify_every: 401
-  opacity_reset_every: 0  # none for PeopleSnapshot
+  prune_from: 200         # PRUNE_START, PRUNE_INTERVAL: pruning also after densification ends
+  prune_every: 401
+  opacity_reset_every: 0
+  opacity_reset_at: [2002]  # RESET_OPACITY_STEPS, to OPACIT_RESET_VALUE (densifier.reset_opacity)
   prune_big_after: 0
-  sh_up_every: 1000
+  sh_up_every: 0
+  sh_up_at: [2000]        # INCREASE_SPH_STEP, up to MAX_SPH_ORDER 1 (train.sh_degree)
+  lr_start:               # W_START_STEP, POSE_OPTIMIZE_START_STEP: the interval lr is 0 before
+    weight_source.correction: 1500
+    weight_source.extra: 1500
+    latent: 1500
 
 train:
   sh_degree: 1
-  random_background: true
+  random_background: true  # RAND_BG_FLAG
 
 lr:
-  means: 1.6e-4
-  means_final: 1.6e-6
+  means: 1.6e-4            # LR_P, not multiplied by a scene extent
+  means_final: 1.6e-6      # LR_P_FINAL, over TOTAL_steps
+  means_scale_by_extent: false
   quats: 5.0e-3
   scales: 5.0e-3
   opacities: 0.05
   sh_dc: 5.0e-3
-  sh_rest: 2.5e-4
+  sh_rest: 2.5e-4          # LR_SPH / 20
   extra:
-    weight_source.correction: 1.0e-4
-    weight_source.extra: 3.0e-5
-    latent: 3.0e-5
+    weight_source.correction: 1.0e-4  # LR_W
+    weight_source.extra: 3.0e-5       # LR_W_REST
+    latent: 3.0e-5                    # LR_W_REST_BONES, constant
+  extra_final:             # decaying from W_START_STEP to TOTAL_steps
+    weight_source.correction: 1.0e-5  # LR_W_FINAL
+    weight_source.extra: 3.0e-6       # LR_W_REST_FINAL
 
 loss:
   l1: 1.0
-  ssim: 0.1
+  ssim: 0.1                # LAMBDA_SSIM
+  box_crop_pad: 20         # BOX_CROP_PAD, pixels of the training image

@@ -8,13 +8,15 @@ defaults:
   - override /densifier: gauhuman
 
 schedule:
-  paper_iterations: 1200
+  paper_iterations: 1200   # train_zju_mocap_refine.sh --iterations 1200; the synthetic presets run 3000
   densify_from: 400
   densify_until: 1000
   densify_every: 100
   opacity_reset_every: 0   # starts after 3000 steps in the official code: never within 1200
   prune_big_after: 3000
   sh_up_every: 1000
+  unscaled:
+    lr_end: {means: 30000} # position_lr_max_steps: at step 1200 the rate is 0.01^(1200/30000) = 0.83× its start
 
 data:
   background: [0.0, 0.0, 0.0]

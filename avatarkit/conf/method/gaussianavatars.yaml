@@ -7,7 +7,7 @@ defaults:
   - override /densifier: binding_aware
 
 schedule:
-  paper_iterations: 600000
+  paper_iterations: 600000  # arguments/__init__.py iterations; the synthetic presets run 3000 (1/200)
   densify_from: 10000
   densify_until: 600000
   densify_every: 2000
@@ -17,7 +17,7 @@ schedule:
   floors: {densify_every: 100, opacity_reset_every: 1000, sh_up_every: 100}
 
 lr:
-  means: 5.0e-3
+  means: 5.0e-3             # × camera extent, decaying over position_lr_max_steps 600,000 = the run's end
   means_final: 5.0e-5
   quats: 1.0e-3
   scales: 1.7e-2
