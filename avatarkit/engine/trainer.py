@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from avatarkit import memory
 from avatarkit.body_models import named_body_config
+from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
@@ -212,10 +213,13 @@ class Trainer:
 
     def _update_lr(self) -> None:
         """Sets this step's rate of every scheduled group (position, late-starting or decaying networks)."""
+        def rate(key: str) -> float:
+            return self.schedule.lr(key, self.step, *self.lr_curves[key]) * self.lr_scale
+
+        self.avatar.gaussians.set_lr("means", rate("means"))
         for group in self.optimizer.param_groups:
-            key = "means" if group["name"] == "means" else group.get("lr_group")
-            if key is not None:
-                group["lr"] = self.schedule.lr(key, self.step, *self.lr_curves[key]) * self.lr_scale
+            if "lr_group" in group:
+                group["lr"] = rate(group["lr_group"])
 
     def train_step(self) -> dict[str, float]:
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
@@ -263,7 +267,7 @@ class Trainer:
         return stats
 
     def _image_terms(self, rgb: torch.Tensor, alpha: torch.Tensor, gt: torch.Tensor, fg: torch.Tensor | None,
-                     frame) -> dict[str, torch.Tensor]:  # fmt: skip
+                     frame: Frame | None) -> dict[str, torch.Tensor]:  # fmt: skip
         """The photometric and mask terms, on the mask's padded bounding box where the method
         crops (GART). rgb, gt: [H, W, 3]; alpha, fg: [H, W, 1]"""
         cfg = self.loss_cfg

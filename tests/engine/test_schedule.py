@@ -126,3 +126,17 @@ def test_schedule_mistakes_are_named():
 def test_a_schedule_for_an_unknown_lr_group_is_refused(tmp_path):
     with pytest.raises(AvatarkitError, match=r"names learning-rate group\(s\) \['bogus'\]"):
         Trainer(compose_run(["method=gauhuman", *fast("gauhuman"), "+schedule.lr_start.bogus=5"]), tmp_path)
+
+
+@pytest.mark.parametrize("profile, total, every, until, prune_from, sh_at, w_start", [
+    ("people_1m", 2000, 301, 1500, 100, 1000, 500), ("people_30s", 1000, 201, 800, 100, 500, 500)])  # fmt: skip
+def test_gart_shorter_profiles_follow_their_official_files(profile, total, every, until, prune_from, sh_at, w_start):
+    cfg = compose_run([f"method=gart/{profile}", f"train.iterations={total}"])
+    assert cfg["method_name"] == f"gart_{profile}" and cfg["densifier"]["prune_opacity"] == 0.1
+    run = PaperSchedule(**cfg["schedule"]).scaled(total)
+    steps = range(1, total + 1)
+    s = run.densify
+    assert {t for t in steps if s.densifies(t)} == {t for t in steps if 100 < t < until and t % every == 0}
+    assert {t for t in steps if s.prunes(t)} == {t for t in steps if t > prune_from and t % every == 0}
+    assert not any(s.resets_opacity(t) for t in steps)
+    assert run.sh_up_at == (sh_at,) and run.lr_start == dict.fromkeys(["weight_source.correction", "weight_source.extra", "latent"], w_start)

@@ -3,7 +3,8 @@
 # grid of diffused SMPL weights with a learned correction and latent bones.
 # Numbers as the official code states them: the 3000-step profiles people_2m.yaml and
 # zju_3m.yaml (they differ only in the k-NN std terms and the ZJU background), solver.py and
-# lib_gart/; see docs/methods.md. gart_1m / gart_30s are the shorter PeopleSnapshot profiles.
+# lib_gart/; see docs/methods.md. method=gart/people_1m and gart/people_30s are the shorter
+# PeopleSnapshot profiles.
 defaults:
   - override /data: synth_body
   - override /deformer: gart

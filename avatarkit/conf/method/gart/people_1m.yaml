@@ -2,8 +2,10 @@
 # GART's 2000-step PeopleSnapshot profile (profiles/people/people_1m.yaml): gart with a
 # shorter schedule, pruning at opacity 0.1 and no opacity reset.
 defaults:
-  - gart
+  - /method/gart
   - _self_
+
+method_name: gart_people_1m  # a name without the folder's slash (run files, exports)
 
 schedule:
   paper_iterations: 2000  # TOTAL_steps; the synthetic presets run 3000 (train.iterations)
