@@ -201,6 +201,10 @@ class ADC(Densifier):
                 prune |= world > self.cfg.max_world_size * self._extent(ctx)
         return prune
 
+    def check(self, gaussians) -> None:
+        # The veto is what needs more than parameters (binding_aware: faces); try it on no removal.
+        self.protect(gaussians, torch.zeros(len(gaussians), dtype=torch.bool, device=gaussians["means"].device))
+
     def protect(self, gaussians, drop: Tensor) -> Tensor:
         """Final removal mask; subclasses veto removals that would break their invariants."""
         del gaussians

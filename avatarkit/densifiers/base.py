@@ -102,6 +102,10 @@ class Densifier(ABC):
     def step_post_backward(self, ctx: StepContext) -> None:
         """Accumulates statistics and, on schedule, edits ``ctx.gaussians`` in place."""
 
+    def check(self, gaussians: GaussianSet) -> None:
+        """Refuses, before training starts, Gaussians this densifier cannot edit."""
+        del gaussians
+
     def state_dict(self) -> dict[str, Any]:
         """Statistics needed to resume exactly."""
         return {}

@@ -139,6 +139,7 @@ class Trainer:
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
         self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
+        self.densifier.check(self.avatar.gaussians)
         self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
         self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
@@ -386,6 +387,7 @@ class Trainer:
             deformer_state: the deformer's ``state_dict``.
         """
         self.avatar.gaussians = GaussianSet(gaussians["params"], gaussians["attrs"])
+        self.densifier.check(self.avatar.gaussians)
         self.avatar.deformer.load_state_dict(deformer_state)
         self.optimizer = self._make_optimizer()
 
