@@ -20,6 +20,9 @@ SMALL = {"hugs": ["deformer.subdivisions=0", "deformer.triplane_resolution=32", 
 #: (method, group, preset) → what the error must say.
 INCOMPATIBLE = {
     **{(m, "densifier", "binding_aware"): "deformer=triangle_binding" for m in ("gart", "hugs", "gauhuman")},
+    # gaussianavatars' binding_aware densifier with free Gaussians: refused at start-up
+    **{("gaussianavatars", "deformer", d): "deformer=triangle_binding"
+       for d in PRESETS["deformer"] if d != "triangle_binding"},
 }
 
 CASES = [(m, g, p) for m in method_names() for g, presets in PRESETS.items() for p in presets]
