@@ -81,6 +81,12 @@ class Densifier(ABC):
     def step_post_backward(self, ctx: StepContext) -> None:
         """Accumulates statistics and, on schedule, edits ``ctx.gaussians`` in place."""
 
+    def regularisers(self, gaussians: GaussianSet) -> dict[str, Tensor]:
+        """The densifier's own weighted loss terms for one step (e.g. MCMC's opacity and
+        scale terms); empty where it has none."""
+        del gaussians
+        return {}
+
     def state_dict(self) -> dict[str, Any]:
         """Statistics needed to resume exactly."""
         return {}

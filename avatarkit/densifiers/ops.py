@@ -1,5 +1,5 @@
 """Tensor helpers the densifiers share: children of splits, nearest neighbours, the KL
-divergence between Gaussians, budgets.
+divergence between Gaussians, budgets, MCMC relocation.
 
 Everything works on the per-Gaussian tensors of :meth:`GaussianSet.tensors` (detached), in
 the space the Gaussians are stored in (canonical or face-local).
@@ -171,3 +171,66 @@ def allot(budget: int, scores: list[float], capacity: list[int]) -> list[int]:
             out[r] += g
         left -= sum(give.values())
     return out
+
+
+def binomials(n_max: int) -> Tensor:
+    """Pascal's triangle: C(n, k) at [n, k] for 0 ≤ k ≤ n < n_max, zero above. [n_max, n_max] float64"""
+    table = torch.zeros(n_max, n_max, dtype=torch.float64)
+    for n in range(n_max):
+        for k in range(n + 1):
+            table[n, k] = math.comb(n, k)
+    return table
+
+
+def relocated(opacities: Tensor, scales: Tensor, copies: Tensor, binoms: Tensor, min_opacity: float) -> tuple[Tensor, Tensor]:
+    """Opacity and scale of each of N copies that together stand in for one Gaussian
+    (3DGS-MCMC, Kheradmand et al. 2024, Eq. 9), as gsplat's ``relocation`` kernel.
+
+    o' = 1 − (1 − o)^(1/N), clamped to [min_opacity, 1 − ε] (float32 ε) before the scale;
+    s' = o / (Σ_{i=1..N} Σ_{k=0..i−1} C(i−1, k)·(−1)^k/√(k+1)·o'^(k+1)) · s. N is clamped to
+    [1, n_max] with n_max = ``binoms.shape[0]``.
+
+    Args:
+        opacities: activated opacities of the sources. [M]
+        scales: activated (linear) scales of the sources. [M, 3]
+        copies: N of each source, the source included. [M] int
+        binoms: :func:`binomials`. [n_max, n_max]
+
+    Returns:
+        (new opacities [M], new scales [M, 3]), in the inputs' dtype.
+    """
+    n_max = binoms.shape[0]
+    o = opacities.double()
+    n = copies.clamp(1, n_max).to(o)  # [M]
+    eps = torch.finfo(torch.float32).eps
+    new_o = (1 - (1 - o) ** (1.0 / n)).clamp(min_opacity, 1 - eps)  # [M]
+    i = torch.arange(1, n_max + 1).to(o)  # [n_max] the outer sum's i
+    k = torch.arange(n_max).to(o)  # [n_max]
+    # term[m, k] = (−1)^k/√(k+1)·o'^(k+1); row i−1 of binoms holds C(i−1, k), zero for k > i−1.
+    sign = 1.0 - 2.0 * (k % 2)  # [n_max] (−1)^k
+    term = sign / torch.sqrt(k + 1.0) * new_o[:, None] ** (k + 1)  # [M, n_max]
+    inner = term @ binoms.to(o).T  # [M, n_max]: Σ_k C(i−1, k)·term[k] for each i
+    denom = (inner * (i[None, :] <= n[:, None])).sum(-1)  # [M]
+    new_s = (o / denom)[:, None] * scales.double()
+    return new_o.to(opacities.dtype), new_s.to(scales.dtype)
+
+
+def overwrite_rows(gaussians, rows: Tensor, values: dict[str, Tensor]) -> None:
+    """Writes ``values`` into rows ``rows`` of every per-Gaussian tensor and zeroes those
+    rows' Adam moments, in place: the set keeps its size, order and parameter objects.
+
+    Args:
+        gaussians: the :class:`~avatarkit.gaussians.GaussianSet`.
+        rows: indices to overwrite (repeats allowed when their values agree). [M] long
+        values: every parameter and attribute, by name. [M, ...]
+    """
+    opt = gaussians.optimizer
+    with torch.no_grad():  # the in-place write still bumps each tensor's version
+        for name, p in gaussians.params.items():
+            p[rows] = values[name].to(p)
+            state = opt.state.get(p) if opt is not None else None
+            for key in ("exp_avg", "exp_avg_sq"):
+                if state and key in state:
+                    state[key][rows] = 0
+    for name, a in gaussians.attrs.items():
+        a[rows] = values[name].to(a)

@@ -225,6 +225,7 @@ class Trainer:
         visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
         terms |= self.avatar.deformer.regularisers(g, body_out, visible)
+        terms |= self.densifier.regularisers(g)
         loss = sum(terms.values())
         loss.backward()
         self._check_finite("loss", {"total": loss.detach()})

@@ -1,0 +1,161 @@
+"""3DGS as Markov chain Monte Carlo (Kheradmand et al., NeurIPS 2024), as gsplat's
+``MCMCStrategy``: a Gaussian budget ``cap_max`` instead of clone/split/prune.
+
+Every ``schedule.densify_every`` steps in [``densify_from``, ``densify_until``):
+
+1. relocation: every Gaussian of opacity ≤ ``min_opacity`` becomes a copy of a live one,
+   drawn with probability ∝ opacity (with replacement); a source drawn N−1 times and its
+   N−1 copies share its opacity and extent (Eq. 9, :func:`ops.relocated`);
+2. growth: ``int((1 + growth)·n)`` capped at ``cap_max``, new Gaussians drawn the same way
+   from all of them and appended.
+
+After every step, positions move by Σ·z·``noise_lr``·lr_means·σ(−k(o − t)), z ~ N(0, I):
+an SGLD step that leaves opaque Gaussians where they are. The opacity and scale
+regularisers are loss terms (:meth:`regularisers`).
+
+Everything is done in the Gaussians' own parameter space. A copy takes every attribute of
+its source (the parent face of ``triangle_binding`` included); LBS deformers derive
+skinning weights from the canonical position, so a copy skins as its source. Scales are
+multiplied by Eq. 9's factor, which is the same in face-local units (world scale
+k·exp(s)) as in world units. Noise uses the stored covariance and position, which for
+``triangle_binding``'s offset parameterisation is the world-space noise mapped through
+its similarity k·R (exact), and for canonical Gaussians the canonical-space noise.
+
+Deliberate differences from gsplat (``gsplat/strategy/mcmc.py``, ``ops.py``): the Adam
+moments of every row a relocation or growth writes or changes are zeroed — the relocated
+rows (gsplat keeps the dead Gaussian's moments there), and the growth's sources, whose
+opacity and scale change (the paper's code resets them, gsplat keeps them); relocation
+starts at ``densify_from`` inclusive (gsplat: after ``refine_start_iter``), as ``adc`` does;
+a set larger than ``cap_max`` is refused instead of never growing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext
+from avatarkit.densifiers.ops import binomials, covariances, overwrite_rows, relocated
+from avatarkit.errors import AvatarkitError
+from avatarkit.gaussians import GaussianSet
+
+#: torch.multinomial draws from at most this many categories.
+MULTINOMIAL_LIMIT = 2**24
+
+
+@DENSIFIERS.register("mcmc")
+class MCMC(Densifier):
+    @dataclass(frozen=True)
+    class Config:
+        cap_max: int = 1_000_000  # the most Gaussians
+        growth: float = 0.05  # n → int((1 + growth)·n) per refinement, up to cap_max
+        min_opacity: float = 0.005  # relocate at or below; also the floor of a copy's opacity
+        n_max: int = 51  # copies per source that Eq. 9 resolves (binomial table size)
+        noise_lr: float = 5e5  # × the current means lr; 0: no noise
+        noise_opacity_k: float = 100.0  # gate σ(−k(o − t)): 3DGS-MCMC's σ(k((1 − o) − 0.995))
+        noise_opacity_t: float = 0.005
+        opacity_reg: float = 0.01  # λ·mean(σ(opacity logits))
+        scale_reg: float = 0.01  # λ·mean(exp(log-scales)), in the stored units
+
+    def __init__(self, cfg: Config):
+        super().__init__(cfg)
+        _check(cfg)
+        self.binoms = binomials(cfg.n_max)  # [n_max, n_max]
+
+    def step_post_backward(self, ctx: StepContext) -> None:
+        g, s, step = ctx.gaussians, ctx.schedule, ctx.step
+        if len(g) > self.cfg.cap_max:
+            raise AvatarkitError(f"densifier.cap_max={self.cfg.cap_max} is below the {len(g)} Gaussians the run has; "
+                                 f"raise it or start with fewer Gaussians")  # fmt: skip
+        if s.densify_from <= step < s.densify_until and step % s.densify_every == 0 and len(g):
+            self.relocate(g)
+            self.grow(g)
+        if self.cfg.noise_lr:
+            self.inject_noise(g)
+
+    def relocate(self, g: GaussianSet) -> int:
+        """Moves every dead Gaussian onto a live one drawn by opacity; returns how many moved."""
+        opacity = torch.sigmoid(g["opacities"].detach()).flatten()  # [N]
+        dead = opacity <= self.cfg.min_opacity
+        alive = torch.where(~dead)[0]
+        dead_rows = torch.where(dead)[0]
+        if not len(dead_rows) or not len(alive):
+            return 0
+        sources = alive[torch.multinomial(opacity[alive], len(dead_rows), replacement=True)]  # [D]
+        copies = self._share(g, sources)
+        overwrite_rows(g, dead_rows, copies)
+        return len(dead_rows)
+
+    def grow(self, g: GaussianSet) -> int:
+        """Appends ``growth``·n copies (up to ``cap_max``) of Gaussians drawn by opacity; returns how many."""
+        n = len(g)
+        add = max(0, min(self.cfg.cap_max, int((1 + self.cfg.growth) * n)) - n)
+        if not add:
+            return 0
+        opacity = torch.sigmoid(g["opacities"].detach()).flatten()  # [N]
+        sources = torch.multinomial(opacity, add, replacement=True)  # [A]
+        g.extend(self._share(g, sources))
+        return add
+
+    def _share(self, g: GaussianSet, sources: Tensor) -> dict[str, Tensor]:
+        """Gives each drawn source Eq. 9's opacity and scale for itself and its copies
+        (fresh moments, in place) and returns one copy per draw. [len(sources), ...]"""
+        t = g.tensors()
+        drawn = sources.unique()
+        copies = torch.bincount(sources, minlength=len(g))[drawn] + 1  # N per distinct source
+        o, s = relocated(torch.sigmoid(t["opacities"][drawn]).flatten(), t["scales"][drawn].exp(), copies,
+                         self.binoms, self.cfg.min_opacity)  # fmt: skip
+        shared = {k: v[drawn].clone() for k, v in t.items()}
+        shared["opacities"] = torch.logit(o).reshape(shared["opacities"].shape).to(t["opacities"])
+        shared["scales"] = s.log()
+        overwrite_rows(g, drawn, shared)
+        return {k: v[sources].clone() for k, v in g.tensors().items()}
+
+    def inject_noise(self, g: GaussianSet) -> None:
+        """means += Σ·z·noise_lr·lr_means·σ(−k(o − t)), z ~ N(0, I), in place. [N, 3]"""
+        if g.optimizer is None:
+            raise AvatarkitError("densifier 'mcmc' scales its noise by the means learning rate: the set has no optimiser")
+        lr = next(group["lr"] for group in g.optimizer.param_groups if group["name"] == "means")
+        t = g.tensors()
+        cov = covariances(t["quats"], t["scales"])  # [N, 3, 3]
+        gate = torch.sigmoid(-self.cfg.noise_opacity_k * (torch.sigmoid(t["opacities"]).flatten() - self.cfg.noise_opacity_t))
+        z = torch.randn_like(t["means"]) * gate[:, None] * (self.cfg.noise_lr * lr)  # [N, 3]
+        with torch.no_grad():
+            g.params["means"].add_((cov @ z[..., None]).squeeze(-1))
+
+    def regularisers(self, gaussians: GaussianSet) -> dict[str, Tensor]:
+        terms = {}
+        if self.cfg.opacity_reg:
+            terms["opacity_reg"] = self.cfg.opacity_reg * torch.sigmoid(gaussians["opacities"]).mean()
+        if self.cfg.scale_reg:
+            terms["scale_reg"] = self.cfg.scale_reg * gaussians["scales"].exp().mean()
+        return terms
+
+
+def _check(cfg: MCMC.Config) -> None:
+    """Refuses settings out of range, naming the key."""
+    def bad(key: str, want: str) -> AvatarkitError:
+        return AvatarkitError(f"densifier.{key} must be {want}, got {getattr(cfg, key)!r}")
+
+    def integer(key: str) -> bool:
+        v = getattr(cfg, key)
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    def number(key: str) -> bool:
+        v = getattr(cfg, key)
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not integer("cap_max") or not 1 <= cfg.cap_max <= MULTINOMIAL_LIMIT:
+        raise bad("cap_max", f"an integer in 1..{MULTINOMIAL_LIMIT} (torch.multinomial's limit)")
+    if not integer("n_max") or cfg.n_max < 1:
+        raise bad("n_max", "an integer >= 1")
+    if not number("min_opacity") or not 0 < cfg.min_opacity < 1:
+        raise bad("min_opacity", "a number in (0, 1)")
+    for key in ("growth", "noise_lr", "noise_opacity_k", "opacity_reg", "scale_reg"):
+        if not number(key) or getattr(cfg, key) < 0:
+            raise bad(key, "a number >= 0")
+    if not number("noise_opacity_t"):
+        raise bad("noise_opacity_t", "a finite number")
