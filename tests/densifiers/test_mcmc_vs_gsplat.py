@@ -21,12 +21,14 @@ from test_mcmc import eq9
 
 N, LR, CAP = 200, 1e-3, 205
 DEAD = list(range(0, N, 9))  # 23 dead, of 200
+FAINT = [i for i in range(4, N, 10) if i not in DEAD]
 
 
 def inputs(seed=0):
     g = torch.Generator().manual_seed(seed)
     opacity = torch.randn(N, 1, generator=g).clamp(-2.5, 2.5)  # 0.08–0.92: Eq. 9 stays over the floor
     opacity[DEAD] = -7.0  # 9e-4
+    opacity[FAINT] = -3.5  # 0.03: alive, and the noise gate σ(−100(o − 0.005)) ≈ 0.08 is open
     params = {
         "means": torch.randn(N, 3, generator=g),
         "quats": torch.randn(N, 4, generator=g),
@@ -109,8 +111,8 @@ def test_mcmc_relocates_grows_and_perturbs_as_gsplat_mcmc_strategy(gsplat_mcmc, 
     assert torch.equal(ours["sh_dc"][DEAD], params["sh_dc"][sources])
     assert torch.equal(ours["sh_dc"][N:], ours["sh_dc"][growth_draw])
     assert (torch.sigmoid(ours["opacities"]) > 0.005).all()
-    moved = (ours["means"][:N] - params["means"]).norm(dim=-1)[alive]  # the noise, which gsplat drew alike
-    assert (moved > 0).all() and moved.max() > 1e-4
+    moved = (ours["means"][FAINT] - params["means"][FAINT]).norm(dim=-1)  # the noise, which gsplat drew alike
+    assert (moved > 1e-3).all()
 
     # Moments: gsplat zeroes the relocation's sources and pads the newcomers with zeros;
     # here the relocated rows and the growth's sources are zeroed as well.
