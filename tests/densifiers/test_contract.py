@@ -13,6 +13,11 @@ from avatarkit.gaussians import GaussianSet
 N, FACES = 64, 16
 
 
+#: The densifiers that edit the set only by appending and removing. mcmc also rewrites rows in
+#: place (relocation) and moves means every step (noise); test_mcmc.py tests its bookkeeping.
+APPENDING = [name for name in DENSIFIERS.names() if name != "mcmc"]
+
+
 def make_set(seed=0):
     g = torch.Generator().manual_seed(seed)
     params = {
@@ -89,7 +94,7 @@ def test_parameters_and_optimizer_state_stay_aligned(name, with_body):
     assert len(gs) != N  # something happened
 
 
-@pytest.mark.parametrize("name", DENSIFIERS.names())
+@pytest.mark.parametrize("name", APPENDING)
 def test_survivors_keep_order_and_state_newcomers_copy_a_parent_and_start_fresh(name):
     gs, opt = make_set()
     deformer = stand_in_deformer(gs)
@@ -123,7 +128,7 @@ def test_survivors_keep_order_and_state_newcomers_copy_a_parent_and_start_fresh(
     assert grew and shrank
 
 
-@pytest.mark.parametrize("name", DENSIFIERS.names())
+@pytest.mark.parametrize("name", APPENDING)
 def test_off_schedule_steps_change_nothing(name):
     gs, opt = make_set()
     before, state = gs.tensors(), moments(gs, opt)
@@ -134,7 +139,7 @@ def test_off_schedule_steps_change_nothing(name):
     assert all(torch.equal(v, state[k]) for k, v in moments(gs, opt).items())
 
 
-@pytest.mark.parametrize("name", DENSIFIERS.names())
+@pytest.mark.parametrize("name", APPENDING)
 def test_saved_statistics_resume_the_same_densification(name):
     runs = []
     for resume in (False, True):

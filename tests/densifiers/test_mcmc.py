@@ -207,3 +207,26 @@ def test_regularisers_are_gsplats_loss_terms():
 def test_out_of_range_settings_are_refused_by_key(key, value):
     with pytest.raises(AvatarkitError, match=f"densifier.{key} must be"):
         build("mcmc", **{key: value})
+
+
+def test_off_schedule_steps_only_add_noise_and_resume_needs_only_the_rng():
+    gs, opt = gaussian_set(n=40, dead=[1, 2])
+    before, state = snapshot(gs), moments(gs, opt)
+    for step in (1, 3, 5):  # densify every 2
+        build("mcmc", noise_lr=0.0).step_post_backward(context(gs, step))
+        build("mcmc").step_post_backward(context(gs, step))  # noise moves the means, nothing else
+    after = gs.tensors()
+    assert all(torch.equal(after[k], before[k]) for k in before if k != "means")
+    assert not torch.equal(after["means"], before["means"])
+    assert moments(gs, opt).keys() == state.keys()
+    assert all(torch.equal(moments(gs, opt)[k][m], state[k][m]) for k in state for m in state[k])
+    # Nothing but the global RNG carries over between steps (the trainer's checkpoint saves it).
+    runs = []
+    for _ in range(2):
+        gs, _ = gaussian_set(n=40, dead=[1, 2])
+        densifier = build("mcmc")
+        assert densifier.state_dict() == {}
+        torch.manual_seed(5)
+        densifier.step_post_backward(context(gs, 2))
+        runs.append(snapshot(gs))
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
