@@ -1,0 +1,81 @@
+"""``densifier=mcmc`` with every deformer: a short run stays within ``cap_max`` and reaches it,
+the loss carries the opacity and scale terms, and a relocated Gaussian deforms exactly as
+its source — the binding of ``triangle_binding``, LBS weights from the canonical position —
+with Eq. 9's extent in world space, whatever units the deformer stores scales in."""
+
+import math
+
+import pytest
+import torch
+
+from avatarkit.densifiers import DENSIFIERS
+from avatarkit.densifiers.ops import binomials, covariances, relocated
+from avatarkit.engine.trainer import Trainer
+from builders import compose_run, fast
+
+#: (method, deformer override): triangle binding, LBS with each weight source, pose
+#: residuals and the tetrahedral cage.
+CASES = {
+    "triangle_binding": ("gaussianavatars", []),
+    "lbs-nearest": ("gauhuman", []),
+    "lbs-voxel": ("gart", []),
+    "lbs-triplane": ("hugs", []),
+    "pose_residual": ("gauhuman", ["deformer=pose_residual"]),
+    "tet_cage": ("gauhuman", ["deformer=tet_cage"]),
+}
+STEPS, GROWN = 6, 7
+#: Relocate and grow at steps 2 and 4, whatever the method's paper schedule.
+SCHEDULE = [f"train.iterations={STEPS}", f"schedule.paper_iterations={STEPS}", "schedule.densify_from=1",
+            f"schedule.densify_until={STEPS}", "schedule.densify_every=2", "++schedule.floors.densify_every=1"]  # fmt: skip
+
+
+def world_covariances(gs) -> torch.Tensor:
+    """[N, 3, 3] of a deformer's output, whichever shape form it has."""
+    return gs.covars if gs.covars is not None else covariances(gs.quats, gs.scales.log())
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_mcmc_trains_with_every_deformer_within_the_cap(case, tmp_path, monkeypatch):
+    method, extra = CASES[case]
+    cfg = compose_run([f"method={method}", *fast(method), *extra, "densifier=mcmc", *SCHEDULE])
+    trainer = Trainer(cfg, tmp_path)
+    g = trainer.avatar.gaussians
+    n0 = len(g)
+    cap = n0 + GROWN
+    trainer.densifier = DENSIFIERS.build({**cfg["densifier"], "cap_max": cap})
+    with torch.no_grad():
+        g.params["opacities"][::5] = -8.0  # a fifth dead: relocated at step 2
+    for _ in range(STEPS):
+        stats = trainer.train_step()
+        assert len(trainer.avatar.gaussians) <= cap
+        assert math.isfinite(stats["loss"]) and stats["opacity_reg"] > 0 and stats["scale_reg"] > 0
+    assert len(trainer.avatar.gaussians) == cap
+
+    # One more relocation, watched: dead rows become copies of the drawn sources.
+    g = trainer.avatar.gaussians
+    with torch.no_grad():
+        g.params["opacities"][1::4] = -8.0
+    dead = torch.where(torch.sigmoid(g["opacities"].detach()).flatten() <= 0.005)[0]
+    alive = torch.where(torch.sigmoid(g["opacities"].detach()).flatten() > 0.005)[0]
+    stored = {k: v.clone() for k, v in g.tensors().items()}
+    body_out, _ = trainer._posed(trainer.frames[0].timestep)
+    with torch.no_grad():
+        before = trainer.avatar.deformer(g, body_out)
+        draws, multinomial = [], torch.multinomial
+        monkeypatch.setattr(torch, "multinomial", lambda *a, **k: draws.append(multinomial(*a, **k)) or draws[-1])
+        assert trainer.densifier.relocate(g) == len(dead)
+        after = trainer.avatar.deformer(g, body_out)
+    sources = alive[draws[0]]
+    for key in g.attrs:  # the binding, where there is one
+        assert torch.equal(g[key][dead], stored[key][sources]), key
+    assert torch.allclose(after.means[dead], after.means[sources], atol=1e-6)
+    assert torch.allclose(after.means[sources], before.means[sources], atol=1e-6)
+    cov_before, cov_after = world_covariances(before), world_covariances(after)
+    assert torch.allclose(cov_after[dead], cov_after[sources], rtol=1e-5, atol=1e-5 * float(cov_after.abs().max()))
+    # The world-space extent of every source shrinks by Eq. 9's factor (covariance by its square).
+    drawn = sources.unique()
+    copies = torch.bincount(sources, minlength=len(g))[drawn] + 1
+    o = torch.sigmoid(stored["opacities"][drawn]).flatten()
+    _, factor = relocated(o, torch.ones(len(drawn), 3), copies, binomials(51), 0.005)
+    expected = factor[:, :1, None] ** 2 * cov_before[drawn]
+    assert torch.allclose(cov_after[drawn], expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
