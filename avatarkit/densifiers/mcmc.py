@@ -9,17 +9,21 @@ Every ``schedule.densify_every`` steps in [``densify_from``, ``densify_until``):
 2. growth: ``int((1 + growth)·n)`` capped at ``cap_max``, new Gaussians drawn the same way
    from all of them and appended.
 
-After every step, positions move by Σ·z·``noise_lr``·lr_means·σ(−k(o − t)), z ~ N(0, I):
-an SGLD step that leaves opaque Gaussians where they are. The opacity and scale
-regularisers are loss terms (:meth:`regularisers`).
+After every step, positions move by Σ·z·``noise_lr``·lr_means·σ(−k(o − t)), z ~ N(0, I),
+in world units: an SGLD step that leaves opaque Gaussians where they are. The opacity and
+scale regularisers are loss terms (:meth:`regularisers`).
 
 Everything is done in the Gaussians' own parameter space. A copy takes every attribute of
 its source (the parent face of ``triangle_binding`` included); LBS deformers derive
 skinning weights from the canonical position, so a copy skins as its source. Scales are
 multiplied by Eq. 9's factor, which is the same in face-local units (world scale
-k·exp(s)) as in world units. Noise uses the stored covariance and position, which for
-``triangle_binding``'s offset parameterisation is the world-space noise mapped through
-its similarity k·R (exact), and for canonical Gaussians the canonical-space noise.
+k·exp(s)) as in world units. The noise's formula is not scale-free (Σ·lr is a length
+cubed), so it is evaluated in world units and mapped back: with u the world length of a
+stored unit (:func:`world_units`: k for ``triangle_binding``, 1 for canonical Gaussians),
+Σ_world = u²·Σ, lr_world = u·lr and a world step is u times a stored one, so the stored
+step is u²·Σ·z·noise_lr·lr·gate. For ``triangle_binding``'s offset parameterisation
+(world = k·R·local + T) this is gsplat's world-space noise exactly, in distribution; for
+its barycentric one, whose (u, v, h) are not frame coordinates, it is an approximation.
 
 Deliberate differences from gsplat (``gsplat/strategy/mcmc.py``, ``ops.py``): the Adam
 moments of every row a relocation or growth writes or changes are zeroed — the relocated
@@ -70,35 +74,44 @@ class MCMC(Densifier):
         if len(g) > self.cfg.cap_max:
             raise AvatarkitError(f"densifier.cap_max={self.cfg.cap_max} is below the {len(g)} Gaussians the run has; "
                                  f"raise it or start with fewer Gaussians")  # fmt: skip
+        unit = world_units(ctx)  # [N]
         if s.densify_from <= step < s.densify_until and step % s.densify_every == 0 and len(g):
-            self.relocate(g)
-            self.grow(g)
+            rows, sources = self.relocate(g)
+            unit[rows] = unit[sources]
+            unit = torch.cat([unit, unit[self.grow(g)]])
         if self.cfg.noise_lr:
-            self.inject_noise(g)
+            self.inject_noise(g, unit)
 
-    def relocate(self, g: GaussianSet) -> int:
-        """Moves every dead Gaussian onto a live one drawn by opacity; returns how many moved."""
+    def relocate(self, g: GaussianSet) -> tuple[Tensor, Tensor]:
+        """Moves every dead Gaussian onto a live one drawn by opacity.
+
+        Returns:
+            (the rows rewritten, the source of each). [D] long each
+        """
         opacity = torch.sigmoid(g["opacities"].detach()).flatten()  # [N]
         dead = opacity <= self.cfg.min_opacity
         alive = torch.where(~dead)[0]
-        dead_rows = torch.where(dead)[0]
-        if not len(dead_rows) or not len(alive):
-            return 0
-        sources = alive[torch.multinomial(opacity[alive], len(dead_rows), replacement=True)]  # [D]
-        copies = self._share(g, sources)
-        overwrite_rows(g, dead_rows, copies)
-        return len(dead_rows)
+        rows = torch.where(dead)[0]
+        if not len(rows) or not len(alive):
+            return rows[:0], rows[:0]
+        sources = alive[torch.multinomial(opacity[alive], len(rows), replacement=True)]  # [D]
+        overwrite_rows(g, rows, self._share(g, sources))
+        return rows, sources
 
-    def grow(self, g: GaussianSet) -> int:
-        """Appends ``growth``·n copies (up to ``cap_max``) of Gaussians drawn by opacity; returns how many."""
+    def grow(self, g: GaussianSet) -> Tensor:
+        """Appends ``growth``·n copies (up to ``cap_max``) of Gaussians drawn by opacity.
+
+        Returns:
+            The source of each newcomer, in order. [A] long
+        """
         n = len(g)
         add = max(0, min(self.cfg.cap_max, int((1 + self.cfg.growth) * n)) - n)
         if not add:
-            return 0
+            return torch.zeros(0, dtype=torch.long, device=g["means"].device)
         opacity = torch.sigmoid(g["opacities"].detach()).flatten()  # [N]
         sources = torch.multinomial(opacity, add, replacement=True)  # [A]
         g.extend(self._share(g, sources))
-        return add
+        return sources
 
     def _share(self, g: GaussianSet, sources: Tensor) -> dict[str, Tensor]:
         """Gives each drawn source Eq. 9's opacity and scale for itself and its copies
@@ -114,15 +127,22 @@ class MCMC(Densifier):
         overwrite_rows(g, drawn, shared)
         return {k: v[sources].clone() for k, v in g.tensors().items()}
 
-    def inject_noise(self, g: GaussianSet) -> None:
-        """means += Σ·z·noise_lr·lr_means·σ(−k(o − t)), z ~ N(0, I), in place. [N, 3]"""
+    def inject_noise(self, g: GaussianSet, unit: Tensor) -> None:
+        """means += u²·Σ·z·noise_lr·lr_means·σ(−k(o − t)), z ~ N(0, I), in place, with Σ
+        and lr in stored units and u the world length of one stored unit: gsplat's
+        world-space noise, expressed in the stored space.
+
+        Args:
+            g: the set.
+            unit: u of each Gaussian (:func:`world_units`). [N]
+        """
         if g.optimizer is None:
             raise AvatarkitError("densifier 'mcmc' scales its noise by the means learning rate: the set has no optimiser")
         lr = next(group["lr"] for group in g.optimizer.param_groups if group["name"] == "means")
         t = g.tensors()
         cov = covariances(t["quats"], t["scales"])  # [N, 3, 3]
         gate = torch.sigmoid(-self.cfg.noise_opacity_k * (torch.sigmoid(t["opacities"]).flatten() - self.cfg.noise_opacity_t))
-        z = torch.randn_like(t["means"]) * gate[:, None] * (self.cfg.noise_lr * lr)  # [N, 3]
+        z = torch.randn_like(t["means"]) * (gate * unit.to(gate) ** 2)[:, None] * (self.cfg.noise_lr * lr)  # [N, 3]
         with torch.no_grad():
             g.params["means"].add_((cov @ z[..., None]).squeeze(-1))
 
@@ -133,6 +153,14 @@ class MCMC(Densifier):
         if self.cfg.scale_reg:
             terms["scale_reg"] = self.cfg.scale_reg * gaussians["scales"].exp().mean()
         return terms
+
+
+def world_units(ctx: StepContext) -> Tensor:
+    """World length of one stored unit for each Gaussian, from this step's render: the
+    geometric mean of world scale ÷ stored scale (1 for canonical Gaussians under a rigid
+    skin, the face scale k for ``triangle_binding``). [N]"""
+    world = ctx.world_scales.detach().clamp_min(1e-30).log().mean(-1)  # [N]
+    return torch.exp(world - ctx.gaussians["scales"].detach().mean(-1))
 
 
 def _check(cfg: MCMC.Config) -> None:

@@ -92,10 +92,11 @@ def test_relocation_copies_a_live_source_with_every_attribute_and_fresh_moments(
     gs, opt = gaussian_set(dead=dead)
     before, state = snapshot(gs), moments(gs, opt)
     torch.manual_seed(0)
-    assert build("mcmc").relocate(gs) == len(dead)
+    rows, sources = build("mcmc").relocate(gs)
     after, now = gs.tensors(), moments(gs, opt)
-    assert len(gs) == 40
+    assert rows.tolist() == dead and len(gs) == 40
     source = after["uid"][dead]  # the uid travels with the copy
+    assert torch.equal(source, sources)
     assert not torch.isin(source, torch.tensor(dead)).any()
     counts = torch.bincount(source, minlength=40)
     touched = torch.zeros(40, dtype=torch.bool)
@@ -184,6 +185,14 @@ def test_noise_is_the_covariance_times_a_gated_normal_draw():
     assert torch.allclose(gs["means"].double(), expected, atol=1e-6)
     assert (gs["means"][:10] - before["means"][:10]).abs().max() < 1e-9
     assert (gs["means"][10:] - before["means"][10:]).abs().max() > 1e-4
+    # Stored units u world units long (a face scale): the stored step is u²·Σ·z·… (world
+    # covariance u²Σ, world lr u·lr, a world step u times a stored one).
+    ctx = context(gs, 1)
+    ctx.world_scales = ctx.world_scales * 0.1
+    start = gs["means"].detach().clone()
+    torch.manual_seed(3)
+    densifier.step_post_backward(ctx)
+    assert torch.allclose(gs["means"] - start, 0.01 * (expected - before["means"].double()).float(), atol=1e-6)
     # The lr is the optimiser's current means lr.
     gs.set_lr("means", 0.0)
     moved = gs["means"].detach().clone()

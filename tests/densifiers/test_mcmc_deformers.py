@@ -63,7 +63,8 @@ def test_mcmc_trains_with_every_deformer_within_the_cap(case, tmp_path, monkeypa
         before = trainer.avatar.deformer(g, body_out)
         draws, multinomial = [], torch.multinomial
         monkeypatch.setattr(torch, "multinomial", lambda *a, **k: draws.append(multinomial(*a, **k)) or draws[-1])
-        assert trainer.densifier.relocate(g) == len(dead)
+        rows, _ = trainer.densifier.relocate(g)
+        assert torch.equal(rows, dead)
         after = trainer.avatar.deformer(g, body_out)
     sources = alive[draws[0]]
     for key in g.attrs:  # the binding, where there is one

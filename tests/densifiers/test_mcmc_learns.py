@@ -9,7 +9,7 @@ from builders import compose_run
 
 
 def test_a_short_mcmc_run_beats_the_untrained_baseline(tmp_path):
-    """Measured: 16.7 → 25.0 dB (val PSNR); two refinements (steps 100, 200) grow 7616 → 8395."""
+    """Measured: 16.7 → 21.8 dB (val PSNR); two refinements (steps 100, 200) grow 7616 → 8395."""
     cfg = compose_run([
         "method=gaussianavatars", "densifier=mcmc", "data.variant=procedural", "data.resolution=64", "data.n_frames=4",
         "train.iterations=300", "train.preview_every=0", "train.log_every=50",
