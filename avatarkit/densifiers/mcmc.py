@@ -137,11 +137,11 @@ class MCMC(Densifier):
             unit: u of each Gaussian (:func:`world_units`). [N]
         """
         if g.optimizer is None:
-            raise AvatarkitError("densifier 'mcmc' scales its noise by the means learning rate: the set has no optimiser")
+            raise AvatarkitError("densifier 'mcmc' scales its noise by the means lr: the set has no optimiser")
         lr = next(group["lr"] for group in g.optimizer.param_groups if group["name"] == "means")
-        t = g.tensors()
+        t, k, t0 = g.tensors(), self.cfg.noise_opacity_k, self.cfg.noise_opacity_t
         cov = covariances(t["quats"], t["scales"])  # [N, 3, 3]
-        gate = torch.sigmoid(-self.cfg.noise_opacity_k * (torch.sigmoid(t["opacities"]).flatten() - self.cfg.noise_opacity_t))
+        gate = torch.sigmoid(-k * (torch.sigmoid(t["opacities"]).flatten() - t0))  # [N]
         z = torch.randn_like(t["means"]) * (gate * unit.to(gate) ** 2)[:, None] * (self.cfg.noise_lr * lr)  # [N, 3]
         with torch.no_grad():
             g.params["means"].add_((cov @ z[..., None]).squeeze(-1))

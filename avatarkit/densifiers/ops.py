@@ -182,7 +182,9 @@ def binomials(n_max: int) -> Tensor:
     return table
 
 
-def relocated(opacities: Tensor, scales: Tensor, copies: Tensor, binoms: Tensor, min_opacity: float) -> tuple[Tensor, Tensor]:
+def relocated(
+    opacities: Tensor, scales: Tensor, copies: Tensor, binoms: Tensor, min_opacity: float
+) -> tuple[Tensor, Tensor]:
     """Opacity and scale of each of N copies that together stand in for one Gaussian
     (3DGS-MCMC, Kheradmand et al. 2024, Eq. 9), as gsplat's ``relocation`` kernel.
 

@@ -29,7 +29,8 @@ def eq9(o: float, n: int, min_opacity: float) -> tuple[float, float]:
 
 def test_relocation_matches_the_papers_formula():
     g = torch.Generator().manual_seed(0)
-    o = torch.cat([torch.rand(200, generator=g, dtype=torch.float64) * 0.99 + 0.005, torch.tensor([0.01, 0.9999], dtype=torch.float64)])
+    o = torch.rand(200, generator=g, dtype=torch.float64) * 0.99 + 0.005
+    o = torch.cat([o, torch.tensor([0.01, 0.9999], dtype=torch.float64)])
     n = torch.cat([torch.randint(1, 60, (200,), generator=g), torch.tensor([5, 51])])  # above 51: clamped to 51
     scales = torch.rand(len(o), 3, generator=g, dtype=torch.float64) + 0.1
     new_o, new_s = relocated(o, scales, n, binomials(51), 0.005)
