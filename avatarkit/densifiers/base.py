@@ -106,6 +106,12 @@ class Densifier(ABC):
         """Refuses, before training starts, Gaussians this densifier cannot edit."""
         del gaussians
 
+    def regularisers(self, gaussians: GaussianSet) -> dict[str, Tensor]:
+        """The densifier's own weighted loss terms for one step (e.g. MCMC's opacity and
+        scale terms); empty where it has none."""
+        del gaussians
+        return {}
+
     def state_dict(self) -> dict[str, Any]:
         """Statistics needed to resume exactly."""
         return {}
