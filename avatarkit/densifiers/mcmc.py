@@ -1,7 +1,7 @@
 """3DGS as Markov chain Monte Carlo (Kheradmand et al., NeurIPS 2024), as gsplat's
 ``MCMCStrategy``: a Gaussian budget ``cap_max`` instead of clone/split/prune.
 
-Every ``schedule.densify_every`` steps in [``densify_from``, ``densify_until``):
+Every ``schedule.densify_every`` steps strictly between ``densify_from`` and ``densify_until``:
 
 1. relocation: every Gaussian of opacity ≤ ``min_opacity`` becomes a copy of a live one,
    drawn with probability ∝ opacity (with replacement); a source drawn N−1 times and its
@@ -28,9 +28,8 @@ its barycentric one, whose (u, v, h) are not frame coordinates, it is an approxi
 Deliberate differences from gsplat (``gsplat/strategy/mcmc.py``, ``ops.py``): the Adam
 moments of every row a relocation or growth writes or changes are zeroed — the relocated
 rows (gsplat keeps the dead Gaussian's moments there), and the growth's sources, whose
-opacity and scale change (the paper's code resets them, gsplat keeps them); relocation
-starts at ``densify_from`` inclusive (gsplat: after ``refine_start_iter``), as ``adc`` does;
-a set larger than ``cap_max`` is refused instead of never growing.
+opacity and scale change (the paper's code resets them, gsplat keeps them); a set larger
+than ``cap_max`` is refused instead of never growing.
 """
 
 from __future__ import annotations
@@ -75,7 +74,7 @@ class MCMC(Densifier):
             raise AvatarkitError(f"densifier.cap_max={self.cfg.cap_max} is below the {len(g)} Gaussians the run has; "
                                  f"raise it or start with fewer Gaussians")  # fmt: skip
         unit = world_units(ctx)  # [N]
-        if s.densify_from <= step < s.densify_until and step % s.densify_every == 0 and len(g):
+        if s.densifies(step) and len(g):
             rows, sources = self.relocate(g)
             unit[rows] = unit[sources]
             unit = torch.cat([unit, unit[self.grow(g)]])

@@ -26,7 +26,7 @@ from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.engine import checkpoint
-from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent, subject_shape
+from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent, resize_image, subject_shape
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
@@ -228,8 +228,8 @@ class Trainer:
         gt = torch.from_numpy(np.array(rgb))  # the cached array is read-only
         fg = None if mask is None else torch.from_numpy(np.array(mask))[..., None]  # [H, W, 1]
         if self.settings.image_scale != 1.0:
-            gt = _resize(gt, self.settings.image_scale)
-            fg = None if fg is None else _resize(fg, self.settings.image_scale)
+            gt = resize_image(gt, self.settings.image_scale)
+            fg = None if fg is None else resize_image(fg, self.settings.image_scale)
         background = self.background
         if self.settings.random_background:
             if fg is None:
@@ -343,7 +343,7 @@ class Trainer:
                                      self.render_cfg, self.settings.image_scale)  # fmt: skip
         gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
         if self.settings.image_scale != 1.0:
-            gt = _resize(gt, self.settings.image_scale)
+            gt = resize_image(gt, self.settings.image_scale)
         path = self.run_dir / "previews" / f"step-{self.step:07d}.png"
         side = torch.cat([gt, out.rgb.clamp(0, 1)], dim=1)  # [H, 2W, 3]
         write_rgba(path, torch.cat([side, torch.ones_like(side[..., :1])], -1).numpy())
@@ -418,13 +418,6 @@ def _peak_rss_mb() -> float:
     """The process's peak resident memory so far (Linux reports kilobytes, macOS bytes)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024
-
-
-def _resize(img: torch.Tensor, scale: float) -> torch.Tensor:
-    """Area-resizes an [H, W, 3] image."""
-    H, W = img.shape[:2]
-    size = (max(1, round(H * scale)), max(1, round(W * scale)))
-    return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
 
 
 def _covar_scales(covars: torch.Tensor) -> torch.Tensor:
