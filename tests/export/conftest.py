@@ -16,4 +16,7 @@ def tiny_run(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_gart(tmp_path_factory):
     """GART on the procedural body: covariances from a non-orthonormal LBS blend, SH in frames."""
-    return train_tiny(tmp_path_factory.mktemp("tiny_gart") / "run", method="gart", steps=4)
+    # GART's one opacity reset (step 2002 of 3000) lands inside a 4-step run and its 0.05
+    # prune then leaves a near-empty avatar; the export tests need a visible one.
+    return train_tiny(tmp_path_factory.mktemp("tiny_gart") / "run", method="gart", steps=4,
+                      extra=("schedule.opacity_reset_at=[]",))
