@@ -15,6 +15,6 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "lpips>=0.1.4"
   # The cpu rasterizer's kernels, compiled once per checkout here rather than in the
   # first training step (numba keys its cache on the source files' paths and times).
-  .venv/bin/python -m avatarkit.rasterizers.kernel_cache
+  .venv/bin/python -m avatarkit.rasterizers.precompile
   echo "$want" > "$stamp"
 fi

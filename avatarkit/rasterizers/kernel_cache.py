@@ -4,7 +4,7 @@ numba compiles a kernel on its first call and keeps the machine code in the JIT 
 (``$AVATARKIT_CACHE/numba``), keyed by the source file's path and modification time: a
 new checkout compiles once, which takes about a minute on two cores. ``announce`` prints
 one line before that happens, so a run does not sit silently at step 0, and
-``python -m avatarkit.rasterizers.kernel_cache`` (run by ``tools/install.sh``) compiles
+``python -m avatarkit.rasterizers.precompile`` (run by ``tools/install.sh``) compiles
 every variant that training, evaluation and rendering call, ahead of their first run.
 """
 
@@ -88,11 +88,3 @@ def compile_all() -> float:
             (render.sum() + alpha.sum()).backward()
     return time.perf_counter() - start
 
-
-if __name__ == "__main__":
-    was_cold = cold()
-    print(f"avatarkit: {'compiling' if was_cold else 'checking'} the cpu rasterizer's kernels ...", file=sys.stderr,
-          flush=True)  # fmt: skip
-    _announced.set()
-    seconds = compile_all()
-    print(f"avatarkit: cpu rasterizer kernels ready in {seconds:.1f} s ({numba.config.CACHE_DIR})", file=sys.stderr)

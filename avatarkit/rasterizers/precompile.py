@@ -1,0 +1,25 @@
+"""``python -m avatarkit.rasterizers.precompile``: compiles the cpu backend's kernels now.
+
+``tools/install.sh`` runs it, so that the first training step of a new checkout does not
+wait for numba (see :mod:`avatarkit.rasterizers.kernel_cache`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numba
+
+from avatarkit.rasterizers import kernel_cache
+
+
+def main() -> None:
+    was_cold = kernel_cache.cold()
+    kernel_cache.announce()  # says "compiling" when they are; then silent for this process
+    seconds = kernel_cache.compile_all()
+    state = "compiled" if was_cold else "loaded from the cache"
+    print(f"avatarkit: cpu rasterizer kernels {state} in {seconds:.1f} s ({numba.config.CACHE_DIR})", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
