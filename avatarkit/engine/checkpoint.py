@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from avatarkit.atomic import replacing
+from avatarkit.digest import file_digest
 from avatarkit.engine import run_config
 from avatarkit.errors import AvatarkitError
 from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
@@ -70,11 +71,7 @@ def _max_gaussians(path: Path) -> int:
 
 def sha256(path: Path) -> str:
     """SHA-256 of a checkpoint file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return file_digest(path)
 
 
 def step_of(path: Path) -> int:

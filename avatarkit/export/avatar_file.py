@@ -17,7 +17,6 @@ The file is a ``torch.save`` archive of plain tensors, strings and numbers, read
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ import yaml
 
 from avatarkit.atomic import replacing
 from avatarkit.data.base import check_rotation
+from avatarkit.digest import file_digest
 from avatarkit.errors import AvatarkitError
 from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
 
@@ -48,11 +48,8 @@ REQUIRED = {
 
 
 def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    """SHA-256 of a file's bytes (the model file an avatar was made with)."""
+    return file_digest(path)
 
 
 def pack_params(params: dict[int, dict[str, np.ndarray]]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

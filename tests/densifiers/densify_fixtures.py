@@ -31,14 +31,20 @@ def gaussian_set(means, scales, quats=None, opacity=5.0, sh_dc=None, attrs=None,
     }
     gs = GaussianSet(params, attrs)
     opt = gs.make_optimizer({k: 1e-3 for k in params})
-    if adam:  # non-zero moments, so that misaligned state would show; values as given
-        sum((p.square() + p).sum() for p in gs.params.values()).backward()
-        opt.step()
-        opt.zero_grad()
-        with torch.no_grad():
-            for k, p in gs.params.items():
-                p.copy_(params[k])
+    if adam:
+        prime_adam(gs, opt, params)
     return gs, opt
+
+
+def prime_adam(gs, opt, params) -> None:
+    """Gives every Adam moment a non-zero value, so that misaligned state would show, then
+    puts the parameters back to ``params``."""
+    sum((p.square() + p).sum() for p in gs.params.values()).backward()
+    opt.step()
+    opt.zero_grad()
+    with torch.no_grad():
+        for k, p in gs.params.items():
+            p.copy_(params[k])
 
 
 def context(gs, step=2, hot=None, grad=1.0, radii=1, deformer=None, error=None, means2d=None, schedule=EVEN,

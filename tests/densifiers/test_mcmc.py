@@ -10,7 +10,7 @@ from avatarkit.densifiers import Schedule, StepContext
 from avatarkit.densifiers.ops import binomials, covariances, relocated
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
-from densify_fixtures import build
+from densify_fixtures import build, prime_adam
 
 EVERY_2 = Schedule(densify_from=1, densify_until=1000, densify_every=2, opacity_reset_every=0, prune_big_after=0)
 LR = 1e-3
@@ -62,13 +62,8 @@ def gaussian_set(n=40, seed=0, dead=(), adam=True):
     params["opacities"][list(dead)] = -8.0  # opacity 3e-4: dead
     gs = GaussianSet(params, {"binding": torch.arange(n) % 7, "uid": torch.arange(n)})
     opt = gs.make_optimizer({k: LR for k in params})
-    if adam:  # non-zero moments everywhere, then the parameters as given
-        sum((p.square() + p).sum() for p in gs.params.values()).backward()
-        opt.step()
-        opt.zero_grad()
-        with torch.no_grad():
-            for k, p in gs.params.items():
-                p.copy_(params[k])
+    if adam:
+        prime_adam(gs, opt, params)
     return gs, opt
 
 

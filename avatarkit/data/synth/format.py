@@ -14,6 +14,7 @@ from avatarkit import memory
 from avatarkit.data.base import DATASETS, Frame
 from avatarkit.data.nersemble import NersembleFormat
 from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, SUPERSAMPLE, make_subject
+from avatarkit.digest import file_digest
 from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
@@ -45,12 +46,7 @@ def _model_fingerprint(spec: SynthSpec) -> str:
 
     if spec.variant != "default":
         return f"{spec.variant}-{files.GENERATOR_VERSION}"
-    path = Path(files.default_model_file(KINDS[spec.kind]))
-    digest = hashlib.sha1()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return file_digest(Path(files.default_model_file(KINDS[spec.kind])), "sha1")
 
 
 def cached_subject(spec: SynthSpec) -> Path:
