@@ -39,8 +39,8 @@ def refine_pose(run: LoadedRun, frame: Frame, params: dict[str, Tensor], gt: Ten
     kind = torch.optim.SGD if settings.optimizer == "sgd" else torch.optim.Adam
     opt = kind(list(free.values()), lr=settings.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=settings.decay_every, gamma=settings.decay_factor)
-    known = LossConfig.__dataclass_fields__
-    loss_cfg = LossConfig(**{k: v for k, v in dict(run.cfg.get("loss", {})).items() if k in known})
+    # The L1 and D-SSIM weights only: the mask-weighted and cropped variants need the frame's mask.
+    loss_cfg = LossConfig(**{k: v for k, v in dict(run.cfg.get("loss", {})).items() if k in ("l1", "ssim")})
     render_cfg = dict(run.cfg["render"])
     run.avatar.requires_grad_(False)
     losses: list[float] = []

@@ -118,6 +118,10 @@ def test_refinement_recovers_a_translation_offset(run_dir):
     assert torch.equal(refined["global_orient"], params["global_orient"])  # only the named parameters move
     with pytest.raises(Exception, match="not body parameters of this run"):
         refine_pose(run, frame, start, target, bg, TTOSettings(params=("body_pose",)))
+    # A run trained with mask-weighted, cropped losses (HUGS, GART) refines with L1 and D-SSIM.
+    run.cfg["loss"] |= {"mask_normalised": True, "box_crop_pad": 20}
+    _, masked_curve = refine_pose(run, frame, start, target, bg, settings)
+    assert masked_curve == pytest.approx(curve)
 
 
 def test_evaluation_renders_at_the_training_scale_unless_told(run_dir, tmp_path):
