@@ -20,7 +20,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
-from avatarkit import memory
+from avatarkit import atomic, memory
 from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
@@ -152,7 +152,7 @@ class Trainer:
         self.elapsed = 0.0  # training seconds before this process, for resumed runs
         self.lr_scale = 1.0  # lowered by each rollback after a numerical fault
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+        atomic.write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
 
     def _posed(self, timestep: int):
         """The body model's output and the world-space Gaussians of a training timestep."""

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from avatarkit import atomic
 from avatarkit.errors import AvatarkitError
 
 #: Metric name → (label, +1 higher is better / -1 lower is better, digits).
@@ -255,7 +256,7 @@ def as_json(blocks: list[Block], results: list[dict[str, Any]]) -> dict[str, Any
 def write_csv(blocks: list[Block], path: Path) -> None:
     """One row per protocol, split, metric and method; a column per subject, then the mean."""
     subjects = sorted({s for b in blocks for s in b.subjects})
-    with path.open("w", newline="") as f:
+    with atomic.replacing(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["protocol", "split", "metric", "method", *subjects, "mean"])
         for b in blocks:
@@ -304,7 +305,8 @@ def plot_psnr_vs_time(results: list[dict[str, Any]], protocol: str, path: Path) 
     axes[0][0].legend(handles=handles, fontsize=8)
     fig.suptitle(f"PSNR vs training time, protocol {protocol}", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return path
 
@@ -345,7 +347,8 @@ def plot_psnr_per_frame(results: list[dict[str, Any]], protocol: str, path: Path
     fig.suptitle(f"per-frame PSNR along the sequence, protocol {protocol} (first {cols} subjects)"
                  if len(subjects) > cols else f"per-frame PSNR along the sequence, protocol {protocol}", fontsize=11)  # fmt: skip
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return path
 
@@ -363,10 +366,10 @@ def write_tables(results: list[dict[str, Any]], out_dir: Path, metrics: list[str
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"md": out_dir / "table.md", "csv": out_dir / "table.csv", "json": out_dir / "table.json",
              "tex": out_dir / "table.tex"}  # fmt: skip
-    files["md"].write_text(markdown(blocks))
+    atomic.write_text(files["md"], markdown(blocks))
     write_csv(blocks, files["csv"])
-    files["json"].write_text(json.dumps(as_json(blocks, results), indent=2))
-    files["tex"].write_text(latex(blocks))
+    atomic.write_text(files["json"], json.dumps(as_json(blocks, results), indent=2))
+    atomic.write_text(files["tex"], latex(blocks))
     for protocol in sorted({b.protocol for b in blocks}):
         for key, fn, name in (("time", plot_psnr_vs_time, "psnr_vs_time"), ("frame", plot_psnr_per_frame, "psnr_per_frame")):
             made = fn(results, protocol, out_dir / f"{name}_{protocol}.png")

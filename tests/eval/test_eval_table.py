@@ -63,6 +63,7 @@ def test_markdown_marks_best_bold_and_second_italic(results):
 
 def test_the_four_formats_and_the_plots(results, tmp_path):
     files = tables.write_tables(results, tmp_path / "t")
+    assert not [p.name for p in (tmp_path / "t").iterdir() if ".tmp" in p.name]  # written by rename
     rows = list(csv.DictReader(files["csv"].open()))
     psnr_a = next(r for r in rows if r["split"] == "val" and r["metric"] == "psnr" and r["method"] == "a")
     assert float(psnr_a["s1"]) == pytest.approx(31.0) and float(psnr_a["mean"]) == pytest.approx(29.5)
