@@ -31,6 +31,7 @@ from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, ph
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
+from avatarkit.stage_timer import StageTimer
 from avatarkit.errors import AvatarkitError
 
 
@@ -151,6 +152,7 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0  # training seconds before this process, for resumed runs
         self.lr_scale = 1.0  # lowered by each rollback after a numerical fault
+        self.stage_timer = StageTimer.from_env()  # off unless AVATARKIT_STAGE_TIMER=1
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic.write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
 
@@ -223,6 +225,13 @@ class Trainer:
                 group["lr"] = rate(group["lr_group"])
 
     def train_step(self) -> dict[str, float]:
+        """One optimisation step; with the stage timer on, its stats add ``stage_ms/<stage>``."""
+        with self.stage_timer.step():
+            stats = self._step()
+        return stats | self.stage_timer.stats()
+
+    def _step(self) -> dict[str, float]:
+        timer = self.stage_timer
         frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
         rgb, mask = self.data.load(frame)
         gt = torch.from_numpy(np.array(rgb))  # the cached array is read-only
@@ -238,31 +247,40 @@ class Trainer:
             gt = gt + (background - self.background) * (1 - fg)  # recomposite onto the new colour
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
-        body_out, gs = self._posed(frame.timestep)
-        out = self.avatar.render(self.rasterizer, gs, frame, background, sh_degree, self.render_cfg,
-                                 self.settings.image_scale)  # fmt: skip
+        with timer.stage("pose"):
+            body_out, gs = self._posed(frame.timestep)
+        with timer.stage("raster_forward"):
+            out = self.avatar.render(self.rasterizer, gs, frame, background, sh_degree, self.render_cfg,
+                                     self.settings.image_scale)  # fmt: skip
         out.meta["means2d"].retain_grad()
-        terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
-        g = self.avatar.gaussians
-        visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
-        terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
-        terms |= self.avatar.deformer.regularisers(g, body_out, visible)
-        terms |= self.densifier.regularisers(g)
-        loss = sum(terms.values())
-        loss.backward()
-        self._check_finite("loss", {"total": loss.detach()})
-        self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self.optimizer.param_groups})
-        self.optimizer.step()
-        self._check_finite("parameter", {g["name"]: g["params"][0] for g in self.optimizer.param_groups})
-        self.optimizer.zero_grad(set_to_none=True)
+        with timer.stage("loss"):
+            terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
+            g = self.avatar.gaussians
+            visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
+            terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
+            terms |= self.avatar.deformer.regularisers(g, body_out, visible)
+            terms |= self.densifier.regularisers(g)
+            loss = sum(terms.values())
+        with timer.stage("backward"):
+            loss.backward()
+        with timer.stage("finite_checks"):
+            self._check_finite("loss", {"total": loss.detach()})
+            self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self.optimizer.param_groups})
+        with timer.stage("optimiser"):
+            self.optimizer.step()
+        with timer.stage("finite_checks"):
+            self._check_finite("parameter", {g["name"]: g["params"][0] for g in self.optimizer.param_groups})
+        with timer.stage("optimiser"):
+            self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
-        self.densifier.step_post_backward(
-            StepContext(step=self.step, gaussians=g, means2d=out.meta["means2d"], radii=out.meta["radii"],
-                        world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
-                        width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
-                        schedule=self.schedule.densify, deformer=self.avatar.deformer,
-                        error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
-        )
+        with timer.stage("densifier"):
+            self.densifier.step_post_backward(
+                StepContext(step=self.step, gaussians=g, means2d=out.meta["means2d"], radii=out.meta["radii"],
+                            world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
+                            width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
+                            schedule=self.schedule.densify, deformer=self.avatar.deformer,
+                            error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
+            )
         with torch.no_grad():
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
         stats |= {k: float(v.detach()) for k, v in terms.items()}

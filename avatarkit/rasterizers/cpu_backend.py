@@ -26,6 +26,7 @@ from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, build_meta, chec
 from avatarkit.rasterizers.binning import TileBins, tile_grid, tile_ranges
 from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 from avatarkit.rasterizers.projection import Projection, campos_from_viewmats
+from avatarkit.stage_timer import timed
 
 #: Below this many (camera, Gaussian) pairs or tile intersections one thread does the
 #: work: waking another costs more than it saves.
@@ -229,6 +230,7 @@ class Project(torch.autograd.Function):
         return tuple(results)
 
     @staticmethod
+    @timed("raster_backward")
     def backward(ctx, g_means2d, g_depths, g_conics, g_opac, g_feats, _g_radii, _g_comps):
         setup, a = ctx.setup, ctx.arrays
         dt = setup.dtype
@@ -365,6 +367,7 @@ class PixelStage(torch.autograd.Function):
         return torch.from_numpy(out_color).to(device), (1 - T[..., None]).to(device)
 
     @staticmethod
+    @timed("raster_backward")
     def backward(ctx, g_render, g_alphas):
         plan, pack, T = ctx.plan, ctx.pack, ctx.T
         G, D = pack.shape[0], ctx.bg.shape[1]
