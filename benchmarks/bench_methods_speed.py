@@ -57,6 +57,7 @@ class Result:
     """One training run, read back from its metrics.jsonl (and results.json)."""
 
     steps: list[float]  # ms of each step
+    losses: list[float]  # training loss of each step
     stages: dict[str, float]  # mean ms per steady step, by stage; empty without the timer
     gaussians: int
     train_psnr: float
@@ -145,7 +146,7 @@ def read_run(run_dir: Path) -> Result:
     steady = rows[SKIP:] if len(rows) > 2 * SKIP else rows
     stages = {s: statistics.fmean(r[f"stage_ms/{s}"] for r in steady) for s in (*STAGES, "total")
               if f"stage_ms/{s}" in rows[-1]}  # fmt: skip
-    return Result(steps, stages, int(rows[-1]["n"]), statistics.fmean(r["psnr"] for r in rows[-PSNR_TAIL:]),
+    return Result(steps, [r["loss"] for r in rows], stages, int(rows[-1]["n"]), statistics.fmean(r["psnr"] for r in rows[-PSNR_TAIL:]),
                   rows[-1]["elapsed_s"], extra={"peak_memory_mb": rows[-1].get("peak_memory_mb")})  # fmt: skip
 
 
@@ -161,28 +162,31 @@ def run_once(tree: Tree, method: str, args: argparse.Namespace, work: Path, tag:
     return result
 
 
-def fmt(v: float | None, spec: str = ".1f") -> str:
-    return "–" if v is None else format(v, spec)
+def loss_gap(a: Result, b: Result) -> float:
+    """Largest relative difference of two runs' training losses over their common steps."""
+    return max(abs(x - y) / max(abs(y), 1e-12) for x, y in zip(a.losses, b.losses))
 
 
 def table(results: dict[str, dict[str, list[Result]]], trees: list[Tree], steps: int | None) -> str:
-    """Markdown: one row per method and tree (medians over rounds), then the stage profile."""
+    """Markdown: one row per method and tree (medians over rounds; the loss gap from the first
+    round), then the stage profile."""
     psnr_kind = "novel-view PSNR" if steps is None else "train PSNR (last 10 steps) / novel-view PSNR"
-    lines = [f"| method | tree | ms/step (median, steady) | first step (ms) | training wall (s) | Gaussians | {psnr_kind} | vs baseline |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [f"| method | tree | ms/step (median, steady) | first step (ms) | training wall (s) | Gaussians | {psnr_kind} "
+             "| vs baseline | loss Δ vs baseline (max, rel.) |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for method, by_tree in results.items():
         base = statistics.median(r.median_ms for r in by_tree[trees[-1].label]) if len(trees) > 1 else None
         for tree in trees:
             rs = by_tree[tree.label]
             ms = statistics.median(r.median_ms for r in rs)
             ratio = f"{base / ms:.2f}×" if base is not None and tree is not trees[-1] else ("1.00×" if base else "–")
+            gap = f"{loss_gap(rs[0], by_tree[trees[-1].label][0]):.1e}" if base is not None and tree is not trees[-1] else "–"
             psnr = statistics.fmean(r.eval_psnr if steps is None else r.train_psnr for r in rs)
             if steps is not None and rs[0].eval_psnr is not None:
                 psnr_s = f"{psnr:.2f} / {statistics.fmean(r.eval_psnr for r in rs):.2f}"
             else:
                 psnr_s = f"{psnr:.2f}"
             lines.append(f"| {method} | {tree.label} | {ms:.1f} | {statistics.median(r.first_ms for r in rs):.0f} | "
-                         f"{statistics.median(r.wall_s for r in rs):.1f} | {rs[0].gaussians} | {psnr_s} | {ratio} |")  # fmt: skip
+                         f"{statistics.median(r.wall_s for r in rs):.1f} | {rs[0].gaussians} | {psnr_s} | {ratio} | {gap} |")  # fmt: skip
     lines += ["", "Stage profile (mean ms per steady step, % of the step; raster_backward is part of backward):", "",
               "| method | tree | " + " | ".join(STAGES) + " |", "|---|---|" + "---|" * len(STAGES)]  # fmt: skip
     for method, by_tree in results.items():

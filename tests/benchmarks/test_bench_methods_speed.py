@@ -53,7 +53,7 @@ def _metrics(run_dir: Path, step_ms: list[float], stages: bool) -> None:
     rows, elapsed = [], 0.0
     for i, ms in enumerate(step_ms):
         elapsed += ms / 1e3
-        row = {"step": i + 1, "elapsed_s": elapsed, "psnr": 20.0 + i, "n": 100 + i}
+        row = {"step": i + 1, "elapsed_s": elapsed, "psnr": 20.0 + i, "n": 100 + i, "loss": 1.0 / (i + 1)}
         if stages:
             row |= {f"stage_ms/{s}": ms / len(bench.STAGES) for s in bench.STAGES} | {"stage_ms/total": ms}
         rows.append(row)
@@ -64,14 +64,15 @@ def test_run_is_read_back_and_tabulated_with_the_ratio(tmp_path):
     _metrics(tmp_path / "new", [500.0] + [10.0] * 11, stages=True)
     _metrics(tmp_path / "old", [900.0] + [20.0] * 11, stages=False)
     new, old = bench.read_run(tmp_path / "new"), bench.read_run(tmp_path / "old")
+    old.losses[3] *= 1.001
     assert new.first_ms == pytest.approx(500) and new.median_ms == pytest.approx(10)
     assert new.gaussians == 111 and new.train_psnr == pytest.approx(statistics_mean(range(22, 32)))
     assert old.stages == {} and new.stages["total"] == pytest.approx(10)
     trees = [bench.Tree("working tree", tmp_path, "a" * 40), bench.Tree("baseline bbbbbbbb", tmp_path, "b" * 40)]
     text = bench.table({"gart": {"working tree": [new], "baseline bbbbbbbb": [old]}}, trees, steps=12)
     rows = [line for line in text.splitlines() if line.startswith("| gart")]
-    assert "| 10.0 | 500 |" in rows[0] and rows[0].endswith("| 2.00× |")
-    assert rows[1].endswith("| 1.00× |")
+    assert "| 10.0 | 500 |" in rows[0] and rows[0].endswith("| 2.00× | 1.0e-03 |")
+    assert rows[1].endswith("| 1.00× | – |")
     assert len(rows) == 3 and "(11 %)" in rows[2]  # one profile row: the baseline has no timer
 
 
