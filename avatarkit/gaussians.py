@@ -35,6 +35,17 @@ class Gaussians:
     sh_frames: Tensor | None = None  # [N, 3, 3], columns = the frame's axes in world space
 
 
+def fused_adam(groups: list[dict], eps: float) -> torch.optim.Adam:
+    """Adam with PyTorch's fused kernel: one pass over each tensor instead of a dozen ops
+    (docs/benchmarks.md), or the per-op path where this torch or device has none. Both
+    compute the same elementwise update up to float rounding; groups added later (the
+    deformer's networks) take the fused kernel too."""
+    try:
+        return torch.optim.Adam(groups, lr=0.0, eps=eps, fused=True)
+    except (RuntimeError, TypeError):  # torch < 2.4 on CPU, or a device without the kernel
+        return torch.optim.Adam(groups, lr=0.0, eps=eps)
+
+
 class GaussianSet(nn.Module):
     """The per-Gaussian state a method trains: named parameters and non-trainable attributes.
 
@@ -70,7 +81,7 @@ class GaussianSet(nn.Module):
         if missing:
             raise ValueError(f"no learning rate for Gaussian parameter(s) {missing}")
         groups = [{"params": [p], "lr": lrs[k], "name": k} for k, p in self.params.items()]
-        self.optimizer = torch.optim.Adam(groups, lr=0.0, eps=eps)
+        self.optimizer = fused_adam(groups, eps=eps)
         return self.optimizer
 
     def _swap(self, name: str, value: Tensor, moments) -> None:

@@ -45,3 +45,28 @@ def test_reset_zeroes_moments_of_that_parameter_only():
     g.reset("opacities", torch.full((6, 1), -4.0))
     assert torch.equal(moments(g, opt, "opacities"), torch.zeros(6, 1))
     assert moments(g, opt, "means").abs().sum() > 0
+
+
+def test_optimizer_is_fused_adam_and_steps_as_the_per_op_adam():
+    torch.manual_seed(0)
+    values = {"means": torch.randn(50, 3), "sh_rest": torch.randn(50, 15, 3), "opacities": torch.randn(50, 1)}
+    lrs = {"means": 1e-2, "sh_rest": 1e-3, "opacities": 5e-2}
+    g = GaussianSet({k: v.clone() for k, v in values.items()})
+    fused = g.make_optimizer(lrs, eps=1e-15)
+    net = torch.nn.Linear(3, 2)  # a group added later, as the trainer adds the deformer's
+    fused.add_param_group({"params": [net.weight], "lr": 1e-3, "name": "net"})
+    names = list(g.params)
+    ref_params = [torch.nn.Parameter(values[k].clone()) for k in names] + [torch.nn.Parameter(net.weight.detach().clone())]
+    ref = torch.optim.Adam([{"params": [p], "lr": r} for p, r in zip(ref_params, [*(lrs[k] for k in names), 1e-3])],
+                           lr=0.0, eps=1e-15, foreach=False)  # fmt: skip
+    assert fused.defaults["fused"] is True
+    params = [*g.params.values(), net.weight]
+    for step in range(30):
+        grads = [torch.randn_like(p) * (1 + step) for p in params]
+        for p, q, grad in zip(params, ref_params, grads):
+            p.grad, q.grad = grad.clone(), grad.clone()
+        fused.step()
+        ref.step()
+    for p, q in zip(params, ref_params):
+        torch.testing.assert_close(p.detach(), q.detach(), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(fused.state[p]["exp_avg_sq"], ref.state[q]["exp_avg_sq"], rtol=1e-6, atol=0)
