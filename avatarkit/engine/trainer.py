@@ -165,6 +165,12 @@ class Trainer:
 
     def _check_finite(self, what: str, tensors: dict[str, torch.Tensor | None]) -> None:
         """Raises :class:`NonFiniteError` naming the step, the group and the count of bad values."""
+        present = [t.detach() for t in tensors.values() if t is not None]
+        # A sum is finite only if every value is (NaN and ±Inf propagate): one reduction per
+        # tensor and one host sync per call; the exact check below runs only when a sum is not
+        # finite, i.e. on a fault or on an overflowing sum of finite values.
+        if not present or bool(torch.isfinite(torch.stack([t.sum() for t in present])).all()):
+            return
         for name, t in tensors.items():
             if t is not None and not bool(torch.isfinite(t).all()):
                 bad = int((~torch.isfinite(t.detach())).sum())

@@ -42,6 +42,17 @@ def test_nan_in_a_gradient_names_its_parameter_group(tmp_path):
     hook.remove()
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_finite_check_counts_exactly_what_its_one_sum_flags(bad):
+    holder = type("Step", (), {"step": 6})()
+    big = torch.full((4, 3), 3e38)  # finite values whose sum overflows: not a fault
+    Trainer._check_finite(holder, "parameter", {"means": big, "none": None, "scales": -big})
+    t = torch.zeros(5, 2)
+    t[1, 0] = t[3, 1] = bad
+    with pytest.raises(NonFiniteError, match=r"step 7: parameter 'scales' has 2 non-finite value"):
+        Trainer._check_finite(holder, "parameter", {"means": big, "scales": t})
+
+
 def test_rollback_returns_to_the_last_checkpoint_with_lower_learning_rates(tmp_path):
     cfg = compose_run([*FAST, "train.iterations=8", "train.checkpoint_every=2", "train.on_nonfinite=rollback"])
 
