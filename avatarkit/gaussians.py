@@ -40,10 +40,27 @@ def fused_adam(groups: list[dict], eps: float) -> torch.optim.Adam:
     (docs/benchmarks.md), or the per-op path where this torch or device has none. Both
     compute the same elementwise update up to float rounding; groups added later (the
     deformer's networks) take the fused kernel too."""
-    try:
-        return torch.optim.Adam(groups, lr=0.0, eps=eps, fused=True)
-    except (RuntimeError, TypeError):  # torch < 2.4 on CPU, or a device without the kernel
-        return torch.optim.Adam(groups, lr=0.0, eps=eps)
+    if hasattr(torch.autograd.graph, "increment_version"):  # torch >= 2.1
+        try:
+            return _FusedAdam(groups, lr=0.0, eps=eps, fused=True)
+        except (RuntimeError, TypeError):  # torch < 2.4 on CPU, or a device without the kernel
+            pass
+    return torch.optim.Adam(groups, lr=0.0, eps=eps)
+
+
+class _FusedAdam(torch.optim.Adam):
+    """Fused Adam that marks the parameters it wrote as changed.
+
+    The fused kernel updates them in place without bumping their version counters, which
+    results cached for unchanged tensors rely on (``LBS.weights``: HUGS would reuse the last
+    step's freed graph).
+    """
+
+    def step(self, closure=None):
+        loss = super().step(closure)
+        stepped = [p for group in self.param_groups for p in group["params"] if p.grad is not None]
+        torch.autograd.graph.increment_version(stepped)
+        return loss
 
 
 class GaussianSet(nn.Module):

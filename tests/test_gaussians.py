@@ -65,8 +65,10 @@ def test_optimizer_is_fused_adam_and_steps_as_the_per_op_adam():
         grads = [torch.randn_like(p) * (1 + step) for p in params]
         for p, q, grad in zip(params, ref_params, grads):
             p.grad, q.grad = grad.clone(), grad.clone()
+        versions = [p._version for p in params]
         fused.step()
         ref.step()
+        assert all(p._version > v for p, v in zip(params, versions))  # caches keyed on versions see the update
     for p, q in zip(params, ref_params):
         torch.testing.assert_close(p.detach(), q.detach(), rtol=1e-6, atol=1e-6)
         torch.testing.assert_close(fused.state[p]["exp_avg_sq"], ref.state[q]["exp_avg_sq"], rtol=1e-6, atol=0)
