@@ -12,10 +12,12 @@ novel-view PSNR as well.
 with the working tree round by round so that both see the same machine load, and prints
 the ratio of step times. The commit is checked out into a temporary ``git worktree`` and
 run with this interpreter and ``PYTHONPATH=<worktree>`` (its ``avatarkit`` is checked
-to be the one imported). Its files get the commit's time as modification time and its
-folder is named after the commit, so numba's kernel cache, keyed by source path and
-time, keeps its kernels apart from this tree's and reuses them on the next invocation.
-A baseline without the stage timer reports ms/step and PSNR only.
+to be the one imported). numba's kernel cache is keyed by the source file's path and
+modification time: the worktree lives at a fixed path apart from this tree, and every
+file gets as its time that of the last commit that changed the rasterizer package, so a
+later baseline with the same kernels loads them instead of compiling (minutes on two
+busy cores), and one with other kernels compiles its own. A baseline without the stage
+timer reports ms/step and PSNR only. A run that fails is reported and skipped.
 
     python benchmarks/bench_methods_speed.py [--methods gaussianavatars gart hugs gauhuman]
         [--steps 100] [--baseline HEAD~1] [--rounds 1] [--eval] [--out DIR] [--set OVERRIDE]
@@ -99,8 +101,8 @@ def check_import(tree: Tree) -> None:
 def add_worktree(rev: str, parent: Path) -> Tree:
     """Checks ``rev`` out under ``parent`` with reproducible file times (see the module doc)."""
     commit = git("rev-parse", "--verify", f"{rev}^{{commit}}")
-    stamp = int(git("show", "-s", "--format=%ct", commit))
-    path = parent / f"avatarkit-bench-{commit[:12]}"
+    stamp = kernel_stamp(commit)
+    path = parent / "avatarkit-bench-baseline"
     if path.exists():
         raise SystemExit(f"{path} exists already (another benchmark running?); remove it or wait")
     git("worktree", "add", "--detach", str(path), commit)
@@ -108,6 +110,15 @@ def add_worktree(rev: str, parent: Path) -> Tree:
         if f.is_file() and ".git" not in f.parts:
             os.utime(f, (stamp, stamp))
     return Tree(f"baseline {commit[:8]}", path, commit)
+
+
+def kernel_stamp(commit: str) -> int:
+    """Commit time of the last change to the rasterizer package at ``commit``."""
+    return int(git("log", "-1", "--format=%ct", commit, "--", "avatarkit/rasterizers"))
+
+
+class RunFailed(Exception):
+    """A child ``avatarkit`` command exited non-zero."""
 
 
 def remove_worktree(tree: Tree) -> None:
@@ -129,13 +140,13 @@ def train_args(method: str, steps: int | None, extra: list[str], outputs: Path) 
 
 
 def avatarkit(tree: Tree, args: list[str], cwd: Path, log: Path) -> str:
-    """Runs one ``avatarkit`` command of ``tree``; returns its stdout, or exits with its log's tail."""
+    """Runs one ``avatarkit`` command of ``tree``; returns its stdout, or raises with its log's tail."""
     with log.open("w") as out:
         done = subprocess.run([sys.executable, "-m", "avatarkit", *args], env=child_env(tree), cwd=cwd,
                               stdout=subprocess.PIPE, stderr=out, text=True)  # fmt: skip
     if done.returncode != 0:
         tail = log.read_text().splitlines()[-15:]
-        raise SystemExit(f"{tree.label}: avatarkit {' '.join(args)} failed ({done.returncode}):\n" + "\n".join(tail))
+        raise RunFailed(f"{tree.label}: avatarkit {' '.join(args)} failed ({done.returncode}):\n" + "\n".join(tail))
     return done.stdout
 
 
@@ -174,6 +185,9 @@ def table(results: dict[str, dict[str, list[Result]]], trees: list[Tree], steps:
     lines = [f"| method | tree | ms/step (median, steady) | first step (ms) | training wall (s) | Gaussians | {psnr_kind} "
              "| vs baseline | loss Δ vs baseline (max, rel.) |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for method, by_tree in results.items():
+        if not all(by_tree.values()):
+            lines.append(f"| {method} | " + ", ".join(f"{t} failed" for t, rs in by_tree.items() if not rs) + " |" * 8)
+            continue
         base = statistics.median(r.median_ms for r in by_tree[trees[-1].label]) if len(trees) > 1 else None
         for tree in trees:
             rs = by_tree[tree.label]
@@ -238,25 +252,41 @@ def main(argv: list[str] | None = None) -> str:
                     say(f"[{done}/{total}] {method}, {tree.label}, round {r + 1}: "
                         f"{args.steps or 'full'} steps (load {os.getloadavg()[0]:.1f})")  # fmt: skip
                     start = time.perf_counter()
-                    res = run_once(tree, method, args, work, f"{method}-{tree.commit[:8]}-{r}")
+                    try:
+                        res = run_once(tree, method, args, work, f"{method}-{tree.commit[:8]}-{r}")
+                    except RunFailed as failed:
+                        say(f"    failed, skipped: {failed}")
+                        continue
                     results[method][tree.label].append(res)
                     say(f"    {res.median_ms:.1f} ms/step, first {res.first_ms:.0f} ms, {res.gaussians} Gaussians, "
                         f"{time.perf_counter() - start:.0f} s")  # fmt: skip
+            if args.out:  # what is done so far, should a later method be stopped
+                write_out(args.out, report(args, argv, trees, changed, results), results)
     finally:
         for tree in trees[1:]:
             remove_worktree(tree)
         shutil.rmtree(work, ignore_errors=True)
-    header = (f"`python benchmarks/bench_methods_speed.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "
-              f"working tree at {head.commit[:8]}{changed}{'' if len(trees) == 1 else f', baseline {trees[1].commit[:8]}'}; "
-              f"load average {' / '.join(f'{v:.1f}' for v in os.getloadavg())} at the end\n\n")  # fmt: skip
-    text = header + table(results, trees, args.steps)
+    text = report(args, argv, trees, changed, results)
     print(text)
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "table.md").write_text(text)
-        raw = {m: {t: [vars(r) for r in rs] for t, rs in bt.items()} for m, bt in results.items()}
-        (args.out / "results.json").write_text(json.dumps(raw, indent=1))
+        write_out(args.out, text, results)
     return text
+
+
+def report(args: argparse.Namespace, argv: list[str] | None, trees: list[Tree], changed: str,
+           results: dict[str, dict[str, list[Result]]]) -> str:  # fmt: skip
+    done = {m: bt for m, bt in results.items() if any(bt.values())}
+    header = (f"`python benchmarks/bench_methods_speed.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "
+              f"working tree at {trees[0].commit[:8]}{changed}{'' if len(trees) == 1 else f', baseline {trees[1].commit[:8]}'}; "
+              f"load average {' / '.join(f'{v:.1f}' for v in os.getloadavg())} at the end\n\n")  # fmt: skip
+    return header + table(done, trees, args.steps)
+
+
+def write_out(out: Path, text: str, results: dict[str, dict[str, list[Result]]]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(text)
+    raw = {m: {t: [vars(r) for r in rs] for t, rs in bt.items()} for m, bt in results.items()}
+    (out / "results.json").write_text(json.dumps(raw, indent=1))
 
 
 if __name__ == "__main__":

@@ -32,9 +32,9 @@ def test_baseline_worktree_imports_its_own_code_and_is_removed(tmp_path):
     tree = bench.add_worktree("HEAD", tmp_path)
     try:
         assert tree.commit == bench.git("rev-parse", "HEAD") and tree.path.parent == tmp_path
-        stamp = int(bench.git("show", "-s", "--format=%ct", tree.commit))
+        stamp = bench.kernel_stamp(tree.commit)
         kernels = tree.path / "avatarkit" / "rasterizers" / "cpu_kernels.py"
-        assert int(kernels.stat().st_mtime) == stamp  # the same path and time on every invocation
+        assert int(kernels.stat().st_mtime) == stamp  # the same path and time while the kernels are unchanged
         bench.check_import(tree)  # raises SystemExit if avatarkit came from elsewhere
         with pytest.raises(SystemExit, match="exists already"):
             bench.add_worktree("HEAD", tmp_path)
