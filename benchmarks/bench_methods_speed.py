@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -233,6 +234,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> str:
     args = parse(argv)
+    # A stop (SIGTERM, or SIGINT even where a background shell ignores it) ends the running
+    # child and removes the worktree and the runs through the ``finally`` below.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: sys.exit(128 + signum))
     work = Path(tempfile.mkdtemp(prefix="avatarkit-bench-runs-"))
     head = Tree("working tree", ROOT, git("rev-parse", "HEAD"))
     changed = " with uncommitted changes" if git("status", "--porcelain", "-uno") else ""
