@@ -156,7 +156,7 @@ def find_run(run: str, outputs: str = "outputs") -> Path:
 
 def load_run(run_dir: Path) -> LoadedRun:
     """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
-    from avatarkit.engine import checkpoint, run_config
+    from avatarkit.avatar import checkpoint, run_config
     from avatarkit.rasterizers import RASTERIZERS
 
     cfg = run_config.read(run_dir)

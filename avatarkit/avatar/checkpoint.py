@@ -12,9 +12,9 @@ import torch
 
 from avatarkit.atomic import replacing
 from avatarkit.digest import file_digest
-from avatarkit.engine import run_config
+from avatarkit.avatar import run_config
 from avatarkit.errors import AvatarkitError
-from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
+from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
 #: ``step-<digits>.pt``: what :func:`latest` considers; other names in the folder are ignored.
 NAME = re.compile(r"step-(\d+)\.pt")

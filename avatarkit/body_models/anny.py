@@ -50,7 +50,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from avatarkit.body_models import anny_files, model_file
+from avatarkit.body_models import model_file
+from avatarkit.body_models.files import anny as anny_files
 from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput, batch_size_of, like, pose_rotmats
 from avatarkit.body_models.lbs import skin
 from avatarkit.errors import AvatarkitError

@@ -83,7 +83,7 @@ class Flame(LinearBlendModel):
         self.register_buffer("lmk_faces", None, persistent=False)
         if not landmark_path:
             return
-        from avatarkit.body_models.pickles import load_pickle
+        from avatarkit.safe_io.pickles import load_pickle
 
         emb = load_pickle(model_file.resolve(landmark_path, "flame landmark", ["flame_static_embedding.pkl"]))
         for key in ("lmk_face_idx", "lmk_b_coords"):

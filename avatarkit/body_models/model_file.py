@@ -8,7 +8,7 @@ from typing import Any, Sequence
 import numpy as np
 import scipy.sparse
 
-from avatarkit.body_models.pickles import load_pickle
+from avatarkit.safe_io.pickles import load_pickle
 from avatarkit.body_models.regions import REGIONS, REGIONS_KEY
 from avatarkit.errors import AvatarkitError
 
@@ -49,7 +49,7 @@ def resolve(model_path: str, kind: str, candidates: Sequence[str]) -> Path:
 
 def _read(path: Path) -> dict[str, Any]:
     if path.suffix == ".npz":
-        from avatarkit.data.npyfiles import load_npz  # headers checked before any array is read
+        from avatarkit.safe_io.npyfiles import load_npz  # headers checked before any array is read
 
         return load_npz(path)
     if path.suffix == ".pkl":

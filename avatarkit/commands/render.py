@@ -14,7 +14,7 @@ from avatarkit import memory
 from avatarkit.cli import check_settings, reports_errors
 from avatarkit.data.base import Frame
 from avatarkit.data.images import MAX_SIDE, write_rgba
-from avatarkit.engine.avatar import scaled_camera
+from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up

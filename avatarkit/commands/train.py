@@ -12,8 +12,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from avatarkit.cli import reports_errors
 from avatarkit.commands.run_folder import RunLock, remove_refused
-from avatarkit.engine import checkpoint, run_config
-from avatarkit.engine.avatar import find_run
+from avatarkit.avatar import checkpoint, run_config
+from avatarkit.avatar.avatar import find_run
 from avatarkit.engine.losses import LossConfig
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.engine.trainer import LearningRates, Trainer, TrainSettings

@@ -18,7 +18,7 @@ import numpy as np
 
 from avatarkit.data.base import SPLITS, DatasetFormat, Frame
 from avatarkit.data.images import image_size, read_mask, read_rgb
-from avatarkit.data.npyfiles import load_npy
+from avatarkit.safe_io.npyfiles import load_npy
 from avatarkit.errors import AvatarkitError
 
 #: OpenCV puts the centre of pixel (0, 0) at (0, 0); avatarkit (like COLMAP) at (0.5, 0.5).

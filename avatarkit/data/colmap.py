@@ -20,7 +20,7 @@ import numpy as np
 from avatarkit.data.base import DATASETS, SPLITS, Frame
 from avatarkit.data.captured import CapturedFormat, Lens, avatarkit_to_opencv_K, readonly
 from avatarkit.data.nersemble import find_body_model
-from avatarkit.data.npyfiles import load_npz
+from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.data.smpl_params import per_frame, shape_vector, smpl_record
 from avatarkit.data.splits import merge_splits, select_cameras, select_frames
 from avatarkit.errors import AvatarkitError

@@ -17,7 +17,7 @@ import numpy as np
 
 from avatarkit.data.base import DATASETS, ROTATION_TOLERANCE, SPLITS, DatasetFormat, Frame, check_rotation, fov_to_focal
 from avatarkit.data.images import image_size
-from avatarkit.data.npyfiles import load_npz
+from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.errors import AvatarkitError
 
 # Flips the y and z camera axes: OpenGL/Blender (y up, z back) <-> OpenCV (y down, z forward).

@@ -18,7 +18,7 @@ import numpy as np
 from avatarkit.data.base import DATASETS, SPLITS, Frame, check_rotation
 from avatarkit.data.captured import CapturedFormat, opencv_to_avatarkit_K, readonly
 from avatarkit.data.nersemble import find_body_model
-from avatarkit.data.npyfiles import load_npz
+from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.data.smpl_params import numeric, per_frame, shape_vector, smpl_record
 from avatarkit.data.splits import frame_slice
 from avatarkit.errors import AvatarkitError

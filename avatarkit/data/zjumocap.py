@@ -23,7 +23,7 @@ from avatarkit.data.base import DATASETS, SPLITS, Frame
 from avatarkit.data.captured import CapturedFormat, Lens, opencv_to_avatarkit_K, readonly
 from avatarkit.data.images import image_size
 from avatarkit.data.nersemble import find_body_model
-from avatarkit.data.npyfiles import load_npy
+from avatarkit.safe_io.npyfiles import load_npy
 from avatarkit.data.smpl_params import numeric, pelvis_joint, shape_vector, zju_to_smplx
 from avatarkit.data.splits import merge_splits, select_cameras, select_frames
 from avatarkit.errors import AvatarkitError

@@ -25,8 +25,8 @@ from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
-from avatarkit.engine import checkpoint
-from avatarkit.engine.avatar import Avatar, body_args, build_components, camera_extent, resize_image, subject_shape
+from avatarkit.avatar import checkpoint
+from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, resize_image, subject_shape
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet

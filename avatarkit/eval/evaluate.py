@@ -16,8 +16,8 @@ from tqdm import tqdm
 from avatarkit import atomic
 from avatarkit.data.base import Frame
 from avatarkit.data.images import read_rgb, write_mask, write_rgba
-from avatarkit.engine import checkpoint, run_config
-from avatarkit.engine.avatar import LoadedRun, body_args, resize_image, scaled_camera
+from avatarkit.avatar import checkpoint, run_config
+from avatarkit.avatar.avatar import LoadedRun, body_args, resize_image, scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
 from avatarkit.eval.lpips import LPIPS, load_lpips

@@ -28,7 +28,7 @@ from avatarkit.atomic import replacing
 from avatarkit.data.base import check_rotation
 from avatarkit.digest import file_digest
 from avatarkit.errors import AvatarkitError
-from avatarkit.stored_tensors import check_gaussians, check_tensors, load_failure
+from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
 FORMAT = "avatarkit-avatar-1"
 #: Keys every avatar file holds, and the types they must have.

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from avatarkit.data.base import Frame
-from avatarkit.engine.avatar import scaled_camera
+from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.source import AvatarSource
 from avatarkit.gaussians import Gaussians

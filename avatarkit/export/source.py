@@ -20,9 +20,9 @@ from torch import Tensor
 
 from avatarkit.body_models import BODY_MODELS
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
-from avatarkit.data.npyfiles import load_npz
+from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.deformers import DEFORMERS
-from avatarkit.engine.avatar import Avatar, body_args, find_run, load_run
+from avatarkit.avatar.avatar import Avatar, body_args, find_run, load_run
 from avatarkit.errors import AvatarkitError
 from avatarkit.export import avatar_file
 from avatarkit.gaussians import Gaussians, GaussianSet

@@ -261,7 +261,7 @@ def _read_calibration(path: Path) -> dict[str, Calibrated]:
     """A known calibration: a COLMAP model folder or an ``.npz`` (names, K, w2c, dist, width, height)."""
     if path.is_dir():
         return {n: Calibrated(c.K, c.dist, c.w2c, c.width, c.height) for n, c in read_model(path).items()}
-    from avatarkit.data.npyfiles import load_npz
+    from avatarkit.safe_io.npyfiles import load_npz
 
     data = load_npz(path)
     missing = [k for k in ("names", "K", "w2c") if k not in data]

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.body_models.pickles import SafeUnpickler
+from avatarkit.safe_io.pickles import SafeUnpickler
 from avatarkit.errors import AvatarkitError
 
 

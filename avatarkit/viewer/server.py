@@ -21,7 +21,7 @@ import viser.transforms as vtf
 
 from avatarkit.data.base import Frame
 from avatarkit.errors import AvatarkitError
-from avatarkit.engine.avatar import scaled_camera
+from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.export.render import world_up
 from avatarkit.export.source import AvatarSource, Pose
 from avatarkit.gaussians import Gaussians

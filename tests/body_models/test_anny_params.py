@@ -1,6 +1,6 @@
 """Anny driven by SMPL/FLAME parameters against the Anny-derived SMPL/FLAME files.
 
-The Anny-derived files are made from Anny (``anny_files``): the same vertices, the joint
+The Anny-derived files are made from Anny (``body_models/files/anny.py``): the same vertices, the joint
 groups' summed weights, Anny's facial actions as expression blendshapes. Posing Anny
 through ``params=smpl/flame`` must therefore give what the file gives under the
 LinearBlendModel. Tolerance 1e-5 m: in float64 the two agree to 3e-7 m (measured), the
@@ -20,7 +20,8 @@ import torch
 pytest.importorskip("anny")
 
 from avatarkit.body_models import anny as anny_module  # noqa: E402
-from avatarkit.body_models import anny_files, build  # noqa: E402
+from avatarkit.body_models import build  # noqa: E402
+from avatarkit.body_models.files import anny as anny_files  # noqa: E402
 from avatarkit.body_models.files import default_model_file, write_flame, write_smpl  # noqa: E402
 from avatarkit.body_models.model_file import load_model_file  # noqa: E402
 from avatarkit.errors import AvatarkitError  # noqa: E402

@@ -9,7 +9,7 @@ import torch
 
 from avatarkit.body_models import build
 from avatarkit.body_models.files import write_flame, write_smpl
-from avatarkit.body_models.pickles import load_pickle
+from avatarkit.safe_io.pickles import load_pickle
 from avatarkit.body_models.regions import REGIONS, REGIONS_KEY
 from avatarkit.errors import AvatarkitError
 

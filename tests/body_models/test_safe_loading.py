@@ -13,7 +13,7 @@ import scipy.sparse
 
 from avatarkit.body_models import build
 from avatarkit.body_models.model_file import load_model_file
-from avatarkit.body_models.pickles import load_pickle
+from avatarkit.safe_io.pickles import load_pickle
 from avatarkit.errors import AvatarkitError
 
 

@@ -78,7 +78,7 @@ def test_a_nersemble_parameter_file_reaches_flame(flame_files, offset_file, tmp_
     """GaussianAvatars' per-timestep npz ([1, V, 3] offset) → the dataset's smplx names →
     the trainer's batch-1 arguments → FLAME, the offset applied."""
     from avatarkit.data.nersemble import flame_npz_to_smplx
-    from avatarkit.engine.avatar import body_args
+    from avatarkit.avatar.avatar import body_args
 
     _, offset = offset_file
     g = torch.Generator().manual_seed(4)

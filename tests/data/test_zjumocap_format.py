@@ -12,7 +12,7 @@ import torch
 
 from avatarkit.body_models import build
 from avatarkit.data import DATASETS
-from avatarkit.data.npyfiles import load_npy, save_pickled_npy
+from avatarkit.safe_io.npyfiles import load_npy, save_pickled_npy
 from avatarkit.data.smpl_params import pelvis_joint, smplx_to_zju, zju_to_smplx
 from avatarkit.errors import AvatarkitError
 from tiny_smpl import write_tiny_smpl

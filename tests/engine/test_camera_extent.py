@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from avatarkit.data.base import Frame
-from avatarkit.engine.avatar import camera_extent
+from avatarkit.avatar.avatar import camera_extent
 
 
 def frame_at(centre):

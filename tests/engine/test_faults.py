@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from avatarkit.engine import checkpoint
+from avatarkit.avatar import checkpoint
 from avatarkit.engine.trainer import NonFiniteError, Trainer
 from avatarkit.errors import AvatarkitError
 from builders import FAST, compose_run

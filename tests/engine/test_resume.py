@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from avatarkit.engine import checkpoint
+from avatarkit.avatar import checkpoint
 from avatarkit.engine.trainer import Trainer
 from builders import FAST, compose_run
 

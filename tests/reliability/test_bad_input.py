@@ -341,7 +341,7 @@ def model_arrays(tmp_path_factory) -> dict[str, dict[str, np.ndarray]]:
 
 
 def _write_model(arrays: dict[str, Any], path: Path) -> Path:
-    from avatarkit.body_models.pickles import dump_pickle
+    from avatarkit.safe_io.pickles import dump_pickle
 
     if path.suffix == ".pkl":
         # Official pickles hold the blend-skinning style as a plain string, not an array.
@@ -477,7 +477,7 @@ def _valid_checkpoint_bytes(path: Path) -> bytes:
 
 @pytest.mark.parametrize("damage", sorted(_CHECKPOINTS))
 def test_checkpoint(tmp_path: Path, damage: str):
-    from avatarkit.engine import checkpoint
+    from avatarkit.avatar import checkpoint
 
     path, marker = tmp_path / "step-000003.pt", tmp_path / "code_ran"
     _CHECKPOINTS[damage](path, marker)

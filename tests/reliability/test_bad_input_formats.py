@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from avatarkit.data import DATASETS
-from avatarkit.data.npyfiles import load_npy, save_pickled_npy
+from avatarkit.safe_io.npyfiles import load_npy, save_pickled_npy
 from avatarkit.errors import AvatarkitError
 
 SPLITS = {

@@ -220,7 +220,7 @@ def test_stride_zero_avatar_is_refused_before_allocating(avatar_state: dict, tmp
 def test_more_gaussians_than_the_config_allows_are_refused(avatar_state: dict, run: Path, tmp_path: Path, which: str):
     import yaml
 
-    from avatarkit.engine import checkpoint
+    from avatarkit.avatar import checkpoint
     from avatarkit.export import avatar_file
 
     if which == "avatar":
@@ -300,7 +300,7 @@ def test_npz_header_declaring_1e12_values_is_refused(copy: Path):
 def test_npy_header_declaring_1e12_values_is_refused(tmp_path: Path):
     path = tmp_path / "mask_0000.npy"
     path.write_bytes(_npy_declaring((10**6, 10**6), np.zeros(16)))
-    out = probe("from avatarkit.data.npyfiles import load_npy", f"load_npy({str(path)!r})")
+    out = probe("from avatarkit.safe_io.npyfiles import load_npy", f"load_npy({str(path)!r})")
     assert out["error"] is not None and path.name in out["error"] and "1000000, 1000000" in out["error"], out
     assert out["grew_mb"] < RSS_SLACK_MB, out
 
@@ -346,7 +346,7 @@ def test_non_rigid_transform_matrix_is_refused(copy: Path, damage: str):
 
 @pytest.mark.parametrize("which", ["avatar", "checkpoint"])
 def test_nan_parameters_are_refused_at_load(avatar_state: dict, run: Path, tmp_path: Path, which: str):
-    from avatarkit.engine import checkpoint
+    from avatarkit.avatar import checkpoint
     from avatarkit.export import avatar_file
 
     if which == "avatar":
@@ -372,8 +372,8 @@ def test_nan_parameters_are_refused_at_load(avatar_state: dict, run: Path, tmp_p
 
 def test_eval_records_what_it_evaluated(run: Path, tmp_path: Path):
     from avatarkit.commands.eval import is_current
-    from avatarkit.engine import checkpoint
-    from avatarkit.engine.avatar import load_run
+    from avatarkit.avatar import checkpoint
+    from avatarkit.avatar.avatar import load_run
     from avatarkit.eval.evaluate import evaluate
     from avatarkit.eval.protocol import Protocol
 
@@ -508,7 +508,7 @@ def test_failed_writers_leave_nothing(tmp_path: Path):
 
 
 def test_yaml_error_names_the_file_and_line(run: Path, tmp_path: Path):
-    from avatarkit.engine import run_config
+    from avatarkit.avatar import run_config
 
     run_dir = Path(shutil.copytree(run, tmp_path / "run"))
     (run_dir / "config.yaml").write_text("data: {name: synth\nbody_model: [\n")
@@ -560,7 +560,7 @@ def test_a_render_too_large_names_the_setting():
 
 
 def test_checkpoint_refusal_drops_torchs_advice(tmp_path: Path):
-    from avatarkit.engine import checkpoint
+    from avatarkit.avatar import checkpoint
 
     class RunsCode:
         def __reduce__(self):

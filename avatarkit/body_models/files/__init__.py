@@ -29,7 +29,7 @@ Extra keys: ``avatarkit_regions`` (int32 per vertex, labels in ``regions.REGIONS
 for FLAME, ``avatarkit_num_betas`` (how many ``shapedirs`` components are shape).
 
 Variants: ``procedural`` (seeded synthetic meshes, built in about a second) and ``anny``
-(derived from the Anny body model, see ``anny_files.py``).
+(derived from the Anny body model, see ``files/anny.py``).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ import numpy as np
 import scipy.sparse
 
 from avatarkit.body_models.flame import SHAPE_SPLIT_KEY
-from avatarkit.body_models.pickles import Ch, dump_pickle
+from avatarkit.safe_io.pickles import Ch, dump_pickle
 from avatarkit.body_models.regions import REGIONS_KEY
 from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
@@ -140,11 +140,11 @@ def write_flame(
         The written file.
     """
     if variant == "procedural":
-        from avatarkit.body_models.procedural import flame_arrays
+        from avatarkit.body_models.files.procedural import flame_arrays
 
         arrays = flame_arrays(num_betas, num_expression, seed)
     elif variant == "anny":
-        from avatarkit.body_models.anny_files import flame_arrays_from_anny
+        from avatarkit.body_models.files.anny import flame_arrays_from_anny
 
         arrays = flame_arrays_from_anny(num_betas, num_expression, seed)
     else:
@@ -176,11 +176,11 @@ def write_smpl(
         The written file.
     """
     if variant == "procedural":
-        from avatarkit.body_models.procedural_body import smpl_arrays
+        from avatarkit.body_models.files.procedural_body import smpl_arrays
 
         arrays = smpl_arrays(num_betas, seed)
     elif variant == "anny":
-        from avatarkit.body_models.anny_files import smpl_arrays_from_anny
+        from avatarkit.body_models.files.anny import smpl_arrays_from_anny
 
         arrays = smpl_arrays_from_anny(num_betas, gender, seed)
     else:
@@ -196,7 +196,7 @@ def default_model_file(kind: str) -> Path:
     person), procedural otherwise. Files live under ``cache_dir("models")``, named by
     variant, counts, seed and ``GENERATOR_VERSION``.
     """
-    from avatarkit.body_models.anny_files import anny_available
+    from avatarkit.body_models.files.anny import anny_available
 
     variant = "anny" if anny_available() else "procedural"
     if kind == "flame":

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from avatarkit.body_models.anny_files import fit_regressor
-from avatarkit.body_models.procedural import smooth_fields, smoothstep
+from avatarkit.body_models.files.anny import fit_regressor
+from avatarkit.body_models.files.procedural import smooth_fields, smoothstep
 from avatarkit.body_models.regions import REGIONS
 
 JOINTS = np.array([

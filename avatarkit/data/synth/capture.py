@@ -22,6 +22,7 @@ import numpy as np
 
 from avatarkit.data.synth.appearance import _fbm, _spots
 from avatarkit.data.synth.mesh_raster import Fragments, box_downsample, interpolate, rasterize, scale_intrinsics
+from avatarkit.data.synth.scene import Scene, smpl_sequence_arrays, write_rgb
 
 #: Wall radius and height (metres) and floor half-width around the subject.
 WALL_RADIUS, WALL_HEIGHT, FLOOR_HALF = 6.0, 5.0, 6.5
@@ -143,7 +144,7 @@ def shade_room(frags: Fragments, faces: np.ndarray, vertices: np.ndarray, first_
     return out.astype(np.float32)
 
 
-def render_capture(scene, c: int, room: tuple[np.ndarray, np.ndarray], seed: int,
+def render_capture(scene: Scene, c: int, room: tuple[np.ndarray, np.ndarray], seed: int,
                    body_v: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """One camera's view of ``room`` with (or, ``body_v`` None, without) the body.
 
@@ -169,10 +170,8 @@ def render_capture(scene, c: int, room: tuple[np.ndarray, np.ndarray], seed: int
     return out[..., :3], out[..., 3]
 
 
-def write_capture(out: Path, scene, seed: int) -> Path:
+def write_capture(out: Path, scene: Scene, seed: int) -> Path:
     """Writes calibration views, frames, background plates and the ground truth of ``scene``."""
-    from avatarkit.data.synth.layouts import smpl_sequence_arrays, write_rgb
-
     floor_y = float(scene.posed.vertices[..., 1].min()) - 0.005
     room = room_mesh(floor_y)
     centre = 0.5 * (scene.posed.vertices.reshape(-1, 3).min(0) + scene.posed.vertices.reshape(-1, 3).max(0))

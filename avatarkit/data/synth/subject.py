@@ -165,7 +165,7 @@ def _read_key(path: Path, key: str) -> np.ndarray | None:
     if path.suffix == ".npz":
         with np.load(path, allow_pickle=False) as data:
             return np.asarray(data[key]) if key in data.files else None
-    from avatarkit.body_models.pickles import load_pickle
+    from avatarkit.safe_io.pickles import load_pickle
 
     value = load_pickle(path).get(key)
     return None if value is None else np.asarray(value)
