@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from avatarkit.body_models import BODY_MODELS, resolve_body_config
+from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput, resolve_body_config
 from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
-from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
 from avatarkit.rasterizers.sh import sh_to_rgb
 
@@ -40,7 +38,7 @@ class Avatar(nn.Module):
         sh_degree: the largest SH degree the set stores.
     """
 
-    def __init__(self, body: nn.Module, deformer: Deformer, gaussians: GaussianSet, sh_degree: int):
+    def __init__(self, body: BodyModel, deformer: Deformer, gaussians: GaussianSet, sh_degree: int):
         super().__init__()
         self.body, self.deformer, self.gaussians = body, deformer, gaussians
         self.sh_degree = sh_degree
@@ -49,7 +47,7 @@ class Avatar(nn.Module):
         """World-space Gaussians for batch-1 body parameters."""
         return self.deform(self.body(**params))
 
-    def deform(self, body_out: Any) -> Gaussians:
+    def deform(self, body_out: BodyModelOutput) -> Gaussians:
         """World-space Gaussians for a body model output (batch 1)."""
         return self.deformer(self.gaussians, body_out)
 
@@ -104,7 +102,7 @@ def resize_image(img: Tensor, scale: float) -> Tensor:
     return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
 
 
-def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Deformer]:
+def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, BodyModel, Deformer]:
     """Dataset, body model and deformer of a run config (plain dicts)."""
     data = DATASETS.build(cfg["data"])
     data.validate()
@@ -113,10 +111,21 @@ def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Def
     return data, body, deformer
 
 
-def subject_shape(data: DatasetFormat) -> dict[str, Tensor]:
-    """The subject's shape arguments (``betas``) from the first training frame, batch 1."""
+def subject_shape(params: dict[str, np.ndarray], body: BodyModel) -> dict[str, np.ndarray]:
+    """The subject's shape: those of one frame's body parameters that ``body`` declares as
+    shape (``betas``; Anny's ``phenotype`` and ``local_changes`` too).
+
+    Args:
+        params: unbatched body parameters of one timestep.
+        body: the body model they are for.
+    """
+    return {k: v for k, v in params.items() if k in body.shape_names()}
+
+
+def training_shape(data: DatasetFormat, body: BodyModel) -> dict[str, Tensor]:
+    """The subject's shape from the first training frame, batch 1: where the Gaussians are placed."""
     first = data.frames("train")[0].timestep
-    return {k: v for k, v in body_args(data.body_params(first), torch.float32).items() if k == "betas"}
+    return body_args(subject_shape(data.body_params(first), body), torch.float32)
 
 
 def camera_extent(frames: list[Frame]) -> float:
@@ -128,42 +137,3 @@ def camera_extent(frames: list[Frame]) -> float:
     centres = np.stack([-f.w2c[:3, :3].T @ f.w2c[:3, 3] for f in frames])  # [C, 3]
     radius = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
     return radius if radius > 1e-6 else 1.0
-
-
-@dataclass
-class LoadedRun:
-    cfg: dict[str, Any]
-    data: DatasetFormat
-    avatar: Avatar
-    rasterizer: Any
-    step: int
-    checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
-
-
-def find_run(run: str, outputs: str = "outputs") -> Path:
-    """A run folder by path, or ``last``: the newest run under ``outputs``."""
-    if run == "last":
-        found = [p for p in Path(outputs).glob("**/config.yaml") if ".hydra" not in p.parts]  # Hydra's own copy
-        runs = sorted(found, key=lambda p: p.stat().st_mtime)
-        if not runs:
-            raise AvatarkitError(f"run=last: no run under {Path(outputs).resolve()} (no config.yaml found)")
-        return runs[-1].parent
-    path = Path(run)
-    if not (path / "config.yaml").is_file():
-        raise AvatarkitError(f"{path}: not a run folder (expected {path / 'config.yaml'})")
-    return path
-
-
-def load_run(run_dir: Path) -> LoadedRun:
-    """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
-    from avatarkit.avatar import checkpoint, run_config
-    from avatarkit.rasterizers import RASTERIZERS
-
-    cfg = run_config.read(run_dir)
-    data, body, deformer = build_components(cfg)
-    state = checkpoint.load(checkpoint.latest(run_dir))
-    gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
-    deformer.prepare(subject_shape(data))
-    deformer.load_state_dict(state["deformer"])
-    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
-    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"], state["loaded_from"])

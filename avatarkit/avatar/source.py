@@ -1,14 +1,12 @@
-"""A trained avatar opened from a run folder or an avatar file, and the poses it can take.
+"""A trained avatar opened from a run folder or an avatar file.
 
 ``open_source`` gives the same :class:`AvatarSource` for both, so ``export``, ``render``
-and ``view`` work on either. Poses come from a dataset split, from a pose file (an npz of
-body-model arguments in smplx names, one row per frame) or the canonical (rest) pose.
+and ``view`` work on either; ``save_avatar`` writes one as an avatar file. The poses it
+can take are in :mod:`avatarkit.avatar.poses`.
 """
 
 from __future__ import annotations
 
-import inspect
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,13 +16,13 @@ import torch
 import yaml
 from torch import Tensor
 
-from avatarkit.body_models import BODY_MODELS
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
-from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.deformers import DEFORMERS
-from avatarkit.avatar.avatar import Avatar, body_args, find_run, load_run
+from avatarkit.avatar import avatar_file
+from avatarkit.avatar.avatar import Avatar, subject_shape
+from avatarkit.avatar.run import find_run, load_run
+from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput
 from avatarkit.errors import AvatarkitError
-from avatarkit.export import avatar_file
 from avatarkit.gaussians import Gaussians, GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
 
@@ -98,13 +96,12 @@ class AvatarSource:
                 ) from exc
         return self._data
 
-    def betas(self) -> dict[str, np.ndarray]:
-        """The subject's shape arguments (``betas``, Anny's ``phenotype``), from its first train timestep."""
+    def shape(self) -> dict[str, np.ndarray]:
+        """The subject's shape arguments (:func:`subject_shape` of its first train timestep)."""
         train = self.timesteps("train") or sorted(self.params)
-        first = self.params[train[0]]
-        return {k: v for k, v in first.items() if k in ("betas", "phenotype", "local_changes")}
+        return subject_shape(self.params[train[0]], self.avatar.body)
 
-    def posed(self, pose: Pose) -> tuple[Any, Gaussians]:
+    def posed(self, pose: Pose) -> tuple[BodyModelOutput, Gaussians]:
         """The body model's output and the world-space Gaussians for ``pose``."""
         with torch.no_grad():
             body_out = self.avatar.body(**pose.args)
@@ -137,24 +134,6 @@ def open_source(
     return source
 
 
-def plain_name(value: Any, fallback: str) -> str:
-    """A value read from a file made safe as part of a file name: letters, digits, ``._+-``.
-
-    Separators, ``..`` and anything else are replaced, so a crafted ``method_name`` such as
-    ``../../x`` cannot place an output outside its folder.
-    """
-    text = re.sub(r"[^A-Za-z0-9._+-]", "_", str(value or "")).lstrip(".")
-    return text or fallback
-
-
-def body_arg_names(body: torch.nn.Module) -> list[str]:
-    """The keyword arguments a body model's forward takes (a cage takes its source's)."""
-    params = inspect.signature(body.forward).parameters
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()) and hasattr(body, "source"):
-        return body_arg_names(body.source)
-    return [n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-
-
 def resolved_model_path(cfg: dict[str, Any], data: DatasetFormat | None) -> str:
     """The model path a run's body model was built from (the dataset's when the config names none)."""
     path = cfg["body_model"].get("model_path") or ""
@@ -163,7 +142,7 @@ def resolved_model_path(cfg: dict[str, Any], data: DatasetFormat | None) -> str:
     return path
 
 
-def model_file_of(body: torch.nn.Module) -> Path | None:
+def model_file_of(body: BodyModel) -> Path | None:
     """The file a body model read (a cage's source's), where it has one."""
     for module in (body, getattr(body, "source", None)):
         path = getattr(module, "path", None)
@@ -173,7 +152,7 @@ def model_file_of(body: torch.nn.Module) -> Path | None:
 
 
 def save_avatar(path: Path, source: AvatarSource) -> Path:
-    """Writes ``source`` as an avatar file (see :mod:`avatarkit.export.avatar_file`)."""
+    """Writes ``source`` as an avatar file (see :mod:`avatarkit.avatar.avatar_file`)."""
     cfg = dict(source.cfg)
     cfg["body_model"] = dict(cfg["body_model"], model_path=resolved_model_path(cfg, source._data))
     model = model_file_of(source.avatar.body)
@@ -239,116 +218,3 @@ def unpack_cameras(cams: dict[str, Tensor] | None, split: str) -> list[Frame]:
     return frames
 
 
-def dataset_pose(source: AvatarSource, split: str, timestep: int | None) -> Pose:
-    """The pose of one timestep of a split (its first when ``timestep`` is None)."""
-    timesteps = source.timesteps(split)
-    if not timesteps:
-        raise AvatarkitError(f"split '{split}' has no frames")
-    t = timesteps[0] if timestep is None else int(timestep)
-    if t not in timesteps:
-        raise AvatarkitError(f"timestep {t} is not in split '{split}' (has {timesteps[0]}..{timesteps[-1]})")
-    return Pose(f"{split}_{t:05d}", body_args(source.params[t], torch.float32), t)
-
-
-def canonical_pose(source: AvatarSource) -> Pose:
-    """The rest pose with the subject's shape, as the trainer places the Gaussians."""
-    return Pose("canonical", body_args(source.betas(), torch.float32))
-
-
-def read_pose_file(path: Path, source: AvatarSource) -> tuple[list[Pose], list[str]]:
-    """Every frame of a pose file, with notes on what was ignored.
-
-    The file is an npz of body-model arguments in smplx names (``global_orient``,
-    ``body_pose``, ``jaw_pose``, ``expression``, ``transl`` ...), each [T, D] or [D] (one
-    frame, or shared by all). ``betas`` are ignored: the avatar keeps its subject's shape.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise AvatarkitError(f"{path}: pose file not found")
-    arrays = load_npz(path)
-    accepted = body_arg_names(source.avatar.body)
-    unknown = sorted(set(arrays) - set(accepted))
-    if unknown:
-        raise AvatarkitError(f"{path}: unknown key(s) {unknown}; this body model takes {accepted}")
-    notes = [f"{path.name}: '{k}' ignored, the avatar keeps its own shape" for k in sorted(arrays) if k in source.betas()]
-    rows: dict[str, np.ndarray] = {}
-    for k, v in arrays.items():
-        if k in source.betas():
-            continue
-        if v.dtype.kind not in "fiu" or not np.isfinite(v).all():
-            raise AvatarkitError(f"{path}: '{k}' must be finite numbers, found dtype {v.dtype}")
-        rows[k] = v.reshape(1, -1) if v.ndim == 1 else v.reshape(v.shape[0], -1)  # [T, D]
-    lengths = {k: v.shape[0] for k, v in rows.items() if v.shape[0] != 1}
-    if len(set(lengths.values())) > 1:
-        raise AvatarkitError(f"{path}: arrays disagree on the number of frames: {lengths}")
-    T = next(iter(lengths.values()), 1)
-    if not rows:
-        raise AvatarkitError(f"{path}: holds no pose arguments (expected some of {accepted})")
-    shape = {k: v for k, v in source.betas().items()}
-    poses = []
-    for i in range(T):
-        frame = {**shape, **{k: v[i if v.shape[0] > 1 else 0] for k, v in rows.items()}}
-        poses.append(Pose(f"{path.stem}_{i:05d}", body_args(frame, torch.float32)))
-    check_pose(poses[0], source, str(path))
-    return poses, notes
-
-
-def check_pose(pose: Pose, source: AvatarSource, where: str) -> None:
-    """Poses the body once so a badly sized argument is reported naming its file."""
-    try:
-        with torch.no_grad():
-            source.avatar.body(**pose.args)
-    except AvatarkitError as exc:
-        raise AvatarkitError(f"{where}: {exc}") from exc
-
-
-def select_pose(source: AvatarSource, split: str, timestep: int | None, pose_file: str | None,
-                pose_index: int, canonical: bool) -> tuple[Pose, list[str]]:  # fmt: skip
-    """One pose: the canonical one, a frame of a pose file, or a dataset timestep."""
-    if canonical:
-        return canonical_pose(source), []
-    if pose_file:
-        poses, notes = read_pose_file(Path(pose_file), source)
-        if not 0 <= pose_index < len(poses):
-            raise AvatarkitError(f"{pose_file}: pose_index {pose_index} is outside 0..{len(poses) - 1}")
-        return poses[pose_index], notes
-    return dataset_pose(source, split, timestep), []
-
-
-def sequence(source: AvatarSource, split: str, pose_file: str | None) -> tuple[list[Pose], list[str]]:
-    """Every pose of a pose file, or of a split's timesteps in order."""
-    if pose_file:
-        return read_pose_file(Path(pose_file), source)
-    timesteps = source.timesteps(split)
-    if not timesteps:
-        raise AvatarkitError(f"split '{split}' has no frames")
-    return [dataset_pose(source, split, t) for t in timesteps], []
-
-
-def start_training_from(trainer: Any, path: Path) -> None:
-    """Loads an avatar file's Gaussians and deformer state into a new run (``train init_from=FILE``).
-
-    The run's method must match the avatar's: same body model and deformer, per-Gaussian
-    tensors of the same trailing shapes (so the same SH degree), the same deformer state.
-    """
-    state = avatar_file.read(path)
-    saved = yaml.safe_load(state["config"])
-    for key in ("body_model", "deformer"):
-        if saved[key]["name"] != trainer.cfg[key]["name"]:
-            raise AvatarkitError(f"{path}: the avatar uses {key} '{saved[key]['name']}', this run "
-                                 f"'{trainer.cfg[key]['name']}'; pass {key}={saved[key]['name']}")  # fmt: skip
-    current = trainer.avatar.gaussians.tensors()
-    stored = {**state["gaussians"]["params"], **state["gaussians"]["attrs"]}
-    if set(stored) != set(current):
-        raise AvatarkitError(f"{path}: the avatar's Gaussians hold {sorted(stored)}, this run's deformer {sorted(current)}")
-    for name, value in stored.items():
-        if value.shape[1:] != current[name].shape[1:]:
-            raise AvatarkitError(f"{path}: Gaussian '{name}' is [N, {', '.join(map(str, value.shape[1:]))}] there, "
-                                 f"[N, {', '.join(map(str, current[name].shape[1:]))}] in this run "
-                                 "(another train.sh_degree or deformer setting?)")  # fmt: skip
-    own = trainer.avatar.deformer.state_dict()
-    diff = sorted(k for k in set(own) | set(state["deformer"])
-                  if k not in own or k not in state["deformer"] or own[k].shape != state["deformer"][k].shape)  # fmt: skip
-    if diff:
-        raise AvatarkitError(f"{path}: deformer state does not fit this run's deformer (differs at {diff[:5]})")
-    trainer.start_from(state["gaussians"], state["deformer"])

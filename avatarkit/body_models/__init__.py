@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput
+from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput, BodyParameter
 from avatarkit.body_models import anny, cage, flame, smpl  # noqa: F401  (register the entries)
 from avatarkit.errors import AvatarkitError
 
@@ -54,4 +54,4 @@ def resolve_body_config(cfg: Mapping[str, Any], data: Any) -> dict[str, Any]:
     return BODY_MODELS.get(cfg["name"]).for_dataset(cfg, data.body_kind, data.body_model_path)
 
 
-__all__ = ["BODY_MODELS", "BodyModel", "BodyModelOutput", "build", "named_body_config", "resolve_body_config"]
+__all__ = ["BODY_MODELS", "BodyModel", "BodyModelOutput", "BodyParameter", "build", "named_body_config", "resolve_body_config"]

@@ -52,7 +52,10 @@ from torch.nn import functional as F
 
 from avatarkit.body_models import model_file
 from avatarkit.body_models.files import anny as anny_files
-from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput, batch_size_of, like, pose_rotmats
+from avatarkit.body_models.base import (
+    BODY_MODELS, BodyModel, BodyModelOutput, BodyParameter, batch_size_of, like, pose_rotmats, rotations,
+)  # fmt: skip
+from avatarkit.body_models.flame import flame_parameters
 from avatarkit.body_models.lbs import skin
 from avatarkit.errors import AvatarkitError
 
@@ -180,6 +183,7 @@ class Anny(BodyModel):
         self.register_buffer("origin", origin.float(), persistent=False)  # [3]
         self.register_buffer("v_template", rest_smpl - origin, persistent=False)
         self.register_buffer("lbs_weights", torch.as_tensor(weights, dtype=torch.float32), persistent=False)  # [V, G]
+        self.num_expression = 0  # FLAME-layout expression components (``params=flame``)
         if self.expression_labels:
             ids = [self.expression_labels.index(a) for a in anny_files.expression_actions(m)]
             self.register_buffer("expression_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)
@@ -208,6 +212,16 @@ class Anny(BodyModel):
         self.num_betas = int(dirs.shape[-1])
 
     # -- posing ---------------------------------------------------------------------------------
+
+    def anny_shape(self) -> tuple[BodyParameter, ...]:
+        """Anny's own shape arguments, which every layout takes."""
+        return (BodyParameter("phenotype", "shape", len(self.phenotype_labels)),
+                BodyParameter("local_changes", "shape", len(self.local_change_labels)))  # fmt: skip
+
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return (*self.anny_shape(), BodyParameter("expression", "expression", len(self.expression_labels)),
+                *rotations("global_orient"), BodyParameter("body_pose", "pose", 3 * (self.num_joints - 1)),
+                BodyParameter("transl", "translation", 3))  # fmt: skip
 
     def forward(
         self,
@@ -348,6 +362,10 @@ class Anny(BodyModel):
 class AnnySmpl(Anny):
     """Anny with SMPL's joints and smplx SMPL arguments (``params=smpl``)."""
 
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return (BodyParameter("betas", "shape", self.num_betas), *rotations("global_orient"),
+                BodyParameter("body_pose", "pose", 69), BodyParameter("transl", "translation", 3), *self.anny_shape())  # fmt: skip
+
     def forward(
         self,
         betas: Optional[Tensor] = None,
@@ -378,6 +396,9 @@ class AnnySmpl(Anny):
 
 class AnnyFlame(Anny):
     """Anny's head with FLAME's joints and smplx FLAME arguments (``params=flame``)."""
+
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return (*flame_parameters(self.num_betas, self.num_expression, self.num_vertices), *self.anny_shape())
 
     def forward(
         self,

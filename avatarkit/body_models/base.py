@@ -42,16 +42,53 @@ class BodyModelOutput:
     landmarks: Optional[Tensor] = None
 
 
+#: What a body-model argument describes. ``shape`` arguments are the subject's own (one
+#: value for a whole sequence); the others change from frame to frame.
+PARAMETER_KINDS = ("shape", "expression", "pose", "translation", "offset")
+
+
+@dataclass(frozen=True)
+class BodyParameter:
+    """One keyword argument of a body model's ``forward``, as one frame stores it.
+
+    Attributes:
+        name: the keyword (smplx names: ``betas``, ``global_orient``, ``body_pose`` ...).
+        kind: one of :data:`PARAMETER_KINDS`.
+        size: numbers per frame in the stored layout (axis-angle for rotations; a
+            ``static_offset`` may cover fewer vertices). [size]
+    """
+
+    name: str
+    kind: str
+    size: int
+
+
 class BodyModel(nn.Module):
     """Base of every body model.
 
     Subclasses register ``faces`` [F,3] long, ``lbs_weights`` [V,J], ``parents`` [J] long,
     ``v_template`` [V,3] and ``vertex_regions`` ([V] long labels of ``regions.REGIONS``,
-    or None where the model has none) as buffers and set ``joint_names``.
+    or None where the model has none) as buffers, set ``joint_names`` and declare the
+    arguments ``forward`` takes in :meth:`parameters_spec`.
     """
 
     joint_names: list[str]
     vertex_regions: Optional[Tensor]
+
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        """Every keyword argument ``forward`` takes, in its order."""
+        raise NotImplementedError(f"{type(self).__name__} does not declare its parameters")
+
+    def parameter_names(self) -> list[str]:
+        return [p.name for p in self.parameters_spec()]
+
+    def shape_names(self) -> list[str]:
+        """The arguments that hold the subject's shape (``betas``; Anny's phenotypes too)."""
+        return [p.name for p in self.parameters_spec() if p.kind == "shape"]
+
+    def parameter_size(self, name: str) -> int:
+        """Numbers per frame of argument ``name``; 0 where the model does not take it."""
+        return next((p.size for p in self.parameters_spec() if p.name == name), 0)
 
     @classmethod
     def for_dataset(cls, cfg: dict[str, Any], body_kind: str, model_path: Optional[str]) -> dict[str, Any]:
@@ -81,6 +118,11 @@ class BodyModel(nn.Module):
 
 
 BODY_MODELS: Registry[BodyModel] = Registry("body_model", BodyModel)
+
+
+def rotations(*names: str) -> tuple[BodyParameter, ...]:
+    """One-joint axis-angle pose arguments (``global_orient``, FLAME's ``jaw_pose`` ...)."""
+    return tuple(BodyParameter(n, "pose", 3) for n in names)
 
 
 def batch_size_of(*tensors: Optional[Tensor]) -> int:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput
+from avatarkit.body_models.base import BODY_MODELS, BodyModel, BodyModelOutput, BodyParameter
 from avatarkit.body_models.lbs import skin
 from avatarkit.errors import AvatarkitError
 
@@ -142,8 +142,11 @@ class Cage(BodyModel):
         out = values.new_zeros(values.shape[0], self.cluster_counts.shape[0], values.shape[2])
         return out.index_add(1, self.cluster_ids, values) / self.cluster_counts.to(values.dtype)[:, None]
 
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return self.source.parameters_spec()
+
     def forward(self, **inputs: Tensor) -> BodyModelOutput:
-        """Poses the cage; takes the source's arguments (``betas``, poses, ``transl`` ...)."""
+        """Poses the cage; takes the source's arguments (:meth:`parameters_spec`)."""
         body = self.source(**inputs)
         rest = self.cluster_mean(body.v_shaped) + self.offsets  # [B, Vc, 3]
         A = body.joint_transforms

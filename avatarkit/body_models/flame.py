@@ -10,7 +10,9 @@ import torch
 from torch import Tensor
 
 from avatarkit.body_models import model_file
-from avatarkit.body_models.base import BODY_MODELS, BodyModelOutput, LinearBlendModel, batch_size_of, like, pose_rotmats
+from avatarkit.body_models.base import (
+    BODY_MODELS, BodyModelOutput, BodyParameter, LinearBlendModel, batch_size_of, like, pose_rotmats, rotations,
+)  # fmt: skip
 from avatarkit.errors import AvatarkitError
 
 #: FLAME files hold 300 shape then 100 expression components in ``shapedirs``.
@@ -31,6 +33,13 @@ def shape_split(data: dict, path) -> int:
             f"then expression components (or name the shape count under '{SHAPE_SPLIT_KEY}')"
         )
     return SHAPE_SPACE
+
+
+def flame_parameters(num_betas: int, num_expression: int, num_vertices: int) -> tuple[BodyParameter, ...]:
+    """FLAME's arguments in smplx's order (shared by Anny's FLAME layout)."""
+    return (BodyParameter("betas", "shape", num_betas), BodyParameter("expression", "expression", num_expression),
+            *rotations("global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose"),
+            BodyParameter("transl", "translation", 3), BodyParameter("static_offset", "offset", 3 * num_vertices))  # fmt: skip
 
 
 @BODY_MODELS.register("flame")
@@ -91,6 +100,9 @@ class Flame(LinearBlendModel):
                 raise AvatarkitError(f"{landmark_path}: missing key '{key}'; found {sorted(emb)}")
         self.lmk_faces = torch.as_tensor(np.asarray(emb["lmk_face_idx"]).astype(np.int64))  # [L]
         self.set_data(lmk_bary=torch.as_tensor(np.asarray(emb["lmk_b_coords"]), dtype=torch.float64))  # [L, 3]
+
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return flame_parameters(self.num_betas, self.num_expression, self.num_vertices)
 
     def forward(
         self,

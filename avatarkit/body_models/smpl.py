@@ -9,7 +9,9 @@ import torch
 from torch import Tensor
 
 from avatarkit.body_models import model_file
-from avatarkit.body_models.base import BODY_MODELS, BodyModelOutput, LinearBlendModel, batch_size_of, like, pose_rotmats
+from avatarkit.body_models.base import (
+    BODY_MODELS, BodyModelOutput, BodyParameter, LinearBlendModel, batch_size_of, like, pose_rotmats, rotations,
+)  # fmt: skip
 
 JOINT_NAMES = [
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
@@ -49,6 +51,10 @@ class Smpl(LinearBlendModel):
         super().__init__(data, data["shapedirs"][..., : self.num_betas], JOINT_NAMES)
         self.cfg = cfg
         self.path = path
+
+    def parameters_spec(self) -> tuple[BodyParameter, ...]:
+        return (BodyParameter("betas", "shape", self.num_betas), *rotations("global_orient"),
+                BodyParameter("body_pose", "pose", 69), BodyParameter("transl", "translation", 3))  # fmt: skip
 
     def forward(
         self,

@@ -21,7 +21,7 @@ from rich.table import Table
 
 from avatarkit.cli import check_settings, reports_errors
 from avatarkit.avatar import checkpoint, run_config
-from avatarkit.avatar.avatar import find_run, load_run
+from avatarkit.avatar.run import find_run, load_run
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import table as tables
 from avatarkit.eval.evaluate import eval_scale, evaluate, results_path

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+from typing import Any
 
 import hydra
 from omegaconf import DictConfig, ListConfig
@@ -12,10 +14,21 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import MESH_FORMATS, write_mesh
 from avatarkit.export.bake import bake
 from avatarkit.export.ply import write_ply
-from avatarkit.export.source import open_source, plain_name, save_avatar, select_pose
+from avatarkit.avatar.poses import select_pose
+from avatarkit.avatar.source import open_source, save_avatar
 from avatarkit.export.splat import write_splat
 
 FORMATS = ("ply", "splat", "mesh", "avatar")
+
+
+def plain_name(value: Any, fallback: str) -> str:
+    """A value read from a file made safe as part of a file name: letters, digits, ``._+-``.
+
+    Separators, ``..`` and anything else are replaced, so a crafted ``method_name`` such as
+    ``../../x`` cannot place an output outside its folder.
+    """
+    text = re.sub(r"[^A-Za-z0-9._+-]", "_", str(value or "")).lstrip(".")
+    return text or fallback
 
 
 def formats_of(value) -> list[str]:

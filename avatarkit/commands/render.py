@@ -18,7 +18,8 @@ from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up
-from avatarkit.export.source import AvatarSource, Pose, dataset_pose, open_source, select_pose, sequence
+from avatarkit.avatar.poses import dataset_pose, select_pose, sequence
+from avatarkit.avatar.source import AvatarSource, Pose, open_source
 
 MODES = ("motion", "turntable", "compare")
 

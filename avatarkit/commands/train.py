@@ -13,12 +13,12 @@ from omegaconf import DictConfig, OmegaConf
 from avatarkit.cli import reports_errors
 from avatarkit.commands.run_folder import RunLock, remove_refused
 from avatarkit.avatar import checkpoint, run_config
-from avatarkit.avatar.avatar import find_run
+from avatarkit.avatar.run import find_run
 from avatarkit.engine.losses import LossConfig
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.engine.trainer import LearningRates, Trainer, TrainSettings
 from avatarkit.errors import AvatarkitError
-from avatarkit.export.source import start_training_from
+from avatarkit.engine.init_from import start_training_from
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="train")

@@ -11,7 +11,8 @@ from omegaconf import DictConfig
 from avatarkit.cli import check_settings, reports_errors
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.ply import read_ply
-from avatarkit.export.source import open_source, sequence
+from avatarkit.avatar.poses import sequence
+from avatarkit.avatar.source import open_source
 from avatarkit.rasterizers import RASTERIZERS
 from avatarkit.rasterizers.base import default_backend
 

@@ -7,6 +7,7 @@ from typing import Any
 
 from torch import Tensor, nn
 
+from avatarkit.body_models.base import BodyModel, BodyModelOutput
 from avatarkit.gaussians import Gaussians, GaussianSet
 from avatarkit.registry import Registry
 
@@ -28,7 +29,7 @@ class Deformer(nn.Module, ABC):
     #: ``lr.extra`` in the run config overrides them.
     learning_rates: dict[str, float] = {}
 
-    def __init__(self, cfg: Any, body: nn.Module):
+    def __init__(self, cfg: Any, body: BodyModel):
         super().__init__()
         self.cfg = cfg
         self.body = body
@@ -45,7 +46,7 @@ class Deformer(nn.Module, ABC):
         del shape
 
     @abstractmethod
-    def initial(self, rest: Any, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    def initial(self, rest: BodyModelOutput, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """Initial Gaussians for a body at rest.
 
         Args:
@@ -59,7 +60,7 @@ class Deformer(nn.Module, ABC):
         """
 
     @abstractmethod
-    def forward(self, gaussians: GaussianSet, posed: Any) -> Gaussians:
+    def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         """World-space Gaussians of one frame.
 
         Args:
@@ -71,7 +72,7 @@ class Deformer(nn.Module, ABC):
         """
 
 
-    def regularisers(self, gaussians: GaussianSet, posed: Any, visible: Tensor) -> dict[str, Tensor]:
+    def regularisers(self, gaussians: GaussianSet, posed: BodyModelOutput, visible: Tensor) -> dict[str, Tensor]:
         """The deformer's own weighted loss terms for one step (weights in its ``Config``).
 
         Args:

@@ -28,6 +28,7 @@ from torch import Tensor
 from torch.nn import functional as F
 
 from avatarkit import memory
+from avatarkit.body_models.base import BodyModel, BodyModelOutput
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.pose_networks import GaussianResidual, LatentBones, PoseRefiner, pose_features
@@ -171,7 +172,7 @@ class LBS(Deformer):
         knn_std_k: int = 3
         small_scale: float = 0.0  # GART: λ·mean(max scale²)
 
-    def __init__(self, cfg: Any, body: torch.nn.Module):
+    def __init__(self, cfg: Any, body: BodyModel):
         super().__init__(cfg, body)
         choices = {"weights": ("nearest", "voxel", "triplane"), "shape_output": ("covariance", "quaternion"),
                    "init_scale": ("knn", "area", "edge"), "init_rotation": ("identity", "normal")}  # fmt: skip
@@ -228,7 +229,7 @@ class LBS(Deformer):
 
     # -- Gaussians -------------------------------------------------------------------------
 
-    def initial(self, rest, sh_degree: int):
+    def initial(self, rest: BodyModelOutput, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         del rest  # the canonical pose, not the rest pose, is where Gaussians start
         cfg = self.cfg
         v = self.canon_vertices.double().numpy()
@@ -325,13 +326,13 @@ class LBS(Deformer):
             return Gaussians(covars=covars, **common)
         return Gaussians(quats=F.normalize(rotmat_to_quat(frames), dim=-1), scales=scales, **common)
 
-    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+    def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         means, frames, scales, logits = self.skin(gaussians, posed)
         return self.output(gaussians, means, frames, scales, logits)
 
     # -- losses ----------------------------------------------------------------------------
 
-    def regularisers(self, gaussians: GaussianSet, posed, visible: Tensor) -> dict[str, Tensor]:
+    def regularisers(self, gaussians: GaussianSet, posed: BodyModelOutput, visible: Tensor) -> dict[str, Tensor]:
         cfg, terms = self.cfg, {}
         src = self.weight_source
         if cfg.weights == "voxel":
@@ -395,7 +396,7 @@ class PoseResidual(LBS):
         super().prepare(shape)
         self.residual = GaussianResidual(self.body.num_joints, self.cfg.residual_freqs, self.cfg.residual_width)
 
-    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+    def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         means, frames, scales, logits = self.skin(gaussians, posed)
         code = pose_features(posed.joint_transforms[0], self.body.parents).to(means.dtype)
         d_mean, d_rot, d_scale, d_opacity = self.residual(gaussians["means"], code)

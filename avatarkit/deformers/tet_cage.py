@@ -25,6 +25,7 @@ from scipy.spatial import Delaunay, cKDTree
 from torch import Tensor
 from torch.nn import functional as F
 
+from avatarkit.body_models.base import BodyModelOutput
 from avatarkit.body_models.cage import cluster
 from avatarkit.deformers.base import DEFORMERS
 from avatarkit.deformers.lbs import LBS
@@ -107,7 +108,7 @@ class TetCage(LBS):
     def anchors(self, gaussians: GaussianSet) -> Tensor:
         return self.cage_source[self.tets[self.containing(gaussians["means"]), 0]]
 
-    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+    def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         x = gaussians["means"]
         tet = self.tets[self.containing(x)]  # [N, 4]
         rest = self.cage_rest.to(x.dtype)[tet]  # [N, 4, 3]

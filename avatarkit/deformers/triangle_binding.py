@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from avatarkit import memory
+from avatarkit.body_models.base import BodyModel, BodyModelOutput
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.pose_networks import FloaterRotation, pose_features
 from avatarkit.errors import AvatarkitError
@@ -64,13 +65,13 @@ class TriangleBinding(Deformer):
 
     learning_rates = {"floaters": 1e-4}
 
-    def __init__(self, cfg, body):
+    def __init__(self, cfg: "TriangleBinding.Config", body: BodyModel):
         super().__init__(cfg, body)
         if cfg.parameterisation not in ("offset", "barycentric"):
             raise AvatarkitError(f"deformer.parameterisation must be 'offset' or 'barycentric', got {cfg.parameterisation!r}")
         self.floaters = FloaterRotation(body.num_joints, cfg.floater_width) if cfg.floater_threshold > 0 else None
 
-    def initial(self, rest, sh_degree: int):
+    def initial(self, rest: BodyModelOutput, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         F = self.body.faces.shape[0]
         n = F * self.cfg.gaussians_per_face
         if self.cfg.gaussians_per_face < 1:
@@ -95,7 +96,7 @@ class TriangleBinding(Deformer):
     def anchors(self, gaussians: GaussianSet) -> Tensor:
         return self.body.faces[gaussians["binding"], 0]
 
-    def forward(self, gaussians: GaussianSet, posed) -> Gaussians:
+    def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         verts, faces = posed.vertices[0], self.body.faces
         T, R, k = face_frames(verts, faces)  # [F, 3], [F, 3, 3], [F, 1]
         b = gaussians["binding"]

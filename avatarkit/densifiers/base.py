@@ -8,6 +8,7 @@ from typing import Any
 
 from torch import Tensor
 
+from avatarkit.deformers.base import Deformer
 from avatarkit.gaussians import GaussianSet
 from avatarkit.registry import Registry
 
@@ -57,7 +58,8 @@ class StepContext:
         width, height: image size of the render.
         extent: scene radius (3DGS's camera extent) that size thresholds are relative to.
         schedule: when to act.
-        deformer: the avatar's deformer, for body-relative rules (see the properties).
+        deformer: the avatar's deformer, for body-relative rules (see the properties); None
+            in unit tests of the rules that need no body.
         error: per-pixel L1 error of the render, detached. [H, W]
     """
 
@@ -70,7 +72,7 @@ class StepContext:
     height: int
     extent: float
     schedule: Schedule
-    deformer: Any = None
+    deformer: Deformer | None = None
     error: Tensor | None = None
 
     @property
@@ -87,7 +89,7 @@ class StepContext:
     @property
     def vertex_regions(self) -> Tensor | None:
         """Region label of every body vertex (``body_models.regions.REGIONS``), or None. [V] long"""
-        return getattr(getattr(self.deformer, "body", None), "vertex_regions", None)
+        return None if self.deformer is None else self.deformer.body.vertex_regions
 
 
 class Densifier(ABC):

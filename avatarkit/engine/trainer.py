@@ -26,7 +26,7 @@ from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
-from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, resize_image, subject_shape
+from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, resize_image, training_shape
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
@@ -132,7 +132,7 @@ class Trainer:
         self.render_cfg = dict(cfg["render"])
         self.background = torch.tensor(self.data.background, dtype=torch.float32)
 
-        shape = subject_shape(self.data)
+        shape = training_shape(self.data, body)
         deformer.prepare(shape)
         rest = body(**shape)  # the subject's shape at rest
         params, attrs = deformer.initial(rest, self.settings.sh_degree)

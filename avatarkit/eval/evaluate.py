@@ -17,7 +17,8 @@ from avatarkit import atomic
 from avatarkit.data.base import Frame
 from avatarkit.data.images import read_rgb, write_mask, write_rgba
 from avatarkit.avatar import checkpoint, run_config
-from avatarkit.avatar.avatar import LoadedRun, body_args, resize_image, scaled_camera
+from avatarkit.avatar.avatar import body_args, resize_image, scaled_camera
+from avatarkit.avatar.run import LoadedRun
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
 from avatarkit.eval.lpips import LPIPS, load_lpips

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from avatarkit.data.base import Frame
-from avatarkit.avatar.avatar import LoadedRun
+from avatarkit.avatar.run import LoadedRun
 from avatarkit.engine.losses import LossConfig, photometric
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval.protocol import TTOSettings

@@ -15,7 +15,7 @@ import torch
 from avatarkit.data.base import Frame
 from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.errors import AvatarkitError
-from avatarkit.export.source import AvatarSource
+from avatarkit.avatar.source import AvatarSource
 from avatarkit.gaussians import Gaussians
 
 

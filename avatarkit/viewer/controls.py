@@ -2,7 +2,7 @@
 
 A slider's rotation (axis-angle, degrees) is composed after the frame's own rotation of
 that joint, in the joint's local frame; expression sliders add to the frame's
-coefficients. Body models are told apart by the arguments their forward takes:
+coefficients. Body models are told apart by the arguments they declare (``parameters_spec``):
 ``body_pose`` (SMPL, Anny: every joint after the root in one argument) or one
 ``<joint>_pose`` argument a joint (FLAME).
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from avatarkit.export.source import body_arg_names
+from avatarkit.body_models import BodyModel
 from avatarkit.rotations import axis_angle_to_rotmat
 
 #: Name parts of the joints that get sliders on bodies with a ``body_pose`` argument.
@@ -40,15 +40,10 @@ class JointControl:
     count: int
 
 
-def _inner(body: torch.nn.Module) -> torch.nn.Module:
-    """The model whose joints the arguments address (a cage's source)."""
-    return getattr(body, "source", None) or body
-
-
-def joint_controls(body: torch.nn.Module) -> list[JointControl]:
+def joint_controls(body: BodyModel) -> list[JointControl]:
     """The main joints of a body model, by the layout of its pose arguments."""
-    args = body_arg_names(body)
-    names = list(getattr(_inner(body), "joint_names", []))
+    args = body.parameter_names()
+    names = list(body.joint_names)
     if "body_pose" in args and len(names) > 1:
         rest = names[1:]
         chosen = [i for i, n in enumerate(rest) if any(key in n.lower() for key in MAIN_JOINTS)][:MAX_JOINTS]
@@ -56,11 +51,9 @@ def joint_controls(body: torch.nn.Module) -> list[JointControl]:
     return [JointControl(a[: -len("_pose")], a, 0, 1) for a in args if a.endswith("_pose")][:MAX_JOINTS]
 
 
-def expression_count(body: torch.nn.Module) -> int:
+def expression_count(body: BodyModel) -> int:
     """How many expression coefficients the body model takes (0 without an ``expression`` argument)."""
-    if "expression" not in body_arg_names(body):
-        return 0
-    return int(getattr(_inner(body), "num_expression", 0) or 0)
+    return body.parameter_size("expression")
 
 
 def apply_controls(

@@ -23,7 +23,7 @@ from avatarkit.data.base import Frame
 from avatarkit.errors import AvatarkitError
 from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.export.render import world_up
-from avatarkit.export.source import AvatarSource, Pose
+from avatarkit.avatar.source import AvatarSource, Pose
 from avatarkit.gaussians import Gaussians
 from avatarkit.viewer.controls import apply_controls, expression_count, joint_controls
 

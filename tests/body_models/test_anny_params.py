@@ -10,7 +10,6 @@ bone chain on coordinates up to 2 m adds about 1e-6 m (measured ≤ 1.4e-6 m).
 
 from __future__ import annotations
 
-import inspect
 import os
 from pathlib import Path
 
@@ -110,12 +109,14 @@ def test_gradients_reach_every_argument(pair):
 
 
 def test_each_layout_takes_smplx_arguments(pair):
-    """Each layout has its own fixed forward signature: smplx's names first, Anny's shape after."""
+    """Each layout declares its own fixed arguments: smplx's names first, Anny's shape after."""
     kind, anny, _ = pair
     smplx_names = {"smpl": ["betas", "global_orient", "body_pose", "transl"],
                    "flame": ["betas", "expression", "global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose",
                              "transl", "static_offset"]}[kind]  # fmt: skip
-    assert list(inspect.signature(anny.forward).parameters) == [*smplx_names, "phenotype", "local_changes"]
+    assert anny.parameter_names() == [*smplx_names, "phenotype", "local_changes"]
+    assert anny.shape_names() == ["betas", "phenotype", "local_changes"]
+    anny(**{p.name: torch.zeros(1, p.size) for p in anny.parameters_spec() if p.name != "static_offset"})
     wrong = {"flame": {"body_pose": torch.zeros(1, 69)}, "smpl": {"jaw_pose": torch.zeros(1, 3)}}[kind]
     with pytest.raises(TypeError, match=next(iter(wrong))):
         anny(**wrong)

@@ -40,6 +40,22 @@ def test_attributes(flame, smpl):
     assert flame.joint_names == ["global", "neck", "jaw", "left_eye", "right_eye"]
 
 
+def test_declared_parameters_are_the_forward_arguments(flame, smpl):
+    """``parameters_spec`` is what callers read instead of the signature: it must be the signature."""
+    import inspect
+
+    for model in (flame, smpl):
+        spec = model.parameters_spec()
+        assert [p.name for p in spec] == list(inspect.signature(model.forward).parameters)
+        model(**{p.name: torch.full((1, p.size), 0.01) for p in spec})  # every declared size is accepted
+        for p in spec:
+            if p.kind != "offset":  # a static offset may cover fewer vertices
+                with pytest.raises(AvatarkitError, match=p.name):
+                    model(**{p.name: torch.zeros(1, p.size + 1)})
+    assert smpl.shape_names() == flame.shape_names() == ["betas"]
+    assert flame.parameter_size("expression") == flame.num_expression and smpl.parameter_size("expression") == 0
+
+
 def test_defaults_are_the_rest_pose(flame):
     out = flame()
     assert out.vertices.shape == (1, flame.num_vertices, 3)

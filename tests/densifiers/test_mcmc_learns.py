@@ -2,7 +2,7 @@
 untrained render by a wide margin, growing toward a budget 20% over the initial count."""
 
 from avatarkit.densifiers import DENSIFIERS
-from avatarkit.avatar.avatar import load_run
+from avatarkit.avatar.run import load_run
 from avatarkit.engine.trainer import Trainer
 from avatarkit.eval.evaluate import evaluate
 from builders import compose_run

@@ -14,7 +14,7 @@ import math
 import pytest
 import torch
 
-from avatarkit.avatar.avatar import load_run
+from avatarkit.avatar.run import load_run
 from avatarkit.engine.trainer import Trainer
 from builders import FAST, compose_run, method_names
 

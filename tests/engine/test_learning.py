@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import pytest
 
-from avatarkit.avatar.avatar import load_run
+from avatarkit.avatar.run import load_run
 from avatarkit.engine.trainer import Trainer
 from avatarkit.eval.evaluate import evaluate
 from builders import compose_run, fast

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from avatarkit.avatar.avatar import load_run
+from avatarkit.avatar.run import load_run
 from avatarkit.engine.trainer import Trainer
 from avatarkit.eval.evaluate import evaluate
 from builders import FAST, compose_run, fast, method_names

@@ -10,7 +10,8 @@ import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 from avatarkit.data.images import read_rgb
-from avatarkit.avatar.avatar import body_args, load_run
+from avatarkit.avatar.avatar import body_args
+from avatarkit.avatar.run import load_run
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import lpips as lp

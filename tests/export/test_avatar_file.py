@@ -12,8 +12,10 @@ import yaml
 
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
-from avatarkit.export import avatar_file
-from avatarkit.export.source import dataset_pose, open_source, save_avatar, start_training_from
+from avatarkit.avatar import avatar_file
+from avatarkit.avatar.poses import dataset_pose
+from avatarkit.avatar.source import open_source, save_avatar
+from avatarkit.engine.init_from import start_training_from
 from builders import FAST, compose_run
 
 

@@ -12,7 +12,8 @@ import trimesh
 
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import write_mesh
-from avatarkit.export.source import canonical_pose, dataset_pose, open_source, read_pose_file, select_pose
+from avatarkit.avatar.poses import canonical_pose, dataset_pose, read_pose_file, select_pose
+from avatarkit.avatar.source import open_source
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +53,7 @@ def test_a_pose_file_poses_like_the_dataset(source, tmp_path):
 
 def test_the_canonical_pose_is_the_rest_body(source):
     body_out, gs = source.posed(canonical_pose(source))
-    rest = source.avatar.body(betas=torch.as_tensor(source.betas()["betas"], dtype=torch.float32)[None])
+    rest = source.avatar.body(betas=torch.as_tensor(source.shape()["betas"], dtype=torch.float32)[None])
     torch.testing.assert_close(body_out.vertices, rest.vertices)
     assert torch.isfinite(gs.means).all()
 

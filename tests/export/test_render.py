@@ -15,7 +15,8 @@ import torch
 from avatarkit.data.images import read_rgb
 from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import render_view, turntable, world_up
-from avatarkit.export.source import dataset_pose, open_source
+from avatarkit.avatar.poses import dataset_pose
+from avatarkit.avatar.source import open_source
 from tiny_avatars import psnr
 
 

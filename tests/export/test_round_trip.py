@@ -15,7 +15,8 @@ import torch
 from plyfile import PlyData
 
 from avatarkit.export.ply import write_ply
-from avatarkit.export.source import dataset_pose, open_source
+from avatarkit.avatar.poses import dataset_pose
+from avatarkit.avatar.source import open_source
 from tiny_avatars import psnr, render_plain
 
 SH_C0 = 0.28209479177387814

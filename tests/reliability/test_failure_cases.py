@@ -131,8 +131,8 @@ def run(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def avatar_state(run: Path, tmp_path_factory) -> dict:
-    from avatarkit.export import avatar_file
-    from avatarkit.export.source import open_source, save_avatar
+    from avatarkit.avatar import avatar_file
+    from avatarkit.avatar.source import open_source, save_avatar
 
     path = save_avatar(tmp_path_factory.mktemp("cases_avatar") / "a.avatar", open_source(str(run)))
     return avatar_file.read(path)
@@ -209,7 +209,7 @@ def test_stride_zero_avatar_is_refused_before_allocating(avatar_state: dict, tmp
     path = tmp_path / "stride0.avatar"
     torch.save(state, path)
     assert path.stat().st_size < 50 << 20
-    out = probe("from avatarkit.export.source import from_avatar_file\nfrom pathlib import Path",
+    out = probe("from avatarkit.avatar.source import from_avatar_file\nfrom pathlib import Path",
                 f"from_avatar_file(Path({str(path)!r}))")  # fmt: skip
     assert out["error"] is not None, out
     assert str(path) in out["error"] and "overlap" in out["error"] and "gaussians.params." in out["error"], out
@@ -221,7 +221,7 @@ def test_more_gaussians_than_the_config_allows_are_refused(avatar_state: dict, r
     import yaml
 
     from avatarkit.avatar import checkpoint
-    from avatarkit.export import avatar_file
+    from avatarkit.avatar import avatar_file
 
     if which == "avatar":
         cfg = yaml.safe_load(avatar_state["config"])
@@ -347,7 +347,7 @@ def test_non_rigid_transform_matrix_is_refused(copy: Path, damage: str):
 @pytest.mark.parametrize("which", ["avatar", "checkpoint"])
 def test_nan_parameters_are_refused_at_load(avatar_state: dict, run: Path, tmp_path: Path, which: str):
     from avatarkit.avatar import checkpoint
-    from avatarkit.export import avatar_file
+    from avatarkit.avatar import avatar_file
 
     if which == "avatar":
         state = {**avatar_state, "gaussians": {"params": dict(avatar_state["gaussians"]["params"]),
@@ -373,7 +373,7 @@ def test_nan_parameters_are_refused_at_load(avatar_state: dict, run: Path, tmp_p
 def test_eval_records_what_it_evaluated(run: Path, tmp_path: Path):
     from avatarkit.commands.eval import is_current
     from avatarkit.avatar import checkpoint
-    from avatarkit.avatar.avatar import load_run
+    from avatarkit.avatar.run import load_run
     from avatarkit.eval.evaluate import evaluate
     from avatarkit.eval.protocol import Protocol
 
@@ -522,7 +522,7 @@ def test_yaml_error_names_the_file_and_line(run: Path, tmp_path: Path):
 
 
 def test_singular_camera_in_an_avatar_file_names_it(avatar_state: dict, tmp_path: Path):
-    from avatarkit.export import avatar_file
+    from avatarkit.avatar import avatar_file
 
     cams = {k: v.clone() for k, v in avatar_state["cameras"]["val"].items()}
     cams["w2c"][0] = 0.0  # was: Singular matrix, when rendering it

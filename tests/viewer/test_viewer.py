@@ -11,7 +11,8 @@ import torch
 
 vtf = pytest.importorskip("viser.transforms", reason="the viewer needs viser (pip install -e '.[viewer]')")
 
-from avatarkit.export.source import open_source, sequence
+from avatarkit.avatar.poses import sequence
+from avatarkit.avatar.source import open_source
 from avatarkit.rotations import axis_angle_to_rotmat
 from avatarkit.viewer.controls import apply_controls, expression_count, joint_controls
 from avatarkit.viewer.server import AvatarViewer, ViewerSettings, viewer_camera
@@ -144,7 +145,7 @@ def test_smpl_bodies_get_their_main_joints():
 def test_a_ply_export_opens_in_the_viewer(viewer_run, tmp_path):
     """A posed PLY export, viewed static, renders like the avatar in that pose."""
     from avatarkit.export.ply import read_ply, write_ply
-    from avatarkit.export.source import dataset_pose
+    from avatarkit.avatar.poses import dataset_pose
     from avatarkit.rasterizers import RASTERIZERS
 
     source = open_source(str(viewer_run))

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from avatarkit.body_models.base import BodyModel
 from avatarkit.data.images import write_mask, write_rgba
 from avatarkit.data.nersemble import opencv_w2c_to_opengl_c2w
 from avatarkit.data.synth import appearance, motion
@@ -64,7 +65,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals
 
 
-def pose_sequence(model: torch.nn.Module, kind: str, n_frames: int, seed: int) -> Posed:
+def pose_sequence(model: BodyModel, kind: str, n_frames: int, seed: int) -> Posed:
     """Runs the body model over the subject's motion.
 
     Args:

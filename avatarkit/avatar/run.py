@@ -1,0 +1,51 @@
+"""A run folder: found by path or as the newest run, and its trained avatar rebuilt from the
+config and newest checkpoint it holds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from avatarkit.avatar import checkpoint, run_config
+from avatarkit.avatar.avatar import Avatar, build_components, training_shape
+from avatarkit.data.base import DatasetFormat
+from avatarkit.errors import AvatarkitError
+from avatarkit.gaussians import GaussianSet
+from avatarkit.rasterizers import RASTERIZERS, Rasterizer
+
+
+@dataclass
+class LoadedRun:
+    cfg: dict[str, Any]
+    data: DatasetFormat
+    avatar: Avatar
+    rasterizer: Rasterizer
+    step: int
+    checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
+
+
+def find_run(run: str, outputs: str = "outputs") -> Path:
+    """A run folder by path, or ``last``: the newest run under ``outputs``."""
+    if run == "last":
+        found = [p for p in Path(outputs).glob("**/config.yaml") if ".hydra" not in p.parts]  # Hydra's own copy
+        runs = sorted(found, key=lambda p: p.stat().st_mtime)
+        if not runs:
+            raise AvatarkitError(f"run=last: no run under {Path(outputs).resolve()} (no config.yaml found)")
+        return runs[-1].parent
+    path = Path(run)
+    if not (path / "config.yaml").is_file():
+        raise AvatarkitError(f"{path}: not a run folder (expected {path / 'config.yaml'})")
+    return path
+
+
+def load_run(run_dir: Path) -> LoadedRun:
+    """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
+    cfg = run_config.read(run_dir)
+    data, body, deformer = build_components(cfg)
+    state = checkpoint.load(checkpoint.latest(run_dir))
+    gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
+    deformer.prepare(training_shape(data, body))
+    deformer.load_state_dict(state["deformer"])
+    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
+    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"], state["loaded_from"])
