@@ -27,6 +27,7 @@ import torch  # noqa: E402
 
 from rasterizer_scenes import avatar_scene  # noqa: E402
 
+from avatarkit.rasterizers import RasterInputs, RasterSettings  # noqa: E402
 from avatarkit.rasterizers import cpu_backend as cb  # noqa: E402
 from avatarkit.rasterizers import cpu_kernels as K  # noqa: E402
 from avatarkit.rasterizers.cpu_backend import CpuRasterizer  # noqa: E402
@@ -54,19 +55,19 @@ def profile(n: int, res: int, threads: int, repeats: int) -> dict[str, float]:
     raster = CpuRasterizer(CpuRasterizer.Config(threads=threads))
     leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in GRAD_KEYS}
     args = dict(scene, **leaves)
-    colors, alphas, meta = raster(**args)
+    colors, alphas, meta = raster(RasterInputs(**args), RasterSettings()).as_gsplat()
     w_c, w_a = torch.rand(colors.shape), torch.rand(alphas.shape)
 
     def whole():
-        c, a, _ = raster(**args)
+        c, a, _ = raster(RasterInputs(**args), RasterSettings()).as_gsplat()
         ((c * w_c).sum() + (a * w_a).sum()).backward()
 
     def forward_only():
         with torch.no_grad():
-            raster(**scene)
+            raster(RasterInputs(**scene), RasterSettings())
 
     # Capture one call's autograd state to run the stages alone.
-    c, a, meta = raster(**args)
+    c, a, meta = raster(RasterInputs(**args), RasterSettings()).as_gsplat()
     pixel_node = c.grad_fn
     while type(pixel_node).__name__ != "PixelStageBackward":
         pixel_node = pixel_node.next_functions[0][0]

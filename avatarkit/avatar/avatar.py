@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields, replace
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
@@ -12,20 +12,41 @@ from torch import Tensor, nn
 from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput, resolve_body_config
 from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
+from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
+from avatarkit.rasterizers.base import RasterInputs, RasterSettings, Rasterizer, RenderMeta
 from avatarkit.rasterizers.sh import sh_to_rgb
 
 
 @dataclass
 class Render:
-    rgb: Tensor  # [H, W, 3]
-    alpha: Tensor  # [H, W, 1]
-    meta: dict[str, Any]
+    """One rendered view.
+
+    Attributes:
+        rgb: colour on the background. [H, W, 3]
+        alpha: accumulated opacity. [H, W, 1]
+        depth: expected or accumulated depth in the depth render modes, else None. [H, W, 1]
+        meta: the projection (screen means, radii ...) the densifiers read.
+    """
+
+    rgb: Tensor
+    alpha: Tensor
+    depth: Optional[Tensor]
+    meta: RenderMeta
 
 
 def body_args(params: dict[str, np.ndarray], dtype: torch.dtype) -> dict[str, Tensor]:
     """Unbatched per-timestep body parameters to batch-1 tensors."""
     return {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(1, -1) for k, v in params.items()}
+
+
+def raster_settings(render: Mapping[str, Any]) -> RasterSettings:
+    """A run's ``render`` config as the rasterizer's settings."""
+    known = [f.name for f in fields(RasterSettings)]
+    unknown = sorted(set(render) - set(known))
+    if unknown:
+        raise AvatarkitError(f"render: unknown key(s) {unknown}; expected some of {known}")
+    return RasterSettings(**render)
 
 
 class Avatar(nn.Module):
@@ -36,12 +57,16 @@ class Avatar(nn.Module):
         deformer: attaches and poses the Gaussians.
         gaussians: the trainable Gaussian set.
         sh_degree: the largest SH degree the set stores.
+        rasterizer: the backend that renders it.
+        settings: how it renders (the run's ``render`` config).
     """
 
-    def __init__(self, body: BodyModel, deformer: Deformer, gaussians: GaussianSet, sh_degree: int):
+    def __init__(self, body: BodyModel, deformer: Deformer, gaussians: GaussianSet, sh_degree: int,
+                 rasterizer: Rasterizer, settings: RasterSettings):  # fmt: skip
         super().__init__()
         self.body, self.deformer, self.gaussians = body, deformer, gaussians
         self.sh_degree = sh_degree
+        self.rasterizer, self.settings = rasterizer, settings
 
     def pose(self, params: dict[str, Tensor]) -> Gaussians:
         """World-space Gaussians for batch-1 body parameters."""
@@ -51,24 +76,27 @@ class Avatar(nn.Module):
         """World-space Gaussians for a body model output (batch 1)."""
         return self.deformer(self.gaussians, body_out)
 
-    def render(
-        self,
-        rasterizer,
-        gs: Gaussians,
-        frame: Frame,
-        background: Tensor,
-        sh_degree: int,
-        render_cfg: dict[str, Any],
-        image_scale: float = 1.0,
-    ) -> Render:
-        """Renders ``gs`` through the camera of ``frame``."""
+    def render(self, gs: Gaussians, frame: Frame, background: Tensor, image_scale: float = 1.0,
+               sh_degree: Optional[int] = None, render_mode: Optional[str] = None) -> Render:  # fmt: skip
+        """Renders ``gs`` through the camera of ``frame``.
+
+        Args:
+            gs: world-space Gaussians.
+            frame: the camera.
+            background: RGB behind the avatar. [3]
+            image_scale: the image size as a fraction of the frame's.
+            sh_degree: the SH degree to evaluate (training raises it step by step); None: all.
+            render_mode: instead of the settings' (e.g. "RGB+ED" for colour and depth).
+        """
+        sh_degree = self.sh_degree if sh_degree is None else sh_degree
+        settings = self.settings if render_mode is None else replace(self.settings, render_mode=render_mode)
         K, w2c, W, H = scaled_camera(frame, image_scale)
         colors = gs.colors
         if gs.sh_frames is not None:  # SH in per-Gaussian frames: colour computed here
             centre = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3]).to(gs.means)  # [3]
             local = torch.einsum("nij,ni->nj", gs.sh_frames, gs.means - centre)  # frameᵀ·d [N, 3]
             colors = sh_to_rgb(sh_degree, local, gs.sh)  # [N, 3]
-        colors, alphas, meta = rasterizer(
+        inputs = RasterInputs(
             means=gs.means,
             quats=gs.quats,
             scales=gs.scales,
@@ -81,9 +109,9 @@ class Avatar(nn.Module):
             height=H,
             sh_degree=sh_degree if colors is None else None,
             backgrounds=background[None].to(gs.means),
-            **render_cfg,
         )
-        return Render(colors[0], alphas[0], meta)
+        out = self.rasterizer(inputs, settings)
+        return Render(out.colors[0], out.alphas[0], None if out.depths is None else out.depths[0], out.meta)
 
 
 def scaled_camera(frame: Frame, scale: float) -> tuple[np.ndarray, np.ndarray, int, int]:

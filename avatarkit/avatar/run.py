@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import Any
 
 from avatarkit.avatar import checkpoint, run_config
-from avatarkit.avatar.avatar import Avatar, build_components, training_shape
+from avatarkit.avatar.avatar import Avatar, build_components, raster_settings, training_shape
 from avatarkit.data.base import DatasetFormat
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
-from avatarkit.rasterizers import RASTERIZERS, Rasterizer
+from avatarkit.rasterizers import RASTERIZERS
 
 
 @dataclass
@@ -20,7 +20,6 @@ class LoadedRun:
     cfg: dict[str, Any]
     data: DatasetFormat
     avatar: Avatar
-    rasterizer: Rasterizer
     step: int
     checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
 
@@ -47,5 +46,6 @@ def load_run(run_dir: Path) -> LoadedRun:
     gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     deformer.prepare(training_shape(data, body))
     deformer.load_state_dict(state["deformer"])
-    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
-    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"], state["loaded_from"])
+    avatar = Avatar(body, deformer, gaussians, state["sh_degree"], RASTERIZERS.build(cfg["rasterizer"]),
+                    raster_settings(cfg["render"]))  # fmt: skip
+    return LoadedRun(cfg, data, avatar, state["step"], state["loaded_from"])

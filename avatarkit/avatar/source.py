@@ -19,7 +19,7 @@ from torch import Tensor
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS
 from avatarkit.avatar import avatar_file
-from avatarkit.avatar.avatar import Avatar, subject_shape
+from avatarkit.avatar.avatar import Avatar, raster_settings, subject_shape
 from avatarkit.avatar.run import find_run, load_run
 from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput
 from avatarkit.errors import AvatarkitError
@@ -42,8 +42,7 @@ class AvatarSource:
 
     Attributes:
         cfg: the run config (plain dicts).
-        avatar: body model, deformer and Gaussians.
-        rasterizer: the backend that renders it.
+        avatar: body model, deformer and Gaussians, and how they render.
         step: the training step of the weights.
         background: RGB in 0..1 the avatar was trained on.
         cameras: every split's cameras (frames; for an avatar file without images).
@@ -53,7 +52,6 @@ class AvatarSource:
 
     cfg: dict[str, Any]
     avatar: Avatar
-    rasterizer: Any
     step: int
     background: tuple[float, float, float]
     cameras: dict[str, list[Frame]]
@@ -64,10 +62,6 @@ class AvatarSource:
     @property
     def sh_degree(self) -> int:
         return self.avatar.sh_degree
-
-    @property
-    def render_cfg(self) -> dict[str, Any]:
-        return dict(self.cfg.get("render", {}))
 
     def out_dir(self, kind: str) -> Path:
         """Where outputs of ``kind`` go by default: ``<run>/<kind>/``, or beside the avatar file."""
@@ -126,10 +120,10 @@ def open_source(
         loaded = load_run(run_dir)
         data = loaded.data
         params = {t: data.body_params(t) for t in sorted({f.timestep for s in SPLITS for f in data.frames(s)})}
-        source = AvatarSource(loaded.cfg, loaded.avatar, loaded.rasterizer, loaded.step, tuple(data.background),
+        source = AvatarSource(loaded.cfg, loaded.avatar, loaded.step, tuple(data.background),
                               {s: data.frames(s) for s in SPLITS}, params, run_dir, data)  # fmt: skip
     if rasterizer:
-        source.rasterizer = RASTERIZERS.build({"name": rasterizer})
+        source.avatar.rasterizer = RASTERIZERS.build({"name": rasterizer})
     source.avatar.eval()
     return source
 
@@ -198,12 +192,12 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
     except Exception as exc:  # shape or key mismatches in the stored state
         detail = " ".join(str(exc).split())  # torch's report spans lines
         raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {detail}") from exc
-    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
+    avatar = Avatar(body, deformer, gaussians, state["sh_degree"], RASTERIZERS.build(cfg["rasterizer"]),
+                    raster_settings(cfg.get("render", {})))  # fmt: skip
     timesteps = [int(t) for t in state["timesteps"]]
     params = {t: {k: v[i].numpy() for k, v in state["body_params"].items()} for i, t in enumerate(timesteps)}
     cameras = {s: unpack_cameras(state["cameras"].get(s), s) for s in SPLITS}
-    return AvatarSource(cfg, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"],
-                        tuple(state["background"]), cameras, params, path)  # fmt: skip
+    return AvatarSource(cfg, avatar, state["step"], tuple(state["background"]), cameras, params, path)
 
 
 def unpack_cameras(cams: dict[str, Tensor] | None, split: str) -> list[Frame]:

@@ -89,16 +89,26 @@ class _ImageCache:
         return self._bytes
 
 
+def check_background(values) -> tuple[float, float, float]:
+    bg = tuple(float(c) for c in values)
+    if len(bg) != 3 or not all(0.0 <= c <= 1.0 for c in bg):
+        raise AvatarkitError(f"data.background: {list(values)} must be 3 values in 0..1")
+    return bg  # type: ignore[return-value]
+
+
 class DatasetFormat(ABC):
     """A subject's frames, cameras and body parameters, built from its ``Config``.
 
-    Subclasses set ``self.cfg`` through ``super().__init__(cfg, cache_mb)`` and
-    implement the listing methods; loading, caching and validation live here.
+    Subclasses call ``super().__init__(cfg)`` (which checks ``cfg.background`` and sizes
+    the image cache by ``cfg.cache_mb``), fill ``self._frames`` by split and implement the
+    remaining listing methods; loading, caching and validation live here.
     """
 
-    def __init__(self, cfg: Any, cache_mb: float = 512.0):
+    def __init__(self, cfg: Any):
         self.cfg = cfg
-        self._cache = _ImageCache(int(cache_mb * 2**20))
+        self._cache = _ImageCache(int(cfg.cache_mb * 2**20))
+        self._background = check_background(cfg.background)
+        self._frames: dict[str, list[Frame]] = {}
 
     @property
     @abstractmethod
@@ -111,13 +121,15 @@ class DatasetFormat(ABC):
         """The body-model file the subject was made with or ships, if any."""
 
     @property
-    @abstractmethod
     def background(self) -> tuple[float, float, float]:
         """RGB in 0..1 that RGBA images are composited onto."""
+        return self._background
 
-    @abstractmethod
     def frames(self, split: str) -> list[Frame]:
         """Frames of ``split``: "train", "val" (held-out cameras) or "test" (held-out timesteps)."""
+        if split not in self._frames:
+            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLITS)}")
+        return list(self._frames[split])
 
     @abstractmethod
     def body_params(self, timestep: int) -> dict[str, np.ndarray]:

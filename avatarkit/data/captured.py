@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from avatarkit.data.base import SPLITS, DatasetFormat, Frame
+from avatarkit.data.base import DatasetFormat, Frame
 from avatarkit.data.images import image_size, read_mask, read_rgb
 from avatarkit.safe_io.npyfiles import load_npy
 from avatarkit.errors import AvatarkitError
@@ -100,23 +100,12 @@ class CapturedFormat(DatasetFormat):
     composite = True
 
     def __init__(self, cfg: Any):
-        super().__init__(cfg, cfg.cache_mb)
+        super().__init__(cfg)
         self.root = Path(cfg.root).expanduser()
-        self._background = check_background(cfg.background)
-        self._frames: dict[str, list[Frame]] = {}
 
     @property
     def body_kind(self) -> str:
         return "smpl"
-
-    @property
-    def background(self) -> tuple[float, float, float]:
-        return self._background
-
-    def frames(self, split: str) -> list[Frame]:
-        if split not in self._frames:
-            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLITS)}")
-        return list(self._frames[split])
 
     def lens(self, frame: Frame) -> Lens | None:
         """The frame's distortion, None when its image needs no undistortion."""
@@ -169,9 +158,4 @@ def readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def check_background(values) -> tuple[float, float, float]:
-    bg = tuple(float(c) for c in values)
-    if len(bg) != 3 or not all(0.0 <= c <= 1.0 for c in bg):
-        raise AvatarkitError(f"data.background: {list(values)} must be 3 values in 0..1")
-    return bg  # type: ignore[return-value]
 

@@ -216,15 +216,10 @@ class NersembleFormat(DatasetFormat):
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
-        super().__init__(cfg, cfg.cache_mb)
+        super().__init__(cfg)
         self.root = Path(cfg.root).expanduser()
         if not (self.root / "transforms_train.json").is_file():
             raise AvatarkitError(f"{self.root / 'transforms_train.json'}: missing; 'data.root' must name a nersemble-layout folder")
-        bg = tuple(float(c) for c in cfg.background)
-        if len(bg) != 3:
-            raise AvatarkitError(f"data.background: {list(cfg.background)} must be 3 values in 0..1")
-        self._background = bg
-        self._frames: dict[str, list[Frame]] = {}
         self._param_files: dict[int, Path] = {}
         self._kind: str | None = None
         for split in SPLITS:
@@ -239,15 +234,6 @@ class NersembleFormat(DatasetFormat):
     @property
     def body_model_path(self) -> Path | None:
         return find_body_model(self.root, self.body_kind)
-
-    @property
-    def background(self) -> tuple[float, float, float]:
-        return self._background
-
-    def frames(self, split: str) -> list[Frame]:
-        if split not in self._frames:
-            raise AvatarkitError(f"unknown split '{split}'; expected one of {list(SPLITS)}")
-        return list(self._frames[split])
 
     def body_params(self, timestep: int) -> dict[str, np.ndarray]:
         if timestep not in self._params:

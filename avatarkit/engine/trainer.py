@@ -26,7 +26,7 @@ from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
-from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, resize_image, training_shape
+from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, resize_image, training_shape
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
@@ -128,8 +128,6 @@ class Trainer:
         cache_mb = float(cfg["data"].get("cache_mb", 0))
         memory.require(cache_mb * 2**20, f"an image cache of {cache_mb:g} MB", "data.cache_mb")
         self.densifier = DENSIFIERS.build(cfg["densifier"])
-        self.rasterizer = RASTERIZERS.build(cfg["rasterizer"])
-        self.render_cfg = dict(cfg["render"])
         self.background = torch.tensor(self.data.background, dtype=torch.float32)
 
         shape = training_shape(self.data, body)
@@ -138,7 +136,8 @@ class Trainer:
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
-        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree)
+        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree,
+                             RASTERIZERS.build(cfg["rasterizer"]), raster_settings(cfg["render"]))  # fmt: skip
         self.densifier.check(self.avatar.gaussians)
         self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
@@ -239,12 +238,11 @@ class Trainer:
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
         body_out, gs = self._posed(frame.timestep)
-        out = self.avatar.render(self.rasterizer, gs, frame, background, sh_degree, self.render_cfg,
-                                 self.settings.image_scale)  # fmt: skip
-        out.meta["means2d"].retain_grad()
+        out = self.avatar.render(gs, frame, background, self.settings.image_scale, sh_degree)
+        out.meta.means2d.retain_grad()
         terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
         g = self.avatar.gaussians
-        visible = (out.meta["radii"] > 0).all(-1).any(0)  # [N]
+        visible = (out.meta.radii > 0).all(-1).any(0)  # [N]
         terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
         terms |= self.avatar.deformer.regularisers(g, body_out, visible)
         terms |= self.densifier.regularisers(g)
@@ -257,7 +255,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
         self.densifier.step_post_backward(
-            StepContext(step=self.step, gaussians=g, means2d=out.meta["means2d"], radii=out.meta["radii"],
+            StepContext(step=self.step, gaussians=g, means2d=out.meta.means2d, radii=out.meta.radii,
                         world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
                         width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
                         schedule=self.schedule.densify, deformer=self.avatar.deformer,
@@ -339,8 +337,7 @@ class Trainer:
         frame = self.frames[0]
         with torch.no_grad():
             _, gs = self._posed(frame.timestep)
-            out = self.avatar.render(self.rasterizer, gs, frame, self.background, self.settings.sh_degree,
-                                     self.render_cfg, self.settings.image_scale)  # fmt: skip
+            out = self.avatar.render(gs, frame, self.background, self.settings.image_scale)
         gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
         if self.settings.image_scale != 1.0:
             gt = resize_image(gt, self.settings.image_scale)

@@ -130,7 +130,6 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
     """
     background = protocol_background(run, protocol)
     bg_t = torch.tensor(background, dtype=torch.float32)
-    render_cfg = dict(run.cfg["render"])
     label = split + (TTO_SUFFIX if tto else "")
     per_image: list[dict[str, Any]] = []
     seconds = 0.0
@@ -149,8 +148,7 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
         with torch.no_grad():
             t0 = time.perf_counter()
             body_out = run.avatar.body(**params)
-            out = run.avatar.render(run.rasterizer, run.avatar.deform(body_out), frame, bg_t, run.avatar.sh_degree,
-                                    render_cfg, image_scale)  # fmt: skip
+            out = run.avatar.render(run.avatar.deform(body_out), frame, bg_t, image_scale)
             seconds += time.perf_counter() - t0
         if memory is not None:
             memory.sample()
@@ -288,8 +286,7 @@ def _warm_up(run: LoadedRun, splits: list[str]) -> None:
         with torch.no_grad():
             params = body_args(run.data.body_params(frames[0].timestep), torch.float32)
             bg = torch.tensor(run.data.background, dtype=torch.float32)
-            run.avatar.render(run.rasterizer, run.avatar.pose(params), frames[0], bg, run.avatar.sh_degree,
-                              dict(run.cfg["render"]))  # fmt: skip
+            run.avatar.render(run.avatar.pose(params), frames[0], bg)
 
 
 def _train_stats(run_dir: Path) -> dict[str, float | None]:

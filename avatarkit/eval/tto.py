@@ -41,13 +41,12 @@ def refine_pose(run: LoadedRun, frame: Frame, params: dict[str, Tensor], gt: Ten
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=settings.decay_every, gamma=settings.decay_factor)
     # The L1 and D-SSIM weights only: the mask-weighted and cropped variants need the frame's mask.
     loss_cfg = LossConfig(**{k: v for k, v in dict(run.cfg.get("loss", {})).items() if k in ("l1", "ssim")})
-    render_cfg = dict(run.cfg["render"])
     run.avatar.requires_grad_(False)
     losses: list[float] = []
     for _ in range(settings.steps):
         opt.zero_grad(set_to_none=True)
         gs = run.avatar.pose({**params, **free})
-        out = run.avatar.render(run.rasterizer, gs, frame, background, run.avatar.sh_degree, render_cfg, image_scale)
+        out = run.avatar.render(gs, frame, background, image_scale)
         terms = photometric(loss_cfg, out.rgb, gt)
         loss = sum(terms.values()) if terms else (out.rgb - gt).abs().mean()
         loss.backward()

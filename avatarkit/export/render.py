@@ -41,12 +41,11 @@ class View:
 def render_view(source: AvatarSource, gs: Gaussians, frame: Frame, scale: float = 1.0) -> View:
     """Renders ``gs`` through ``frame``'s camera with colour, alpha and expected depth."""
     background = torch.tensor(source.background, dtype=torch.float32)
-    cfg = source.render_cfg | {"render_mode": "RGB+ED"}
     with torch.no_grad():
-        out = source.avatar.render(source.rasterizer, gs, frame, background, source.sh_degree, cfg, scale)
+        out = source.avatar.render(gs, frame, background, scale, render_mode="RGB+ED")
     K, w2c, _, _ = scaled_camera(frame, scale)
-    image = out.rgb.float().cpu().numpy()  # [H, W, 4]: colour then depth
-    return View(image[..., :3], out.alpha[..., 0].float().cpu().numpy(), image[..., 3], K, w2c)
+    as_array = lambda t: t.float().cpu().numpy()  # noqa: E731
+    return View(as_array(out.rgb), as_array(out.alpha[..., 0]), as_array(out.depth[..., 0]), K, w2c)
 
 
 def straight_rgba(view: View, background: tuple[float, float, float]) -> np.ndarray:

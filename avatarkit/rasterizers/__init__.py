@@ -5,6 +5,6 @@ CUDA) and ``gsplat`` (CUDA, optional extra ``avatarkit[cuda]``).
 """
 
 from avatarkit.rasterizers import cpu_backend, gsplat_backend, torch_backend  # noqa: F401  (they register)
-from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, default_backend, rasterize
+from avatarkit.rasterizers.base import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderMeta, RenderOutput, default_backend, rasterize
 
-__all__ = ["RASTERIZERS", "Rasterizer", "default_backend", "rasterize"]
+__all__ = ["RASTERIZERS", "RasterInputs", "Rasterizer", "RasterSettings", "RenderMeta", "RenderOutput", "default_backend", "rasterize"]

@@ -22,7 +22,7 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.rasterizers import cpu_kernels as K
 from avatarkit.rasterizers import cpu_projection as P
 from avatarkit.rasterizers import kernel_cache
-from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, build_meta, check_inputs
+from avatarkit.rasterizers.base import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderOutput, build_meta
 from avatarkit.rasterizers.binning import TileBins, tile_grid, tile_ranges
 from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 from avatarkit.rasterizers.projection import Projection, campos_from_viewmats
@@ -79,30 +79,13 @@ class CpuRasterizer(Rasterizer):
         #: Worker threads; 0 uses every core the process may run on.
         threads: int = 0
 
-    def __call__(
-        self,
-        means: Tensor,
-        quats: Optional[Tensor],
-        scales: Optional[Tensor],
-        opacities: Tensor,
-        colors: Tensor,
-        viewmats: Tensor,
-        Ks: Tensor,
-        width: int,
-        height: int,
-        near_plane: float = 0.01,
-        far_plane: float = 1e10,
-        eps2d: float = 0.3,
-        sh_degree: Optional[int] = None,
-        backgrounds: Optional[Tensor] = None,
-        render_mode: str = "RGB",
-        rasterize_mode: str = "classic",
-        covars: Optional[Tensor] = None,
-        tile_size: int = 16,
-    ) -> tuple[Tensor, Tensor, dict[str, Any]]:
-        """Renders C images; see :func:`avatarkit.rasterizers.rasterize` for the arguments."""
+    def render(self, inputs: RasterInputs, settings: RasterSettings) -> RenderOutput:
         kernel_cache.announce()
-        check_inputs(means, quats, scales, opacities, viewmats, Ks, render_mode, rasterize_mode, covars)
+        means, quats, scales, opacities, colors = inputs.means, inputs.quats, inputs.scales, inputs.opacities, inputs.colors
+        viewmats, Ks, width, height, covars = inputs.viewmats, inputs.Ks, inputs.width, inputs.height, inputs.covars
+        sh_degree, backgrounds = inputs.sh_degree, inputs.backgrounds
+        near_plane, far_plane, eps2d = settings.near_plane, settings.far_plane, settings.eps2d
+        render_mode, rasterize_mode, tile_size = settings.render_mode, settings.rasterize_mode, settings.tile_size
         if not 1 <= tile_size <= K.MAX_TILE:
             raise AvatarkitError(f"rasterizer 'cpu' takes tile_size 1..{K.MAX_TILE}, got {tile_size}")
         C, N = viewmats.shape[0], means.shape[0]
@@ -129,7 +112,8 @@ class CpuRasterizer(Rasterizer):
         proj = Projection(means2d, conics, depths, radii, opac, comps if setup.antialiased else None)
         if means.device.type != "cpu":
             bins = TileBins(*(t.to(means.device) for t in astuple_shallow(bins)))
-        return render.to(means.dtype), alphas.to(means.dtype), build_meta(proj, bins, width, height, tile_size)
+        meta = build_meta(proj, bins, width, height, tile_size)
+        return RenderOutput.split(render.to(means.dtype), alphas.to(means.dtype), meta, render_mode)
 
 
 def astuple_shallow(bins: TileBins) -> tuple[Tensor, ...]:

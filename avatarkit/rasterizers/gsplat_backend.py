@@ -14,10 +14,9 @@ from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
 import torch
-from torch import Tensor
 
 from avatarkit.errors import AvatarkitError
-from avatarkit.rasterizers.base import RASTERIZERS, Rasterizer, check_inputs
+from avatarkit.rasterizers.base import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderMeta, RenderOutput
 
 
 def load_gsplat() -> Callable[..., Any]:
@@ -48,37 +47,16 @@ class GsplatRasterizer(Rasterizer):
         super().__init__(config)
         self._rasterization = load_gsplat()
 
-    def __call__(
-        self,
-        means: Tensor,
-        quats: Optional[Tensor],
-        scales: Optional[Tensor],
-        opacities: Tensor,
-        colors: Tensor,
-        viewmats: Tensor,
-        Ks: Tensor,
-        width: int,
-        height: int,
-        near_plane: float = 0.01,
-        far_plane: float = 1e10,
-        eps2d: float = 0.3,
-        sh_degree: Optional[int] = None,
-        backgrounds: Optional[Tensor] = None,
-        render_mode: str = "RGB",
-        rasterize_mode: str = "classic",
-        covars: Optional[Tensor] = None,
-        tile_size: int = 16,
-    ) -> tuple[Tensor, Tensor, dict[str, Any]]:
-        """Renders C images; see :func:`avatarkit.rasterizers.rasterize` for the arguments."""
-        check_inputs(means, quats, scales, opacities, viewmats, Ks, render_mode, rasterize_mode, covars)
-        if not means.is_cuda:
+    def render(self, inputs: RasterInputs, settings: RasterSettings) -> RenderOutput:
+        if not inputs.means.is_cuda:
             raise AvatarkitError("rasterizer 'gsplat' takes CUDA tensors; move the inputs with .cuda() or use 'cpu'")
-        if covars is not None:
-            quats = scales = None  # gsplat reads covars only when these are absent
-        return self._rasterization(
-            means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
-            viewmats=viewmats, Ks=Ks, width=width, height=height, near_plane=near_plane,
-            far_plane=far_plane, eps2d=eps2d, sh_degree=sh_degree, backgrounds=backgrounds,
-            render_mode=render_mode, rasterize_mode=rasterize_mode, covars=covars,
-            tile_size=tile_size, packed=self.config.packed,
+        x, s = inputs, settings
+        quats, scales = (None, None) if x.covars is not None else (x.quats, x.scales)  # gsplat reads covars only then
+        render, alphas, meta = self._rasterization(
+            means=x.means, quats=quats, scales=scales, opacities=x.opacities, colors=x.colors,
+            viewmats=x.viewmats, Ks=x.Ks, width=x.width, height=x.height, near_plane=s.near_plane,
+            far_plane=s.far_plane, eps2d=s.eps2d, sh_degree=x.sh_degree, backgrounds=x.backgrounds,
+            render_mode=s.render_mode, rasterize_mode=s.rasterize_mode, covars=x.covars,
+            tile_size=s.tile_size, packed=self.config.packed,
         )  # fmt: skip
+        return RenderOutput.split(render, alphas, RenderMeta.from_gsplat(meta), s.render_mode)

@@ -25,7 +25,12 @@ from avatarkit.avatar.avatar import scaled_camera
 from avatarkit.export.render import world_up
 from avatarkit.avatar.source import AvatarSource, Pose
 from avatarkit.gaussians import Gaussians
+from avatarkit.rasterizers import RasterInputs, RasterSettings
 from avatarkit.viewer.controls import apply_controls, expression_count, joint_controls
+
+
+#: A static splat file has no run config: it renders with these.
+STATIC_SETTINGS = RasterSettings(near_plane=0.01, far_plane=1e4)
 
 
 @dataclass(frozen=True)
@@ -239,17 +244,17 @@ class AvatarViewer:
         with torch.no_grad():
             if self.source is not None:
                 background = torch.tensor(self.source.background, dtype=torch.float32)
-                rgb = self.source.avatar.render(self.source.rasterizer, gs, frame, background, self.source.sh_degree,
-                                                self.source.render_cfg).rgb  # fmt: skip
+                rgb = self.source.avatar.render(gs, frame, background).rgb
             else:  # a static file: world-space SH, on white
                 assert self.static is not None and self.static_rasterizer is not None
                 K, w2c, W, H = scaled_camera(frame, 1.0)
-                colors, _, _ = self.static_rasterizer(
+                inputs = RasterInputs(
                     means=gs.means, quats=gs.quats, scales=gs.scales, opacities=gs.opacities, colors=gs.sh,
                     viewmats=torch.as_tensor(w2c)[None], Ks=torch.as_tensor(K)[None], width=W, height=H,
-                    sh_degree=self.static[1], backgrounds=torch.ones(1, 3), near_plane=0.01, far_plane=1e4,
+                    sh_degree=self.static[1], backgrounds=torch.ones(1, 3),
                 )  # fmt: skip
-                rgb = colors[0]
+                out = self.static_rasterizer(inputs, STATIC_SETTINGS)
+                rgb = out.colors[0]
         return np.round(rgb.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
 
     def _play_loop(self) -> None:

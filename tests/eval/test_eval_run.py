@@ -107,8 +107,7 @@ def test_refinement_recovers_a_translation_offset(run_dir):
     params = body_args(run.data.body_params(frame.timestep), torch.float32)
     bg = torch.ones(3)
     with torch.no_grad():
-        target = run.avatar.render(run.rasterizer, run.avatar.pose(params), frame, bg, run.avatar.sh_degree,
-                                   dict(run.cfg["render"])).rgb  # fmt: skip
+        target = run.avatar.render(run.avatar.pose(params), frame, bg).rgb
     start = {**params, "transl": params["transl"] + torch.tensor([[0.03, -0.02, 0.0]])}
     settings = TTOSettings(enabled=True, steps=8, lr=4e-3, optimizer="adam", decay_every=100, params=("transl",))
     refined, curve = refine_pose(run, frame, start, target, bg, settings)

@@ -36,10 +36,9 @@ def rasterizer_depth(source, pose, frame):
     """Expected depth straight from the rasterizer (render_mode RGB+ED), alpha too."""
     _, gs = source.posed(pose)
     bg = torch.tensor(source.background, dtype=torch.float32)
-    cfg = source.render_cfg | {"render_mode": "RGB+ED"}
     with torch.no_grad():
-        out = source.avatar.render(source.rasterizer, gs, frame, bg, source.sh_degree, cfg)
-    return out.rgb[..., 3].numpy(), out.alpha[..., 0].numpy()
+        out = source.avatar.render(gs, frame, bg, render_mode="RGB+ED")
+    return out.depth[..., 0].numpy(), out.alpha[..., 0].numpy()
 
 
 def read_exr(path):

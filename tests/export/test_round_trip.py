@@ -71,8 +71,7 @@ def avatar_renders(source, pose, frames):
     _, gs = source.posed(pose)
     bg = torch.tensor(source.background, dtype=torch.float32)
     with torch.no_grad():
-        return [source.avatar.render(source.rasterizer, gs, f, bg, source.sh_degree, source.render_cfg).rgb.numpy()
-                for f in frames]  # fmt: skip
+        return [source.avatar.render(gs, f, bg).rgb.numpy() for f in frames]
 
 
 def test_exported_ply_and_splat_render_like_the_avatar(tiny_run, tmp_path):

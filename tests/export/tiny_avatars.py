@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from avatarkit.engine.trainer import Trainer
-from avatarkit.rasterizers import RASTERIZERS
+from avatarkit.rasterizers import RASTERIZERS, RasterInputs, RasterSettings
 from builders import FAST, compose_run
 
 #: Both sides of every comparison render with the same backend (the CPU default), so a
@@ -31,9 +31,10 @@ def render_plain(means, quats, scales, opacities, colors, sh_degree, frame, back
     """Renders world-space Gaussians given as plain arrays through a dataset frame's camera. [H, W, 3]"""
     rasterizer = RASTERIZERS.build({"name": BACKEND})
     t = lambda a: torch.as_tensor(np.array(a), dtype=torch.float32)  # noqa: E731
-    rgb, _, _ = rasterizer(
+    inputs = RasterInputs(
         means=t(means), quats=t(quats), scales=t(scales), opacities=t(opacities), colors=t(colors),
         viewmats=t(frame.w2c)[None], Ks=t(frame.K)[None], width=frame.width, height=frame.height,
-        sh_degree=sh_degree, backgrounds=t(background)[None], near_plane=0.01, far_plane=100.0,
+        sh_degree=sh_degree, backgrounds=t(background)[None],
     )  # fmt: skip
-    return rgb[0].numpy()
+    out = rasterizer(inputs, RasterSettings(near_plane=0.01, far_plane=100.0))
+    return out.colors[0].numpy()

@@ -7,6 +7,7 @@ import threading
 import pytest
 import torch
 
+from avatarkit.rasterizers import RasterInputs, RasterSettings
 from avatarkit.rasterizers import cpu_backend as cb
 from avatarkit.rasterizers.cpu_backend import CpuRasterizer, Project, Setup
 from avatarkit.rasterizers.projection import campos_from_viewmats, project_gaussians
@@ -150,7 +151,7 @@ def test_gradcheck_projection_kernel_exhaustively(variant):
 def render_with(threads, scene):
     raster = CpuRasterizer(CpuRasterizer.Config(threads=threads))
     leaves = {k: scene[k].detach().clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities")}
-    colors, alphas, meta = raster(**dict(scene, **leaves), render_mode="RGB+D")
+    colors, alphas, meta = raster(RasterInputs(**dict(scene, **leaves)), RasterSettings(render_mode="RGB+D")).as_gsplat()
     (colors.square().sum() + alphas.sum()).backward()
     return colors.detach(), {k: v.grad for k, v in leaves.items()}
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from avatarkit.errors import AvatarkitError
-from avatarkit.rasterizers import RASTERIZERS, Rasterizer, default_backend, rasterize
+from avatarkit.rasterizers import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderMeta, RenderOutput, default_backend, rasterize
 from avatarkit.rasterizers.gsplat_backend import load_gsplat
 
 from .scenes import random_scene
@@ -39,12 +39,14 @@ def test_contract(name):
     backend = RASTERIZERS.build({"name": name})
     device = "cuda" if name == "gsplat" else "cpu"
     scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in random_scene(seed=0).items()}
-    colors, alphas, meta = backend(**scene, backgrounds=torch.ones(2, 3, device=device), render_mode="RGB+D")
-    assert colors.shape == (2, 30, 40, 4) and alphas.shape == (2, 30, 40, 1)
-    for key in ("means2d", "radii", "depths", "conics", "opacities", "width", "height", "n_cameras", "tile_size",
-                "tile_width", "tile_height", "isect_offsets", "flatten_ids"):  # fmt: skip
-        assert key in meta, key
-    assert meta["radii"].shape == (2, 40, 2) and meta["radii"].dtype == torch.int32
+    inputs = RasterInputs(**scene, backgrounds=torch.ones(2, 3, device=device))
+    out = backend(inputs, RasterSettings(render_mode="RGB+D"))
+    assert isinstance(out, RenderOutput) and isinstance(out.meta, RenderMeta)
+    assert out.colors.shape == (2, 30, 40, 3) and out.depths.shape == out.alphas.shape == (2, 30, 40, 1)
+    assert out.meta.radii.shape == (2, 40, 2) and out.meta.radii.dtype == torch.int32
+    assert out.meta.means2d.shape == (2, 40, 2) and (out.meta.width, out.meta.height, out.meta.n_cameras) == (40, 30, 2)
+    colors, alphas, meta = out.as_gsplat()  # the functional API's tuple: depth as the last channel
+    assert colors.shape == (2, 30, 40, 4) and torch.equal(colors[..., 3:], out.depths) and meta["radii"] is out.meta.radii
 
 
 def test_unknown_config_key_is_a_clear_error():

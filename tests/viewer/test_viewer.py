@@ -159,7 +159,7 @@ def test_a_ply_export_opens_in_the_viewer(viewer_run, tmp_path):
         frame = source.frames("test")[0]
         shown = viewer.render(static[0], frame).astype(np.float64) / 255
         with torch.no_grad():
-            ref = source.avatar.render(source.rasterizer, gs, frame, torch.ones(3), source.sh_degree, source.render_cfg)
+            ref = source.avatar.render(gs, frame, torch.ones(3))
         mse = ((shown - ref.rgb.clamp(0, 1).numpy()) ** 2).mean()
         assert -10 * np.log10(mse) > 45  # 8-bit output
     finally:

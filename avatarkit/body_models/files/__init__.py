@@ -35,7 +35,6 @@ Variants: ``procedural`` (seeded synthetic meshes, built in about a second) and 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +44,7 @@ import scipy.sparse
 from avatarkit.body_models.flame import SHAPE_SPLIT_KEY
 from avatarkit.safe_io.pickles import Ch, dump_pickle
 from avatarkit.body_models.regions import REGIONS_KEY
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
@@ -98,18 +98,11 @@ def save(data: dict[str, Any], path: Path, fmt: str) -> Path:
         raise AvatarkitError(f"model file format must be 'pkl' or 'npz', got {fmt!r}")
     if path.suffix != f".{fmt}":
         raise AvatarkitError(f"{path}: a {fmt} model file must end in .{fmt}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=f".{fmt}")
-    os.close(fd)
-    try:
+    with replacing(path) as tmp:
         if fmt == "pkl":
-            dump_pickle(data, Path(tmp))
+            dump_pickle(data, tmp)
         else:
             np.savez(tmp, **data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

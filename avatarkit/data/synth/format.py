@@ -7,7 +7,7 @@ import json
 import os
 import shutil
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from avatarkit import memory
@@ -24,7 +24,16 @@ DONE_MARKER = "synth.json"
 
 @dataclass
 class SynthSpec:
-    """What determines a synthetic subject's files (and so its cache key)."""
+    """What determines a synthetic subject's files (and so its cache key).
+
+    Attributes:
+        kind: "head" or "body".
+        seed: makes shape, motion and appearance.
+        resolution: image width and height.
+        n_cameras: cameras in the ring (None: 10 for heads, 12 for bodies).
+        n_frames: timesteps (None: 32); the last quarter is the test split.
+        variant: "default" model file or the small "procedural" one.
+    """
 
     kind: str = "head"
     seed: int = 0
@@ -86,16 +95,10 @@ class SynthFormat(NersembleFormat):
     """A synthetic head (FLAME) or body (SMPL), generated into the cache and read as nersemble."""
 
     @dataclass
-    class Config:
-        """Settings of the ``synth`` format.
+    class Config(SynthSpec):
+        """Settings of the ``synth`` format: the :class:`SynthSpec` of the subject, and
 
         Attributes:
-            kind: "head" or "body".
-            seed: makes shape, motion and appearance.
-            resolution: image width and height.
-            n_cameras: cameras in the ring (None: 10 for heads, 12 for bodies).
-            n_frames: timesteps (None: 32); the last quarter is the test split.
-            variant: "default" model file or the small "procedural" one.
             train_cameras: ring indices to train on (None: every camera the val split
                 does not hold); ``[0, 3, 6, 9]`` of the 12-camera body ring is a
                 sparse-view rig of four cameras 90 degrees apart.
@@ -103,19 +106,13 @@ class SynthFormat(NersembleFormat):
             cache_mb: bound of the decoded-image cache, in MiB.
         """
 
-        kind: str = "head"
-        seed: int = 0
-        resolution: int = 128
-        n_cameras: int | None = None
-        n_frames: int | None = None
-        variant: str = "default"
         train_cameras: list[int] | None = None
         background: tuple[float, float, float] = (1.0, 1.0, 1.0)
         cache_mb: float = 512.0
 
     def __init__(self, cfg: Config):
         _check_settings(cfg)
-        spec = SynthSpec(cfg.kind, cfg.seed, cfg.resolution, cfg.n_cameras, cfg.n_frames, cfg.variant)
+        spec = SynthSpec(**{f.name: getattr(cfg, f.name) for f in fields(SynthSpec)})
         root = cached_subject(spec)
         super().__init__(NersembleFormat.Config(root=str(root), background=cfg.background, cache_mb=cfg.cache_mb))
         self.cfg = cfg
