@@ -96,6 +96,27 @@ def test_components_do_not_import_the_layers_above_them():
     assert offending(COMPONENTS, UPPER) == []
 
 
+#: The rest of docs/architecture.md's table: package -> packages it never imports.
+#: "" is the core: the top-level modules (registry, gaussians, rotations, errors ...).
+NEVER = {
+    "body_models": ("deformers", "densifiers", "rasterizers", "data", "avatar"),
+    "rasterizers": ("body_models", "deformers", "densifiers", "data", "avatar"),
+    "avatar": UPPER,
+    "safe_io": (*COMPONENTS, "avatar", *UPPER),
+}
+
+
+@pytest.mark.parametrize("package", sorted(NEVER))
+def test_layers_below_do_not_import_their_neighbours_or_above(package):
+    assert offending((package,), NEVER[package]) == []
+
+
+def test_core_modules_import_only_the_core():
+    packages = {p.name for p in ROOT.iterdir() if p.is_dir()} | {"cli", "__main__"}  # the command line is the top
+    core = [m for m in imports() if m.count(".") == 1 and package_of(m) not in packages]
+    assert [f"{m} imports {t}" for m in core for t in imports()[m] if package_of(t) in {*COMPONENTS, "avatar", *UPPER}] == []
+
+
 def test_eval_export_and_viewer_do_not_import_the_engine():
     assert [line for line in offending(AVATAR_USERS, ("engine",)) if not line.endswith(ENGINE_SHARED)] == []
 

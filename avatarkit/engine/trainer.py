@@ -128,6 +128,7 @@ class Trainer:
         cache_mb = float(cfg["data"].get("cache_mb", 0))
         memory.require(cache_mb * 2**20, f"an image cache of {cache_mb:g} MB", "data.cache_mb")
         self.densifier = DENSIFIERS.build(cfg["densifier"])
+        rasterizer, raster = RASTERIZERS.build(cfg["rasterizer"]), raster_settings(cfg["render"])
         self.background = torch.tensor(self.data.background, dtype=torch.float32)
 
         shape = training_shape(self.data, body)
@@ -136,8 +137,7 @@ class Trainer:
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
-        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree,
-                             RASTERIZERS.build(cfg["rasterizer"]), raster_settings(cfg["render"]))  # fmt: skip
+        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree, rasterizer, raster)
         self.densifier.check(self.avatar.gaussians)
         self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
