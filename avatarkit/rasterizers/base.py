@@ -61,33 +61,21 @@ class RasterSettings:
 class RasterInputs:
     """What one render draws: the Gaussians, the cameras, the image size and the colours.
 
-    Attributes:
-        means: world-space centres. [N, 3]
-        quats: rotations, wxyz, not necessarily unit; unused when ``covars`` is given. [N, 4]
-        scales: activated (linear) standard deviations; unused when ``covars`` is given. [N, 3]
-        opacities: activated opacities in [0, 1]. [N]
-        colors: features [N, D] or [C, N, D]; with ``sh_degree``, SH coefficients [N, K, 3] or [C, N, K, 3].
-        viewmats: world-to-camera transforms, OpenCV axes. [C, 4, 4]
-        Ks: pinhole intrinsics. [C, 3, 3]
-        width: image width in pixels.
-        height: image height in pixels.
-        sh_degree: evaluate ``colors`` as SH of this degree (0 to 3); None for precomputed colours.
-        backgrounds: colour behind everything; None for black. [C, D]
-        covars: precomputed world-space covariances, used instead of quats and scales. [N, 3, 3]
+    The fields are :func:`rasterize`'s arguments of the same names (shapes there).
     """
 
-    means: Tensor
-    quats: Optional[Tensor]
-    scales: Optional[Tensor]
-    opacities: Tensor
-    colors: Tensor
-    viewmats: Tensor
-    Ks: Tensor
+    means: Tensor  # [N, 3]
+    quats: Optional[Tensor]  # [N, 4]
+    scales: Optional[Tensor]  # [N, 3]
+    opacities: Tensor  # [N]
+    colors: Tensor  # [N, D], [C, N, D] or SH [N, K, 3], [C, N, K, 3]
+    viewmats: Tensor  # [C, 4, 4]
+    Ks: Tensor  # [C, 3, 3]
     width: int
     height: int
     sh_degree: Optional[int] = None
-    backgrounds: Optional[Tensor] = None
-    covars: Optional[Tensor] = None
+    backgrounds: Optional[Tensor] = None  # [C, D]
+    covars: Optional[Tensor] = None  # [N, 3, 3]
 
 
 @dataclass
