@@ -5,6 +5,8 @@ the page, so the page cannot describe a deformer that does not run."""
 from __future__ import annotations
 
 import math
+import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -22,9 +24,10 @@ EXAMPLE = SOURCE.read_text().split(BEGIN)[1].split(END)[0]
 def example(monkeypatch):
     """The example module, registered in a copy of the deformer registry for this test only."""
     monkeypatch.setattr(DEFORMERS, "_entries", dict(DEFORMERS._entries))
-    namespace: dict = {"__name__": "example_deformer"}
-    exec(compile(SOURCE.read_text(), str(SOURCE), "exec"), namespace)
-    return namespace
+    module = types.ModuleType("example_deformer")
+    monkeypatch.setitem(sys.modules, module.__name__, module)  # dataclasses look their module up
+    exec(compile(SOURCE.read_text(), str(SOURCE), "exec", dont_inherit=True), module.__dict__)
+    return module.__dict__
 
 
 def test_the_example_is_the_page_and_under_40_lines():
