@@ -1,6 +1,6 @@
 """Anny driven by SMPL/FLAME parameters against the Anny-derived SMPL/FLAME files.
 
-The Anny-derived files are made from Anny (``anny_files``): the same vertices, the joint
+The Anny-derived files are made from Anny (``body_models/files/anny.py``): the same vertices, the joint
 groups' summed weights, Anny's facial actions as expression blendshapes. Posing Anny
 through ``params=smpl/flame`` must therefore give what the file gives under the
 LinearBlendModel. Tolerance 1e-5 m: in float64 the two agree to 3e-7 m (measured), the
@@ -10,7 +10,6 @@ bone chain on coordinates up to 2 m adds about 1e-6 m (measured ≤ 1.4e-6 m).
 
 from __future__ import annotations
 
-import inspect
 import os
 from pathlib import Path
 
@@ -20,7 +19,8 @@ import torch
 pytest.importorskip("anny")
 
 from avatarkit.body_models import anny as anny_module  # noqa: E402
-from avatarkit.body_models import anny_files, build  # noqa: E402
+from avatarkit.body_models import build  # noqa: E402
+from avatarkit.body_models.files import anny as anny_files  # noqa: E402
 from avatarkit.body_models.files import default_model_file, write_flame, write_smpl  # noqa: E402
 from avatarkit.body_models.model_file import load_model_file  # noqa: E402
 from avatarkit.errors import AvatarkitError  # noqa: E402
@@ -109,12 +109,14 @@ def test_gradients_reach_every_argument(pair):
 
 
 def test_each_layout_takes_smplx_arguments(pair):
-    """Each layout has its own fixed forward signature: smplx's names first, Anny's shape after."""
+    """Each layout declares its own fixed arguments: smplx's names first, Anny's shape after."""
     kind, anny, _ = pair
     smplx_names = {"smpl": ["betas", "global_orient", "body_pose", "transl"],
                    "flame": ["betas", "expression", "global_orient", "neck_pose", "jaw_pose", "leye_pose", "reye_pose",
                              "transl", "static_offset"]}[kind]  # fmt: skip
-    assert list(inspect.signature(anny.forward).parameters) == [*smplx_names, "phenotype", "local_changes"]
+    assert anny.parameter_names() == [*smplx_names, "phenotype", "local_changes"]
+    assert anny.shape_names() == ["betas", "phenotype", "local_changes"]
+    anny(**{p.name: torch.zeros(1, p.size) for p in anny.parameters_spec() if p.name != "static_offset"})
     wrong = {"flame": {"body_pose": torch.zeros(1, 69)}, "smpl": {"jaw_pose": torch.zeros(1, 3)}}[kind]
     with pytest.raises(TypeError, match=next(iter(wrong))):
         anny(**wrong)

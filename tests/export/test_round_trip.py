@@ -15,7 +15,8 @@ import torch
 from plyfile import PlyData
 
 from avatarkit.export.ply import write_ply
-from avatarkit.export.source import dataset_pose, open_source
+from avatarkit.avatar.poses import dataset_pose
+from avatarkit.avatar.source import open_source
 from tiny_avatars import psnr, render_plain
 
 SH_C0 = 0.28209479177387814
@@ -70,8 +71,7 @@ def avatar_renders(source, pose, frames):
     _, gs = source.posed(pose)
     bg = torch.tensor(source.background, dtype=torch.float32)
     with torch.no_grad():
-        return [source.avatar.render(source.rasterizer, gs, f, bg, source.sh_degree, source.render_cfg).rgb.numpy()
-                for f in frames]  # fmt: skip
+        return [source.avatar.render(gs, f, bg).rgb.numpy() for f in frames]
 
 
 def test_exported_ply_and_splat_render_like_the_avatar(tiny_run, tmp_path):

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from avatarkit.body_models.base import BodyModel
 from avatarkit.data.images import write_mask, write_rgba
 from avatarkit.data.nersemble import opencv_w2c_to_opengl_c2w
 from avatarkit.data.synth import appearance, motion
@@ -64,7 +65,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals
 
 
-def pose_sequence(model: torch.nn.Module, kind: str, n_frames: int, seed: int) -> Posed:
+def pose_sequence(model: BodyModel, kind: str, n_frames: int, seed: int) -> Posed:
     """Runs the body model over the subject's motion.
 
     Args:
@@ -165,7 +166,7 @@ def _read_key(path: Path, key: str) -> np.ndarray | None:
     if path.suffix == ".npz":
         with np.load(path, allow_pickle=False) as data:
             return np.asarray(data[key]) if key in data.files else None
-    from avatarkit.body_models.pickles import load_pickle
+    from avatarkit.safe_io.pickles import load_pickle
 
     value = load_pickle(path).get(key)
     return None if value is None else np.asarray(value)

@@ -29,13 +29,12 @@ Extra keys: ``avatarkit_regions`` (int32 per vertex, labels in ``regions.REGIONS
 for FLAME, ``avatarkit_num_betas`` (how many ``shapedirs`` components are shape).
 
 Variants: ``procedural`` (seeded synthetic meshes, built in about a second) and ``anny``
-(derived from the Anny body model, see ``anny_files.py``).
+(derived from the Anny body model, see ``files/anny.py``).
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -43,8 +42,9 @@ import numpy as np
 import scipy.sparse
 
 from avatarkit.body_models.flame import SHAPE_SPLIT_KEY
-from avatarkit.body_models.pickles import Ch, dump_pickle
+from avatarkit.safe_io.pickles import Ch, dump_pickle
 from avatarkit.body_models.regions import REGIONS_KEY
+from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 from avatarkit.paths import cache_dir
 
@@ -98,18 +98,11 @@ def save(data: dict[str, Any], path: Path, fmt: str) -> Path:
         raise AvatarkitError(f"model file format must be 'pkl' or 'npz', got {fmt!r}")
     if path.suffix != f".{fmt}":
         raise AvatarkitError(f"{path}: a {fmt} model file must end in .{fmt}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=f".{fmt}")
-    os.close(fd)
-    try:
+    with replacing(path) as tmp:
         if fmt == "pkl":
-            dump_pickle(data, Path(tmp))
+            dump_pickle(data, tmp)
         else:
             np.savez(tmp, **data)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
@@ -140,11 +133,11 @@ def write_flame(
         The written file.
     """
     if variant == "procedural":
-        from avatarkit.body_models.procedural import flame_arrays
+        from avatarkit.body_models.files.procedural import flame_arrays
 
         arrays = flame_arrays(num_betas, num_expression, seed)
     elif variant == "anny":
-        from avatarkit.body_models.anny_files import flame_arrays_from_anny
+        from avatarkit.body_models.files.anny import flame_arrays_from_anny
 
         arrays = flame_arrays_from_anny(num_betas, num_expression, seed)
     else:
@@ -176,11 +169,11 @@ def write_smpl(
         The written file.
     """
     if variant == "procedural":
-        from avatarkit.body_models.procedural_body import smpl_arrays
+        from avatarkit.body_models.files.procedural_body import smpl_arrays
 
         arrays = smpl_arrays(num_betas, seed)
     elif variant == "anny":
-        from avatarkit.body_models.anny_files import smpl_arrays_from_anny
+        from avatarkit.body_models.files.anny import smpl_arrays_from_anny
 
         arrays = smpl_arrays_from_anny(num_betas, gender, seed)
     else:
@@ -196,7 +189,7 @@ def default_model_file(kind: str) -> Path:
     person), procedural otherwise. Files live under ``cache_dir("models")``, named by
     variant, counts, seed and ``GENERATOR_VERSION``.
     """
-    from avatarkit.body_models.anny_files import anny_available
+    from avatarkit.body_models.files.anny import anny_available
 
     variant = "anny" if anny_available() else "procedural"
     if kind == "flame":

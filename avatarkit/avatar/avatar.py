@@ -2,32 +2,51 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass, fields, replace
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from avatarkit.body_models import BODY_MODELS, resolve_body_config
+from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput, resolve_body_config
 from avatarkit.data.base import DATASETS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
+from avatarkit.rasterizers.base import RasterInputs, RasterSettings, Rasterizer, RenderMeta
 from avatarkit.rasterizers.sh import sh_to_rgb
 
 
 @dataclass
 class Render:
-    rgb: Tensor  # [H, W, 3]
-    alpha: Tensor  # [H, W, 1]
-    meta: dict[str, Any]
+    """One rendered view.
+
+    Attributes:
+        rgb: colour on the background. [H, W, 3]
+        alpha: accumulated opacity. [H, W, 1]
+        depth: expected or accumulated depth in the depth render modes, else None. [H, W, 1]
+        meta: the projection (screen means, radii ...) the densifiers read.
+    """
+
+    rgb: Tensor
+    alpha: Tensor
+    depth: Optional[Tensor]
+    meta: RenderMeta
 
 
 def body_args(params: dict[str, np.ndarray], dtype: torch.dtype) -> dict[str, Tensor]:
     """Unbatched per-timestep body parameters to batch-1 tensors."""
     return {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(1, -1) for k, v in params.items()}
+
+
+def raster_settings(render: Mapping[str, Any]) -> RasterSettings:
+    """A run's ``render`` config as the rasterizer's settings."""
+    known = [f.name for f in fields(RasterSettings)]
+    unknown = sorted(set(render) - set(known))
+    if unknown:
+        raise AvatarkitError(f"render: unknown key(s) {unknown}; expected some of {known}")
+    return RasterSettings(**render)
 
 
 class Avatar(nn.Module):
@@ -38,39 +57,46 @@ class Avatar(nn.Module):
         deformer: attaches and poses the Gaussians.
         gaussians: the trainable Gaussian set.
         sh_degree: the largest SH degree the set stores.
+        rasterizer: the backend that renders it.
+        settings: how it renders (the run's ``render`` config).
     """
 
-    def __init__(self, body: nn.Module, deformer: Deformer, gaussians: GaussianSet, sh_degree: int):
+    def __init__(self, body: BodyModel, deformer: Deformer, gaussians: GaussianSet, sh_degree: int,
+                 rasterizer: Rasterizer, settings: RasterSettings):  # fmt: skip
         super().__init__()
         self.body, self.deformer, self.gaussians = body, deformer, gaussians
         self.sh_degree = sh_degree
+        self.rasterizer, self.settings = rasterizer, settings
 
     def pose(self, params: dict[str, Tensor]) -> Gaussians:
         """World-space Gaussians for batch-1 body parameters."""
         return self.deform(self.body(**params))
 
-    def deform(self, body_out: Any) -> Gaussians:
+    def deform(self, body_out: BodyModelOutput) -> Gaussians:
         """World-space Gaussians for a body model output (batch 1)."""
         return self.deformer(self.gaussians, body_out)
 
-    def render(
-        self,
-        rasterizer,
-        gs: Gaussians,
-        frame: Frame,
-        background: Tensor,
-        sh_degree: int,
-        render_cfg: dict[str, Any],
-        image_scale: float = 1.0,
-    ) -> Render:
-        """Renders ``gs`` through the camera of ``frame``."""
+    def render(self, gs: Gaussians, frame: Frame, background: Tensor, image_scale: float = 1.0,
+               sh_degree: Optional[int] = None, render_mode: Optional[str] = None) -> Render:  # fmt: skip
+        """Renders ``gs`` through the camera of ``frame``.
+
+        Args:
+            gs: world-space Gaussians.
+            frame: the camera.
+            background: RGB behind the avatar. [3]
+            image_scale: the image size as a fraction of the frame's.
+            sh_degree: the SH degree to evaluate (training raises it step by step); None: all.
+            render_mode: instead of the settings' (e.g. "RGB+ED" for colour and depth).
+        """
+        sh_degree = self.sh_degree if sh_degree is None else sh_degree
+        settings = self.settings if render_mode is None else replace(self.settings, render_mode=render_mode)
         K, w2c, W, H = scaled_camera(frame, image_scale)
         colors = gs.colors
         if gs.sh_frames is not None:  # SH in per-Gaussian frames: colour computed here
             centre = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3]).to(gs.means)  # [3]
             local = torch.einsum("nij,ni->nj", gs.sh_frames, gs.means - centre)  # frameᵀ·d [N, 3]
             colors = sh_to_rgb(sh_degree, local, gs.sh)  # [N, 3]
-        colors, alphas, meta = rasterizer(
+        inputs = RasterInputs(
             means=gs.means,
             quats=gs.quats,
             scales=gs.scales,
@@ -83,9 +109,9 @@ class Avatar(nn.Module):
             height=H,
             sh_degree=sh_degree if colors is None else None,
             backgrounds=background[None].to(gs.means),
-            **render_cfg,
         )
-        return Render(colors[0], alphas[0], meta)
+        out = self.rasterizer(inputs, settings)
+        return Render(out.colors[0], out.alphas[0], None if out.depths is None else out.depths[0], out.meta)
 
 
 def scaled_camera(frame: Frame, scale: float) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -104,7 +130,7 @@ def resize_image(img: Tensor, scale: float) -> Tensor:
     return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=size, mode="area")[0].permute(1, 2, 0)
 
 
-def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Deformer]:
+def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, BodyModel, Deformer]:
     """Dataset, body model and deformer of a run config (plain dicts)."""
     data = DATASETS.build(cfg["data"])
     data.validate()
@@ -113,10 +139,21 @@ def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, nn.Module, Def
     return data, body, deformer
 
 
-def subject_shape(data: DatasetFormat) -> dict[str, Tensor]:
-    """The subject's shape arguments (``betas``) from the first training frame, batch 1."""
+def subject_shape(params: dict[str, np.ndarray], body: BodyModel) -> dict[str, np.ndarray]:
+    """The subject's shape: those of one frame's body parameters that ``body`` declares as
+    shape (``betas``; Anny's ``phenotype`` and ``local_changes`` too).
+
+    Args:
+        params: unbatched body parameters of one timestep.
+        body: the body model they are for.
+    """
+    return {k: v for k, v in params.items() if k in body.shape_names()}
+
+
+def training_shape(data: DatasetFormat, body: BodyModel) -> dict[str, Tensor]:
+    """The subject's shape from the first training frame, batch 1: where the Gaussians are placed."""
     first = data.frames("train")[0].timestep
-    return {k: v for k, v in body_args(data.body_params(first), torch.float32).items() if k == "betas"}
+    return body_args(subject_shape(data.body_params(first), body), torch.float32)
 
 
 def camera_extent(frames: list[Frame]) -> float:
@@ -128,42 +165,3 @@ def camera_extent(frames: list[Frame]) -> float:
     centres = np.stack([-f.w2c[:3, :3].T @ f.w2c[:3, 3] for f in frames])  # [C, 3]
     radius = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
     return radius if radius > 1e-6 else 1.0
-
-
-@dataclass
-class LoadedRun:
-    cfg: dict[str, Any]
-    data: DatasetFormat
-    avatar: Avatar
-    rasterizer: Any
-    step: int
-    checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
-
-
-def find_run(run: str, outputs: str = "outputs") -> Path:
-    """A run folder by path, or ``last``: the newest run under ``outputs``."""
-    if run == "last":
-        found = [p for p in Path(outputs).glob("**/config.yaml") if ".hydra" not in p.parts]  # Hydra's own copy
-        runs = sorted(found, key=lambda p: p.stat().st_mtime)
-        if not runs:
-            raise AvatarkitError(f"run=last: no run under {Path(outputs).resolve()} (no config.yaml found)")
-        return runs[-1].parent
-    path = Path(run)
-    if not (path / "config.yaml").is_file():
-        raise AvatarkitError(f"{path}: not a run folder (expected {path / 'config.yaml'})")
-    return path
-
-
-def load_run(run_dir: Path) -> LoadedRun:
-    """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
-    from avatarkit.engine import checkpoint, run_config
-    from avatarkit.rasterizers import RASTERIZERS
-
-    cfg = run_config.read(run_dir)
-    data, body, deformer = build_components(cfg)
-    state = checkpoint.load(checkpoint.latest(run_dir))
-    gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
-    deformer.prepare(subject_shape(data))
-    deformer.load_state_dict(state["deformer"])
-    avatar = Avatar(body, deformer, gaussians, state["sh_degree"])
-    return LoadedRun(cfg, data, avatar, RASTERIZERS.build(cfg["rasterizer"]), state["step"], state["loaded_from"])
