@@ -74,10 +74,23 @@ class Registry(Generic[T]):
 
         Unknown keys fail here, naming the key and the accepted ones.
         """
+        cls, config = self.parse(cfg)
+        return cls(config, **deps)  # type: ignore[call-arg]
+
+    def parse(self, cfg: Mapping[str, Any]) -> tuple[type[T], Any]:
+        """The entry named by ``cfg['name']`` and its ``Config`` built from the rest of ``cfg``.
+
+        A config saved before a key moved is brought up to date by the entry's
+        ``upgrade_config`` (when it has one); unknown keys then fail, naming the key and the
+        accepted ones.
+        """
         cfg = dict(cfg)
         if "name" not in cfg:
             raise AvatarkitError(f"{self.kind} config has no 'name'; registered: {', '.join(self.names())}")
         cls = self.get(cfg.pop("name"))
+        upgrade = getattr(cls, "upgrade_config", None)
+        if upgrade is not None:
+            cfg = upgrade(cfg)
         config_cls = getattr(cls, "Config")
         known = {f.name for f in dataclasses.fields(config_cls)}
         unknown = sorted(set(cfg) - known)
@@ -85,7 +98,7 @@ class Registry(Generic[T]):
             raise AvatarkitError(
                 f"{self.kind} '{cls.registry_name}': unknown key(s) {unknown}; accepted: {sorted(known)}"  # type: ignore[attr-defined]
             )
-        return cls(config_cls(**cfg), **deps)  # type: ignore[call-arg]
+        return cls, config_cls(**cfg)
 
     def names(self) -> list[str]:
         load_all()

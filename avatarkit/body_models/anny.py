@@ -83,7 +83,7 @@ class Anny(BodyModel):
         topology: str = "auto"
         facial_actions: Optional[bool] = None
         local_changes: str = "none"
-        model_path: Optional[str] = ""
+        model_path: Optional[str] = None
 
     @classmethod
     def for_dataset(cls, cfg: dict[str, Any], body_kind: str, model_path: Optional[str]) -> dict[str, Any]:

@@ -84,7 +84,7 @@ class Cage(BodyModel):
         """
 
         source: str = "auto"
-        model_path: Optional[str] = ""
+        model_path: Optional[str] = None
         num_vertices: int = 512
         source_options: Mapping[str, Any] = field(default_factory=dict)
 

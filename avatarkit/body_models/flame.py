@@ -51,7 +51,7 @@ class Flame(LinearBlendModel):
         landmark_path: optional ``flame_static_embedding.pkl`` for 3D landmarks.
         """
 
-        model_path: str = ""
+        model_path: Optional[str] = None  # None: the file the dataset ships (synthetic subjects do)
         num_betas: int = 300
         num_expression: int = 100
         gender: str = "generic"

@@ -36,7 +36,7 @@ class Smpl(LinearBlendModel):
         num_betas: shape components used (at most what the file holds).
         """
 
-        model_path: str = ""
+        model_path: Optional[str] = None  # None: the file the dataset ships (synthetic subjects do)
         gender: str = "neutral"
         num_betas: int = 10
 

@@ -10,6 +10,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+import avatarkit.conf  # noqa: F401  (stores the components' default nodes before Hydra composes)
 from avatarkit.cli import reports_errors
 from avatarkit.commands.run_folder import RunLock, remove_refused
 from avatarkit.engine import checkpoint, run_config

@@ -3,7 +3,8 @@
 Gaussians live in a canonical pose of the subject's body (the rest pose, GART's Da-pose,
 HUGS's star pose, GauHuman's big pose). Each is moved by T = Σ_j w_j·A_j·C_j⁻¹, where A_j
 is joint j's skinning transform of the frame, C_j that of the canonical pose and w its
-skinning weights from the configured source (:mod:`skinning_weights`):
+skinning weights from the configured source (``deformer.weights``, an entry of the
+``weight_source`` registry in :mod:`skinning_weights`):
 
     μ = R·μ_c + t,   frame = R·R(q),   Σ = frame·S²·frameᵀ
 
@@ -17,8 +18,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 import torch
@@ -130,35 +131,21 @@ class LBS(Deformer):
 
     @dataclass(frozen=True)
     class Config:
-        weights: str = "nearest"  # nearest | voxel | triplane
-        canonical_pose: str = "rest"  # rest | da | star | big
-        shape_output: str = "covariance"  # covariance (Σ precomputed) | quaternion
-        sh_in_frame: bool = False  # GART: SH expressed in each Gaussian's posed frame
+        #: The weight source and its settings, chosen by ``deformer/weights=<name>`` (a config
+        #: group of its own); a bare name is that source with its defaults.
+        weights: str | Mapping[str, Any] = field(default="nearest", metadata={"group": "weights"})
+        canonical_pose: str = "rest"  # rest | da (GART) | star (HUGS) | big (GauHuman)
+        shape_output: str = "covariance"  # covariance (Σ = TΣTᵀ precomputed) | quaternion (blended frame → quaternion)
+        sh_in_frame: bool = False  # GART: SH evaluated in each Gaussian's posed frame
         # initialisation: one Gaussian per canonical vertex, after midpoint subdivisions
-        subdivisions: int = 0
-        init_count: int = 0  # > 0: subdivide to this many vertices instead (subdivide_to_count)
+        subdivisions: int = 0  # midpoint subdivisions of the canonical mesh before placing one Gaussian per vertex
+        init_count: int = 0  # > 0: subdivide to this many vertices instead (the largest faces last)
         init_scale: str = "knn"  # knn (3-NN distance, isotropic) | area (disc + half thickness) | edge (½ max edge)
         init_rotation: str = "identity"  # identity | normal (z = vertex normal)
         init_opacity: float = 0.1
         init_color: str | float = "random"  # random (uniform RGB) | a grey level in [0, 1]
-        # nearest
-        weight_offsets: bool = False  # GauHuman's log-offset MLP
-        # voxel
-        voxel_resolution: int = 64
-        voxel_knn: int = 30
-        voxel_smoothing: int = 30
-        voxel_tv: float = 0.0  # GART: λ·TV of the correction grid
-        voxel_correction: float = 0.0  # GART: λ·magnitude of the correction grid
-        latent_bones: int = 0
-        latent_tv: float = 0.0  # GART: λ·TV of the latent-bone weight channels
-        latent_magnitude: float = 0.0  # GART: λ·magnitude of the latent-bone weight channels
-        # triplane
-        triplane_resolution: int = 256
-        triplane_channels: int = 32
-        triplane_prefit_steps: int = 200
-        lbs_knn: int = 6
+        lbs_knn: int = 6  # HUGS: k of the top-k weight target
         lbs_loss: float = 0.0  # HUGS: λ·MSE(weights, top-k target of the k nearest vertices)
-        # pose
         pose_refiner: bool = False  # GauHuman
         # regularisers on the canonical Gaussians
         # GART: λ·std over each Gaussian's k nearest (itself included) of its raw quaternion,
@@ -168,13 +155,42 @@ class LBS(Deformer):
         knn_std_o: float = 0.0
         knn_std_color: float = 0.0
         knn_std_sh: float = 0.0
-        knn_std_k: int = 3
+        knn_std_k: int = 3  # neighbours, the Gaussian itself included
         small_scale: float = 0.0  # GART: λ·mean(max scale²)
+
+    #: Keys of the weight sources' settings in configs written before the sources had their
+    #: own (flat keys of the deformer): old key -> (source, its key there).
+    FLAT_WEIGHT_KEYS = {
+        "weight_offsets": ("nearest", "offsets"),
+        "voxel_resolution": ("voxel", "resolution"), "voxel_knn": ("voxel", "knn"),
+        "voxel_smoothing": ("voxel", "smoothing"), "voxel_tv": ("voxel", "tv"),
+        "voxel_correction": ("voxel", "magnitude"), "latent_bones": ("voxel", "latent_bones"),
+        "latent_tv": ("voxel", "latent_tv"), "latent_magnitude": ("voxel", "latent_magnitude"),
+        "triplane_resolution": ("triplane", "resolution"), "triplane_channels": ("triplane", "channels"),
+        "triplane_prefit_steps": ("triplane", "prefit_steps"),
+    }  # fmt: skip
+
+    @classmethod
+    def upgrade_config(cls, cfg: dict[str, Any]) -> dict[str, Any]:
+        """A deformer config saved with flat weight keys (``voxel_resolution``, ...) in the
+        current layout: the chosen source's keys move under ``weights``, the others (inert
+        there) are dropped. A current config is returned unchanged."""
+        flat = {k: cfg[k] for k in cls.FLAT_WEIGHT_KEYS if k in cfg}
+        if not flat:
+            return cfg
+        cfg = {k: v for k, v in cfg.items() if k not in flat}
+        source = cfg.get("weights", "nearest")
+        if not isinstance(source, str):
+            raise AvatarkitError(f"deformer: key(s) {sorted(flat)} moved under deformer.weights; set them there")
+        moved = {new: flat[old] for old, (src, new) in cls.FLAT_WEIGHT_KEYS.items() if src == source and old in flat}
+        cfg["weights"] = {"name": source, **moved}
+        log.info("deformer config of an earlier version: %s moved under deformer.weights", sorted(moved))
+        return cfg
 
     def __init__(self, cfg: Any, body: torch.nn.Module):
         super().__init__(cfg, body)
-        choices = {"weights": ("nearest", "voxel", "triplane"), "shape_output": ("covariance", "quaternion"),
-                   "init_scale": ("knn", "area", "edge"), "init_rotation": ("identity", "normal")}  # fmt: skip
+        choices = {"shape_output": ("covariance", "quaternion"), "init_scale": ("knn", "area", "edge"),
+                   "init_rotation": ("identity", "normal")}  # fmt: skip
         for key, allowed in choices.items():
             if getattr(cfg, key) not in allowed:
                 raise AvatarkitError(f"deformer.{key} must be one of {list(allowed)}, got {getattr(cfg, key)!r}")
@@ -185,8 +201,10 @@ class LBS(Deformer):
             raise AvatarkitError(f"deformer.init_count must be ≥ 0, got {cfg.init_count}")
         if cfg.init_count and cfg.subdivisions:
             raise AvatarkitError("deformer.init_count and deformer.subdivisions both set; set one of them to 0")
-        if cfg.latent_bones and cfg.weights != "voxel":
-            raise AvatarkitError("deformer.latent_bones needs deformer.weights=voxel (their weights are voxel channels)")
+        weights = {"name": cfg.weights} if isinstance(cfg.weights, str) else cfg.weights
+        if not isinstance(weights, Mapping):
+            raise AvatarkitError(f"deformer.weights must be a weight source's name or settings, got {weights!r}")
+        self.source_cls, self.source_cfg = sw.WEIGHT_SOURCES.parse(weights)
         self._prepared = False
 
     # -- canonical body -------------------------------------------------------------------
@@ -206,17 +224,11 @@ class LBS(Deformer):
         self.tree = cKDTree(verts.double().numpy())
         W = self.body.lbs_weights.detach().float()
         J = W.shape[1]
-        if cfg.weights == "nearest":
-            self.weight_source = sw.NearestWeights(verts, W, cfg.weight_offsets)
-        elif cfg.weights == "voxel":
-            self.weight_source = sw.VoxelWeights(verts, W, cfg.voxel_resolution, cfg.voxel_knn, cfg.voxel_smoothing,
-                                                 cfg.latent_bones, 1e-4)  # fmt: skip
-        else:
-            self.weight_source = sw.TriplaneWeights(verts, W, cfg.triplane_resolution, cfg.triplane_channels, 128,
-                                                    cfg.triplane_prefit_steps)  # fmt: skip
+        self.weight_source = self.source_cls(self.source_cfg, verts, W)
         parents = self.body.parents
         self.refiner = PoseRefiner(parents, rest.joints[0, :J]) if cfg.pose_refiner else None
-        self.latent = LatentBones(parents, cfg.latent_bones) if cfg.latent_bones else None
+        bones = self.weight_source.extra_bones
+        self.latent = LatentBones(parents, bones) if bones else None
         self._prepared = True
 
     def canonical_vertices(self) -> Tensor:
@@ -307,7 +319,7 @@ class LBS(Deformer):
         M = (W @ T[:, :3, :].reshape(T.shape[0], 12)).view(-1, 3, 4)  # [N, 3, 4]
         R, t = M[..., :3], M[..., 3]
         means = (R @ x[..., None])[..., 0] + t
-        if self.cfg.weights == "voxel":
+        if not self.weight_source.normalised:
             # GART's weights need not sum to one, and it adds the global translation once after
             # blending; the body's transforms carry it, so Σw·transl is replaced by transl.
             transl = posed.joints[0, 0] - self.rest_root.to(means.dtype)  # the root turns about itself
@@ -332,18 +344,8 @@ class LBS(Deformer):
     # -- losses ----------------------------------------------------------------------------
 
     def regularisers(self, gaussians: GaussianSet, posed, visible: Tensor) -> dict[str, Tensor]:
-        cfg, terms = self.cfg, {}
-        src = self.weight_source
-        if cfg.weights == "voxel":
-            if cfg.voxel_tv:
-                terms["voxel_tv"] = cfg.voxel_tv * sw.total_variation(src.correction)
-            if cfg.voxel_correction:
-                terms["voxel_correction"] = cfg.voxel_correction * sw.magnitude(src.correction)
-            if src.extra is not None:
-                if cfg.latent_tv:
-                    terms["latent_tv"] = cfg.latent_tv * sw.total_variation(src.extra)
-                if cfg.latent_magnitude:
-                    terms["latent_magnitude"] = cfg.latent_magnitude * sw.magnitude(src.extra)
+        cfg = self.cfg
+        terms = self.weight_source.regularisers()
         if cfg.lbs_loss:
             x = gaussians["means"]
             target = sw.topk_weights(self.tree, self.body.lbs_weights.float(), x, cfg.lbs_knn)

@@ -8,17 +8,54 @@
 * ``triplane`` (HUGS): a decoder reading a learned triplane feature, softmax(logits / 0.1),
   pulled toward the weights of the nearest body vertices by a loss.
 
-Every source maps canonical points [N, 3] to weights [N, J]; ``nearest`` and ``triplane``
-sum to one.
+Every source maps canonical points [N, 3] to weights [N, J(+K)]; ``nearest`` and
+``triplane`` sum to one. Each is an entry of the ``weight_source`` registry with a
+``Config`` of its own, chosen by ``deformer/weights=<name>`` (a config group, avatarkit/conf/store.py).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor, nn
 from torch.nn import functional as F
+
+from avatarkit.registry import Registry
+
+
+class WeightSource(nn.Module):
+    """Skinning weights of canonical points, possibly learned.
+
+    Args:
+        cfg: the entry's ``Config``.
+        vertices: canonical body vertices. [V, 3]
+        weights: their skinning weights. [V, J]
+    """
+
+    Config: Any
+    #: False where the weights need not sum to one (GART's voxel grid), which changes how
+    #: the global translation is applied.
+    normalised = True
+
+    def __init__(self, cfg: Any, vertices: Tensor, weights: Tensor):
+        super().__init__()
+        self.cfg = cfg
+
+    @property
+    def extra_bones(self) -> int:
+        """Channels beyond the body's joints, each weighting one latent bone (GART)."""
+        return 0
+
+    def regularisers(self) -> dict[str, Tensor]:
+        """The source's own weighted loss terms (weights in its ``Config``); may be empty."""
+        return {}
+
+
+WEIGHT_SOURCES: Registry[WeightSource] = Registry("weight_source", WeightSource)
 
 
 def positional_encoding(x: Tensor, freqs: int) -> Tensor:
@@ -116,22 +153,24 @@ class OffsetNet(nn.Module):
         return self.out(z)
 
 
-class NearestWeights(nn.Module):
+@WEIGHT_SOURCES.register("nearest")
+class NearestWeights(WeightSource):
     """GauHuman: nearest canonical vertex's weights with a learned log-offset MLP.
 
-    Args:
-        vertices: canonical body vertices. [V, 3]
-        weights: their skinning weights. [V, J]
-        offset_mlp: learn the log-offsets (False: plain nearest-vertex weights).
-        freqs: frequencies of the position's encoding (10: 63 inputs).
+    The position's encoding has 10 frequencies (63 inputs), as GauHuman's.
     """
 
-    def __init__(self, vertices: Tensor, weights: Tensor, offset_mlp: bool, freqs: int = 10):
-        super().__init__()
+    @dataclass(frozen=True)
+    class Config:
+        offsets: bool = False  # GauHuman: learn the log-offset MLP (False: plain nearest-vertex weights)
+
+    freqs = 10
+
+    def __init__(self, cfg: Config, vertices: Tensor, weights: Tensor):
+        super().__init__(cfg, vertices, weights)
         self.tree = cKDTree(vertices.detach().double().cpu().numpy())
         self.register_buffer("vertex_weights", weights.float(), persistent=False)
-        self.freqs = freqs
-        self.offsets = OffsetNet(3 + 6 * freqs, weights.shape[1]) if offset_mlp else None
+        self.offsets = OffsetNet(3 + 6 * self.freqs, weights.shape[1]) if cfg.offsets else None
 
     def forward(self, x: Tensor) -> Tensor:
         _, idx = self.tree.query(x.detach().double().cpu().numpy())
@@ -183,30 +222,56 @@ def magnitude(volume: Tensor) -> Tensor:
     return volume.norm(dim=0).mean()
 
 
-class VoxelWeights(nn.Module):
+@WEIGHT_SOURCES.register("voxel")
+class VoxelWeights(WeightSource):
     """GART: frozen diffused body weights in a voxel grid plus a learned additive correction.
 
     Weights are used as sampled, unnormalised, as GART uses them: the base sums to one, the
-    correction and the extra channels add to that.
-
-    Args:
-        vertices, weights: canonical body vertices [V, 3] and their weights [V, J].
-        resolution: H = W = resolution, D = resolution / 4 (the body is thin front to back).
-        knn, passes: spreading of the base weights.
-        extra_channels: channels beyond the body's joints (GART's latent bones), initialised
-            to ``extra_init``.
+    correction and the latent-bone channels (initialised to 1e-4) add to that.
     """
 
-    def __init__(self, vertices: Tensor, weights: Tensor, resolution: int, knn: int, passes: int, extra_channels: int,
-                 extra_init: float):  # fmt: skip
-        super().__init__()
-        shape = (max(1, resolution // 4), resolution, resolution)
+    @dataclass(frozen=True)
+    class Config:
+        resolution: int = 64  # H = W = resolution, D = resolution / 4 (the body is thin front to back)
+        knn: int = 30  # body vertices spread to each node, by inverse distance
+        smoothing: int = 30  # diffusion passes over the spread weights
+        tv: float = 0.0  # GART: λ·TV of the correction grid
+        magnitude: float = 0.0  # GART: λ·magnitude of the correction grid
+        latent_bones: int = 0  # GART: channels beyond the body's joints, one per latent bone
+        latent_tv: float = 0.0  # GART: λ·TV of the latent-bone channels
+        latent_magnitude: float = 0.0  # GART: λ·magnitude of the latent-bone channels
+
+    normalised = False
+    extra_init = 1e-4
+
+    def __init__(self, cfg: Config, vertices: Tensor, weights: Tensor):
+        super().__init__(cfg, vertices, weights)
+        res = cfg.resolution
+        shape = (max(1, res // 4), res, res)
         self.bounds = Bounds.gart(vertices, shape[1] / shape[0])
-        self.register_buffer("base", diffused_weight_grid(self.bounds, shape, vertices, weights, knn, passes),
-                             persistent=False)  # fmt: skip
-        J = weights.shape[1]
+        base = diffused_weight_grid(self.bounds, shape, vertices, weights, cfg.knn, cfg.smoothing)  # [J, D, H, W]
+        self.register_buffer("base", base, persistent=False)
+        J, K = weights.shape[1], cfg.latent_bones
         self.correction = nn.Parameter(torch.zeros(J, *shape))
-        self.extra = nn.Parameter(torch.full((extra_channels, *shape), extra_init)) if extra_channels else None
+        self.extra = nn.Parameter(torch.full((K, *shape), self.extra_init)) if K else None
+
+    @property
+    def extra_bones(self) -> int:
+        return self.cfg.latent_bones
+
+    def regularisers(self) -> dict[str, Tensor]:
+        """GART's TV and magnitude terms of the correction grid and the latent-bone channels."""
+        cfg, terms = self.cfg, {}
+        if cfg.tv:
+            terms["voxel_tv"] = cfg.tv * total_variation(self.correction)
+        if cfg.magnitude:
+            terms["voxel_correction"] = cfg.magnitude * magnitude(self.correction)
+        if self.extra is not None:
+            if cfg.latent_tv:
+                terms["latent_tv"] = cfg.latent_tv * total_variation(self.extra)
+            if cfg.latent_magnitude:
+                terms["latent_magnitude"] = cfg.latent_magnitude * magnitude(self.extra)
+        return terms
 
     def forward(self, x: Tensor) -> Tensor:
         """Weights over the body's joints then the extra channels. [N, J + K]"""
@@ -243,28 +308,30 @@ class SkinningDecoder(nn.Module):
         return F.gelu(self.skinning(F.gelu(self.skinning_linear(h))))
 
 
-class TriplaneWeights(nn.Module):
+@WEIGHT_SOURCES.register("triplane")
+class TriplaneWeights(WeightSource):
     """HUGS: weights decoded from a triplane feature, softmax(logits / 0.1).
 
-    Args:
-        vertices, weights: canonical body vertices [V, 3] and their weights [V, J].
-        resolution, channels: each of the three planes is [channels, resolution, resolution],
-            spanning HUGS's ±1 m cube (centred on the body here).
-        width: the decoder's hidden width.
-        prefit_steps: Adam steps fitting the decoder to the body weights at the canonical
-            vertices before training (HUGS pre-fits its heads, see docs/methods.md).
+    The planes span HUGS's ±1 m cube (centred on the body here); the decoder's hidden width
+    is 128, as HUGS's.
     """
 
-    temperature = 0.1
+    @dataclass(frozen=True)
+    class Config:
+        resolution: int = 256  # each of the three planes is [channels, resolution, resolution]
+        channels: int = 32
+        prefit_steps: int = 200  # Adam steps fitting it to the body weights at the canonical vertices (HUGS pre-fits)
 
-    def __init__(self, vertices: Tensor, weights: Tensor, resolution: int, channels: int, width: int,
-                 prefit_steps: int):  # fmt: skip
-        super().__init__()
+    temperature = 0.1
+    width = 128
+
+    def __init__(self, cfg: Config, vertices: Tensor, weights: Tensor):
+        super().__init__(cfg, vertices, weights)
         self.bounds = Bounds.cube(vertices, 1.0)
         g = torch.Generator().manual_seed(0)
-        self.planes = nn.Parameter(torch.randn(3, channels, resolution, resolution, generator=g))
-        self.decoder = SkinningDecoder(3 * channels, weights.shape[1], width)
-        self.prefit(vertices.detach().float(), weights.detach().float(), prefit_steps)
+        self.planes = nn.Parameter(torch.randn(3, cfg.channels, cfg.resolution, cfg.resolution, generator=g))
+        self.decoder = SkinningDecoder(3 * cfg.channels, weights.shape[1], self.width)
+        self.prefit(vertices.detach().float(), weights.detach().float(), cfg.prefit_steps)
 
     def features(self, x: Tensor) -> Tensor:
         """Concatenated xy, xz, yz plane features. [N, 3C]"""

@@ -20,7 +20,7 @@ extent, or of a fixed length (``extent``: HUGS's ``densify_extent`` 1.0, GART's 
 Densification starts strictly after ``densify_from``, as in every official code and gsplat.
 Screen-size pruning (``max_screen_size``) is what the 3DGS paper describes; in the code of
 3DGS, GaussianAvatars, HUGS and GauHuman it never fires (``densification_postfix`` zeroes
-``max_radii2D`` before the prune reads it), so their presets set it to 0.
+``max_radii2D`` before the prune reads it), so it is 0 unless set.
 
 Compared with gsplat's ``DefaultStrategy`` (1.5.3, which tests/densifiers compare against on
 identical inputs): the mean-gradient threshold is inclusive here (3DGS's ``>=``, gsplat
@@ -56,7 +56,7 @@ class ADC(Densifier):
         grad_threshold: float = 2e-4  # on the NDC-space mean gradient, as 3DGS
         percent_dense: float = 0.01  # clone below / split above this × extent
         prune_opacity: float = 0.005
-        max_screen_size: float = 20.0  # pixels; 0 disables screen-size pruning
+        max_screen_size: float = 0.0  # pixels (3DGS paper: 20); 0 disables. 3DGS-family code never fires it (module doc)
         max_world_size: float = 0.1  # × extent; 0 disables world-size pruning
         reset_opacity: float = 0.01  # opacity cap of the periodic reset; 0 disables the reset
         split_children: int = 2

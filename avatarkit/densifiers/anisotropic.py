@@ -26,6 +26,7 @@ class Anisotropic(ADC):
         reset_opacity: float = 0.0  # HUGS resets no human opacity
         max_gaussians: int = 524288
         anisotropy: float = 2.0  # split only if max scale ≥ this × the median of its three
+        extent: float = 1.0  # human.densify_extent: size thresholds in metres, not the camera extent
 
     def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         clone, split, priority = super()._select(ctx, grads, big)

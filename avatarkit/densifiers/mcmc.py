@@ -34,12 +34,12 @@ than ``cap_max`` is refused instead of never growing.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from avatarkit.checks import check_range
 from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext
 from avatarkit.densifiers.ops import binomials, covariances, overwrite_rows, relocated
 from avatarkit.errors import AvatarkitError
@@ -164,25 +164,9 @@ def world_units(ctx: StepContext) -> Tensor:
 
 def _check(cfg: MCMC.Config) -> None:
     """Refuses settings out of range, naming the key."""
-    def bad(key: str, want: str) -> AvatarkitError:
-        return AvatarkitError(f"densifier.{key} must be {want}, got {getattr(cfg, key)!r}")
-
-    def integer(key: str) -> bool:
-        v = getattr(cfg, key)
-        return isinstance(v, int) and not isinstance(v, bool)
-
-    def number(key: str) -> bool:
-        v = getattr(cfg, key)
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-    if not integer("cap_max") or not 1 <= cfg.cap_max <= MULTINOMIAL_LIMIT:
-        raise bad("cap_max", f"an integer in 1..{MULTINOMIAL_LIMIT} (torch.multinomial's limit)")
-    if not integer("n_max") or cfg.n_max < 1:
-        raise bad("n_max", "an integer >= 1")
-    if not number("min_opacity") or not 0 < cfg.min_opacity < 1:
-        raise bad("min_opacity", "a number in (0, 1)")
+    check_range("densifier.cap_max", cfg.cap_max, 1, MULTINOMIAL_LIMIT, integer=True, why="torch.multinomial's limit")
+    check_range("densifier.n_max", cfg.n_max, 1, integer=True)
+    check_range("densifier.min_opacity", cfg.min_opacity, 0, 1, open_low=True, open_high=True)
     for key in ("growth", "noise_lr", "noise_opacity_k", "opacity_reg", "scale_reg"):
-        if not number(key) or getattr(cfg, key) < 0:
-            raise bad(key, "a number >= 0")
-    if not number("noise_opacity_t"):
-        raise bad("noise_opacity_t", "a finite number")
+        check_range(f"densifier.{key}", getattr(cfg, key), 0)
+    check_range("densifier.noise_opacity_t", cfg.noise_opacity_t)

@@ -27,21 +27,21 @@ class PaperSchedule:
     Learning-rate groups are named ``means`` or by an ``lr.extra`` parameter prefix.
     """
 
-    paper_iterations: int = 30000
-    densify_from: int = 500
+    paper_iterations: int = 30000  # the official run's length (3DGS: 30,000)
+    densify_from: int = 500  # densify when densify_from < step < densify_until, every densify_every
     densify_until: int = 15000
     densify_every: int = 100
-    prune_from: int = 0
+    prune_from: int = 0  # pruning on its own clock (GART): when prune_from < step, every prune_every
     prune_every: int = 0  # 0: prune only when densifying
     opacity_reset_every: int = 3000  # 0: never
-    opacity_reset_at: list[int] = field(default_factory=list)
-    prune_big_after: int = 3000
+    opacity_reset_at: list[int] = field(default_factory=list)  # further opacity resets after exactly these steps
+    prune_big_after: int = 3000  # world/screen-size pruning after this step
     sh_up_every: int = 1000  # 0: only at sh_up_at
-    sh_up_at: list[int] = field(default_factory=list)
+    sh_up_at: list[int] = field(default_factory=list)  # SH degree +1 at each of these steps
     lr_start: dict[str, int] = field(default_factory=dict)  # group -> its rate is 0 before this step
     lr_end: dict[str, int] = field(default_factory=dict)  # group -> its decay ends here; absent: the run's end
     floors: dict[str, int] = field(default_factory=dict)
-    unscaled: dict[str, Any] = field(default_factory=dict)  # {lr_end: {group: step}}
+    unscaled: dict[str, Any] = field(default_factory=lambda: {"lr_end": {}})  # {lr_end: {group: step}}
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.unscaled) - set(UNSCALED_KEYS))

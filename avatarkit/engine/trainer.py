@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import math
 import resource
 import signal
 import sys
@@ -21,6 +20,7 @@ import yaml
 from tqdm import tqdm
 
 from avatarkit import atomic, memory
+from avatarkit.checks import check_range
 from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
@@ -36,11 +36,11 @@ from avatarkit.errors import AvatarkitError
 
 @dataclass(frozen=True)
 class TrainSettings:
-    iterations: int | None = None  # None: the paper's schedule length
+    iterations: int | None = None  # None: the paper's schedule length (schedule.paper_iterations)
     sh_degree: int = 3
-    image_scale: float = 1.0
+    image_scale: float = 1.0  # resize images (and intrinsics) by this factor
     log_every: int = 50
-    preview_every: int = 500
+    preview_every: int = 500  # 0: no preview images
     checkpoint_every: int = 1000
     on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
@@ -48,28 +48,16 @@ class TrainSettings:
 
     def __post_init__(self) -> None:
         """Refuses settings of the wrong type or range before any data or model is built."""
-        def integer(name: str, low: int, high: int | None = None) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
-                bound = f"{low}..{high}" if high is not None else f">= {low}"
-                raise AvatarkitError(f"train.{name} must be an integer {bound}, got {value!r}")
-
-        def number(name: str, low: float, high: float, closed_high: bool) -> None:
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            if not (ok and low < value and (value <= high if closed_high else value < high)):
-                raise AvatarkitError(f"train.{name} must be a number in ({low}, {high}{']' if closed_high else ')'}, got {value!r}")
-
-        if self.iterations is not None:
-            integer("iterations", 1)
-        integer("sh_degree", 0, 3)
-        number("image_scale", 0.0, 16.0, True)
-        integer("log_every", 1)
-        integer("preview_every", 0)
-        integer("checkpoint_every", 1)  # the loop saves when step % checkpoint_every == 0
+        check_range("train.iterations", self.iterations, 1, integer=True, optional=True)
+        check_range("train.sh_degree", self.sh_degree, 0, 3, integer=True)
+        check_range("train.image_scale", self.image_scale, 0, 16, open_low=True)
+        check_range("train.log_every", self.log_every, 1, integer=True)
+        check_range("train.preview_every", self.preview_every, 0, integer=True)
+        # the loop saves when step % checkpoint_every == 0
+        check_range("train.checkpoint_every", self.checkpoint_every, 1, integer=True)
         if self.on_nonfinite not in ("stop", "rollback"):
             raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got {self.on_nonfinite!r}")
-        number("rollback_lr_factor", 0.0, 1.0, False)
+        check_range("train.rollback_lr_factor", self.rollback_lr_factor, 0, 1, open_low=True, open_high=True)
 
 
 class NonFiniteError(AvatarkitError):

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from avatarkit.checks import check_range
 from avatarkit.data.base import check_rotation
 from avatarkit.data.captured import avatarkit_to_opencv_K
 from avatarkit.data.colmap import read_model, write_model
@@ -86,16 +87,10 @@ class PreprocessSettings:
 
 def _check(s: PreprocessSettings) -> None:
     def integer(name: str, low: int, optional: bool = False) -> None:
-        value = getattr(s, name)
-        if optional and value is None:
-            return
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise AvatarkitError(f"{name} must be an integer >= {low}{' or null' if optional else ''}, got {value!r}")
+        check_range(name, getattr(s, name), low, integer=True, optional=optional)
 
     def number(name: str, low: float, high: float) -> None:
-        value = getattr(s, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not low < value <= high:
-            raise AvatarkitError(f"{name} must be a number in ({low}, {high}], got {value!r}")
+        check_range(name, getattr(s, name), low, high, open_low=True)
 
     for key in ("input", "out"):
         if not getattr(s, key):

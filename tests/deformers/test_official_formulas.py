@@ -13,13 +13,11 @@ pose); GauHuman ``nets/mlp_delta_weight_lbs.py`` (offset MLP), ``scene/dataset_r
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import trimesh
-from omegaconf import OmegaConf
 from scipy.spatial import cKDTree
 from torch.nn import functional as F
 
@@ -29,8 +27,8 @@ from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.lbs import canonical_body_pose, subdivide_to_count
 from avatarkit.gaussians import GaussianSet
+from builders import compose_group
 
-CONF = Path(__file__).resolve().parents[2] / "avatarkit" / "conf" / "deformer"
 SH_C0 = 0.28209479177387814
 #: people_2m.yaml's regulariser weights (zju_3m.yaml: K 6 and 0.01 for the five std terms).
 PEOPLE_2M = {"CANONICAL_SPACE_REG_K": 3, "LAMBDA_STD_Q": 0.001, "LAMBDA_STD_S": 0.001, "LAMBDA_STD_O": 0.001,
@@ -44,9 +42,15 @@ def body(tmp_path_factory):
     return build_body("smpl", model_path=str(path))
 
 
-def preset(name: str, **small) -> dict:
-    """A conf/deformer preset as a dict, with size keys shrunk for a test."""
-    return {**OmegaConf.to_container(OmegaConf.load(CONF / f"{name}.yaml")), **small}
+def preset(name: str, *small: str) -> dict:
+    """A composed deformer preset (``deformer=<name>``) as a dict, sizes shrunk by ``small``
+    (overrides below ``deformer``, ``weights.resolution=16``)."""
+    return compose_group("deformer", name, [f"deformer.{s}" for s in small])
+
+
+def voxel(verts, W, **cfg) -> sw.VoxelWeights:
+    """GART's voxel source over a body's vertices [V, 3] and weights [V, J]."""
+    return sw.VoxelWeights(sw.VoxelWeights.Config(**cfg), verts, W)
 
 
 def prepared(body, cfg: dict):
@@ -125,15 +129,16 @@ def test_total_variation_and_magnitude_are_garts():
 
 def test_gart_preset_weights_are_the_profiles():
     cfg = preset("gart")
-    assert (cfg["voxel_tv"], cfg["latent_tv"]) == (PEOPLE_2M["LAMBDA_STD_W"], PEOPLE_2M["LAMBDA_STD_W_REST"])
-    assert (cfg["voxel_correction"], cfg["latent_magnitude"]) == (PEOPLE_2M["LAMBDA_W_NORM"], PEOPLE_2M["LAMBDA_W_REST_NORM"])
+    w = cfg["weights"]
+    assert (w["tv"], w["latent_tv"]) == (PEOPLE_2M["LAMBDA_STD_W"], PEOPLE_2M["LAMBDA_STD_W_REST"])
+    assert (w["magnitude"], w["latent_magnitude"]) == (PEOPLE_2M["LAMBDA_W_NORM"], PEOPLE_2M["LAMBDA_W_REST_NORM"])
     assert [cfg[f"knn_std_{a}"] for a in ("q", "s", "o", "color", "sh")] == [
         PEOPLE_2M[f"LAMBDA_STD_{a}"] for a in ("Q", "S", "O", "CD", "CH")]  # fmt: skip
     assert cfg["knn_std_k"] == PEOPLE_2M["CANONICAL_SPACE_REG_K"] and cfg["small_scale"] == PEOPLE_2M["LAMBDA_SMALL_SCALE"]
 
 
 def test_gart_regularisers_are_the_official_terms(body):
-    deformer = prepared(body, preset("gart", voxel_resolution=16, voxel_smoothing=2))
+    deformer = prepared(body, preset("gart", "weights.resolution=16", "weights.smoothing=2"))
     params, attrs = deformer.initial(None, sh_degree=1)
     g = torch.Generator().manual_seed(1)
     params = {k: (v + 0.1 * torch.randn(v.shape, generator=g)).double() for k, v in params.items()}
@@ -181,7 +186,7 @@ def test_base_grid_is_garts(body):
     ref = gart_idw(ref_nodes, verts.double(), W.double(), 30).T.reshape(1, -1, *shape)
     torch.testing.assert_close(ours.double(), gart_diffuse(ref, 2)[0], rtol=0, atol=1e-5)
     # A lookup at a node returns that node's value (grid_sample with align_corners=True).
-    vw = sw.VoxelWeights(verts.float(), W.float(), 16, 30, 2, 0, 1e-4)
+    vw = voxel(verts.float(), W.float(), resolution=16, smoothing=2)
     with torch.no_grad():
         at_nodes = vw(bounds.nodes(shape))
     torch.testing.assert_close(at_nodes, vw.base.reshape(W.shape[1], -1).T, rtol=0, atol=1e-5)
@@ -189,7 +194,7 @@ def test_base_grid_is_garts(body):
 
 def test_voxel_weights_are_left_unnormalised(body):
     verts, W = body(betas=torch.zeros(1, 10)).vertices[0].detach(), body.lbs_weights.detach()
-    vw = sw.VoxelWeights(verts, W, 16, 30, 2, 2, 1e-4)
+    vw = voxel(verts, W, resolution=16, smoothing=2, latent_bones=2)
     with torch.no_grad():
         vw.correction.fill_(0.01)
         w = vw(verts)
@@ -216,7 +221,7 @@ def test_voxel_weights_at_the_vertices_are_the_bodys_within_the_interpolation_er
     """
     verts = body(betas=torch.zeros(1, 10), body_pose=canonical_body_pose("da", 24)).vertices[0].detach().float()
     W = body.lbs_weights.detach().float()
-    vw = sw.VoxelWeights(verts, W, 64, 30, 0, 0, 1e-4)
+    vw = voxel(verts, W, resolution=64, smoothing=0)
     with torch.no_grad():
         got = vw(verts).double()
     error = (0.5 * (got - W.double()).abs().sum(1)).numpy()
@@ -274,8 +279,8 @@ def test_hugs_weight_target_is_the_gated_top_k(body):
 
 
 def test_hugs_weight_loss_uses_the_target(body):
-    deformer = prepared(body, preset("hugs", init_count=0, triplane_resolution=16, triplane_channels=4,
-                                     triplane_prefit_steps=2))  # fmt: skip
+    deformer = prepared(body, preset("hugs", "init_count=0", "weights.resolution=16", "weights.channels=4",
+                                     "weights.prefit_steps=2"))  # fmt: skip
     params, attrs = deformer.initial(None, sh_degree=0)
     gs = GaussianSet(params, attrs)
     term = deformer.regularisers(gs, None, torch.ones(len(gs), dtype=torch.bool))["lbs"]
@@ -352,11 +357,11 @@ def test_initial_colours_are_the_official_ones(body):
     GauHuman RGB2SH(127/255) (U(0,1)/255 as SH, through SH2RGB and a uint8 ply); GaussianAvatars
     U(0, 1)/255 as SH."""
     official = {"gart": 0.0, "hugs": 0.5, "gauhuman": (127 / 255 - 0.5) / SH_C0}
-    small = {"gart": {"voxel_resolution": 16, "voxel_smoothing": 1},
-             "hugs": {"init_count": 0, "triplane_resolution": 8, "triplane_channels": 2, "triplane_prefit_steps": 0},
-             "gauhuman": {}}  # fmt: skip
+    small = {"gart": ["weights.resolution=16", "weights.smoothing=1"],
+             "hugs": ["init_count=0", "weights.resolution=8", "weights.channels=2", "weights.prefit_steps=0"],
+             "gauhuman": []}  # fmt: skip
     for name, sh in official.items():
-        params, _ = prepared(body, preset(name, **small[name])).initial(None, sh_degree=0)
+        params, _ = prepared(body, preset(name, *small[name])).initial(None, sh_degree=0)
         torch.testing.assert_close(params["sh_dc"].double(), torch.full_like(params["sh_dc"].double(), sh),
                                    rtol=0, atol=1e-6, msg=name)  # fmt: skip
     tb = DEFORMERS.build(preset("triangle_binding"), body=body)
@@ -366,7 +371,7 @@ def test_initial_colours_are_the_official_ones(body):
 
 def test_gart_adds_the_global_translation_once(body):
     """GART: μ = Σ(w·T)·μ_c + trans, with weights that need not sum to one."""
-    deformer = prepared(body, preset("gart", voxel_resolution=16, voxel_smoothing=1))
+    deformer = prepared(body, preset("gart", "weights.resolution=16", "weights.smoothing=1"))
     params, attrs = deformer.initial(None, sh_degree=1)
     gs = GaussianSet(params, attrs)
     with torch.no_grad():

@@ -2,23 +2,17 @@
 conditions written out here (train.py of 3DGS/GaussianAvatars/GauHuman, HUGS's gs_trainer.py,
 GART's solver.py), in avatarkit's count of steps taken."""
 
-from pathlib import Path
-
 import pytest
 import torch
-import yaml
 
 from avatarkit.densifiers import DENSIFIERS, Schedule
 from avatarkit.engine.schedule import PaperSchedule
-from builders import compose_run
+from builders import compose_group, compose_run
 from densify_fixtures import context, gaussian_set, iso
 
-CONF = Path(__file__).resolve().parents[2] / "avatarkit" / "conf" / "densifier"
-
-
 def preset(name, **overrides):
-    """A densifier built from conf/densifier/<name>.yaml."""
-    return DENSIFIERS.build({**yaml.safe_load((CONF / f"{name}.yaml").read_text()), **overrides})
+    """A densifier built from its composed preset (``densifier=<name>``)."""
+    return DENSIFIERS.build({**compose_group("densifier", name), **overrides})
 
 
 def method_schedule(method, iterations):

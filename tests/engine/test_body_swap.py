@@ -21,7 +21,8 @@ from builders import FAST, compose_run, method_names
 BODY_MODELS = ["native", "anny", "cage"]
 #: Deformer sizes shrunk for a two-step run, where the method has them (HUGS starts
 #: from 110k Gaussians; a 256² triplane prefit takes a minute on two cores).
-TINY_DEFORMER = {"init_count": 0, "triplane_resolution": 32, "triplane_prefit_steps": 2, "voxel_resolution": 16}
+TINY_DEFORMER = {"init_count": 0}
+TINY_WEIGHTS = {"triplane": {"resolution": 32, "prefit_steps": 2}, "voxel": {"resolution": 16}}
 
 
 def tiny_run(method: str, body: str) -> dict:
@@ -33,6 +34,8 @@ def tiny_run(method: str, body: str) -> dict:
     cfg = compose_run(overrides)
     deformer = cfg["deformer"]
     deformer.update({k: v for k, v in TINY_DEFORMER.items() if k in deformer})
+    if "weights" in deformer:
+        deformer["weights"].update(TINY_WEIGHTS.get(deformer["weights"]["name"], {}))
     return cfg
 
 

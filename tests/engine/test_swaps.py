@@ -4,18 +4,15 @@ a time, and trains two steps; the combinations that cannot work say why in one l
 from __future__ import annotations
 
 import math
-from pathlib import Path
-
 import pytest
 
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
-from builders import FAST, compose_run, fast, method_names
+from builders import FAST, compose_run, fast, group_options, method_names
 
-CONF = Path(__file__).resolve().parents[2] / "avatarkit" / "conf"
-PRESETS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml")) for group in ("deformer", "densifier")}
-SMALL = {"hugs": ["deformer.init_count=0", "deformer.triplane_resolution=32", "deformer.triplane_prefit_steps=10"],
-         "gart": ["deformer.voxel_resolution=16", "deformer.voxel_smoothing=2"]}  # fmt: skip
+PRESETS = {group: group_options(group) for group in ("deformer", "densifier")}
+SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.weights.prefit_steps=10"],
+         "gart": ["deformer.weights.resolution=16", "deformer.weights.smoothing=2"]}  # fmt: skip
 
 #: (method, group, preset) → what the error must say.
 INCOMPATIBLE = {

@@ -1,5 +1,6 @@
 # NeRSemble as prepared for GaussianAvatars (transforms_*.json + per-timestep FLAME npz).
-name: nersemble
+defaults:
+  - /dataset/nersemble@_here_
+  - _self_
+
 root: ???
-background: [1.0, 1.0, 1.0]
-cache_mb: 512

@@ -1,20 +1,19 @@
 # @package _global_
 # PeopleSnapshot as preprocessed by InstantAvatar (cameras.npz, images/, masks/*.npy, poses).
 # Splits: the subject's published frame ranges (subject: auto reads the root folder's name).
+defaults:
+  - /dataset/peoplesnapshot@data
+  - _self_
+
 data:
-  name: peoplesnapshot
   root: ???
-  subject: auto
   splits:                 # null: the subject's; [start, stop, step], stop exclusive, e.g. data.splits.train=[0,100,2]
     train: null
     val: null
     test: null
-  refined_poses: true     # poses/anim_nerf_{split}.npz where present
-  # White, as GART's PeopleSnapshot profiles have it (people_*.yaml leave DEFAULT_BG at its
-  # [1,1,1] default; training draws a random one) and the InstantAvatar protocol scores it.
-  # GauHuman's method config sets black, its code's background on every dataset.
-  background: [1.0, 1.0, 1.0]
-  cache_mb: 512
+  # background: white, the default, as GART's PeopleSnapshot profiles have it (people_*.yaml
+  # leave DEFAULT_BG at its [1,1,1] default; training draws a random one) and the InstantAvatar
+  # protocol scores it. GauHuman's method config sets black, its code's background on every dataset.
 # One camera: 3DGS's camera extent is 0 and would zero the position learning rate. GauHuman's
 # loader uses a radius of 1 for a single view; unscaled learning rates are the same thing.
 lr:

@@ -32,18 +32,14 @@ train:
   random_background: true  # RAND_BG_FLAG
 
 lr:
-  means: 1.6e-4            # LR_P, not multiplied by a scene extent
-  means_final: 1.6e-6      # LR_P_FINAL, over TOTAL_steps
+  # LR_P 1.6e-4 decaying to LR_P_FINAL 1.6e-6 over TOTAL_steps, LR_S 5e-3 and LR_O 0.05 are
+  # the defaults (lr.means, means_final, scales, opacities); LR_P is not multiplied by a scene extent:
   means_scale_by_extent: false
   quats: 5.0e-3
-  scales: 5.0e-3
-  opacities: 0.05
   sh_dc: 5.0e-3
   sh_rest: 2.5e-4          # LR_SPH / 20
-  extra:
-    weight_source.correction: 1.0e-4  # LR_W
-    weight_source.extra: 3.0e-5       # LR_W_REST
-    latent: 3.0e-5                    # LR_W_REST_BONES, constant
+  # lr.extra: LR_W 1e-4 (weight_source.correction), LR_W_REST 3e-5 (weight_source.extra) and
+  # LR_W_REST_BONES 3e-5, constant (latent): the deformer's own rates (LBS.learning_rates)
   extra_final:             # decaying from W_START_STEP to TOTAL_steps
     weight_source.correction: 1.0e-5  # LR_W_FINAL
     weight_source.extra: 3.0e-6       # LR_W_REST_FINAL

@@ -10,24 +10,16 @@ defaults:
 schedule:
   paper_iterations: 1200   # train_zju_mocap_refine.sh --iterations 1200; the synthetic presets run 3000
   densify_from: 400
-  densify_until: 1000
-  densify_every: 100
+  densify_until: 1000      # densification_interval 100, size pruning after 3000 and SH +1 every 1000: the defaults
   opacity_reset_every: 0   # starts after 3000 steps in the official code: never within 1200
-  prune_big_after: 3000
-  sh_up_every: 1000
   unscaled:
     lr_end: {means: 30000} # position_lr_max_steps: at step 1200 the rate is 0.01^(1200/30000) = 0.83× its start
 
 data:
   background: [0.0, 0.0, 0.0]
+# train.sh_degree 3: the default
 
-train:
-  sh_degree: 3
-
-lr:
-  extra:
-    weight_source.offsets: 5.0e-5
-    refiner: 5.0e-5
+# lr.extra: weight_source.offsets and refiner 5e-5, the deformer's own rates (LBS.learning_rates)
 
 loss:
   l1: 1.0

@@ -12,21 +12,14 @@ schedule:
   densify_until: 600000
   densify_every: 2000
   opacity_reset_every: 60000
-  prune_big_after: 60000
-  sh_up_every: 1000
+  prune_big_after: 60000   # SH +1 every 1000 steps: the default
   floors: {densify_every: 100, opacity_reset_every: 1000, sh_up_every: 100}
 
-lr:
+lr:                         # quats 1e-3, opacities 0.05, SH 2.5e-3 and 1.25e-4: the defaults (3DGS's)
   means: 5.0e-3             # × camera extent, decaying over position_lr_max_steps 600,000 = the run's end
   means_final: 5.0e-5
-  quats: 1.0e-3
   scales: 1.7e-2
-  opacities: 0.05
-  sh_dc: 2.5e-3
-  sh_rest: 1.25e-4
 
-loss:
-  l1: 0.8
-  ssim: 0.2
+loss:                       # L1 0.8, D-SSIM 0.2 (lambda_dssim): the defaults
   xyz_local: 0.01
   scale_local: 1.0

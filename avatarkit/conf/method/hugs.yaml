@@ -9,12 +9,11 @@ defaults:
 
 schedule:
   paper_iterations: 15000  # hugs_human.yaml num_steps 14998 (the loop runs 14,999); the synthetic presets run 3000
-  densify_from: 3000       # densify_from_iter, densify_until_iter, densification_interval
-  densify_until: 15000
+  densify_from: 3000       # densify_from_iter, densify_until_iter (15000: the default), densification_interval
   densify_every: 600
   opacity_reset_every: 0   # no human opacity reset (opacity_reset_interval is the scene's)
-  prune_big_after: 3000    # world-size pruning at every densification (all after 3000)
-  sh_up_every: 1000
+  # world-size pruning at every densification (all after 3000: prune_big_after's default);
+  # SH +1 every 1000 steps: the default
   unscaled:
     lr_end: {means: 30000} # position_max_steps: 30,000 whatever the run's length
 
@@ -26,11 +25,8 @@ lr:
   means: 3.2e-4            # position_init 1.6e-4 × smpl_spatial 2.0, no scene extent
   means_final: 3.2e-6      # position_final × smpl_spatial
   means_scale_by_extent: false
-  extra:
-    weight_source.planes: 1.0e-3
-    weight_source.decoder: 1.0e-4
+  # lr.extra: weight_source.planes 1e-3, weight_source.decoder 1e-4, the deformer's own
+  # rates (LBS.learning_rates)
 
-loss:
-  l1: 0.8
-  ssim: 0.2
+loss:                      # L1 0.8, D-SSIM 0.2: the defaults
   mask_normalised: true    # hugs/losses: l1_loss(pred, gt, mask) = Σ|pred − gt| / Σmask; D-SSIM × Σmask / (H·W)

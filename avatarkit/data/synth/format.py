@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from avatarkit import memory
+from avatarkit.checks import check_range
 from avatarkit.data.base import DATASETS, Frame
 from avatarkit.data.nersemble import NersembleFormat
 from avatarkit.data.synth.subject import GENERATOR_VERSION, KINDS, SUPERSAMPLE, make_subject
@@ -138,13 +139,8 @@ def _restrict_cameras(frames: list[Frame], cameras: list[int]) -> list[Frame]:
 def _check_settings(cfg: SynthFormat.Config) -> None:
     """Refuses settings of the wrong type or range before anything is generated."""
 
-    def integer(name: str, low: int, high: int | None = None, optional: bool = False) -> None:
-        value = getattr(cfg, name)
-        if optional and value is None:
-            return
-        if isinstance(value, bool) or not isinstance(value, int) or value < low or (high is not None and value > high):
-            bound = f"{low}..{high}" if high is not None else f">= {low}"
-            raise AvatarkitError(f"data.{name} must be an integer {bound}{' or null' if optional else ''}, got {value!r}")
+    def integer(name: str, low: int, optional: bool = False) -> None:
+        check_range(f"data.{name}", getattr(cfg, name), low, integer=True, optional=optional)
 
     if cfg.kind not in ("head", "body"):
         raise AvatarkitError(f"data.kind must be 'head' or 'body', got {cfg.kind!r}")

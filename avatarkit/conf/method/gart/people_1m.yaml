@@ -9,7 +9,7 @@ method_name: gart_people_1m  # a name without the folder's slash (run files, exp
 
 schedule:
   paper_iterations: 2000  # TOTAL_steps; the synthetic presets run 3000 (train.iterations)
-  densify_from: 100
+  # DENSIFY_START 100: gart's
   densify_until: 1500
   densify_every: 301
   prune_from: 100

@@ -9,7 +9,7 @@ method_name: gart_people_30s  # a name without the folder's slash (run files, ex
 
 schedule:
   paper_iterations: 1000  # TOTAL_steps; the synthetic presets run 3000 (train.iterations)
-  densify_from: 100
+  # DENSIFY_START 100: gart's
   densify_until: 800
   densify_every: 201
   prune_from: 100

@@ -1,2 +1,0 @@
-name: flame
-model_path: null   # null: the file the dataset ships (synthetic subjects do)

@@ -1,2 +1,0 @@
-name: smpl
-model_path: null
