@@ -63,12 +63,12 @@ def defaults(config_cls: type) -> dict[str, Any]:
     return out
 
 
-def node(config_cls: type, name: str | None = None, parent: tuple[str, type] | None = None) -> dict[str, Any]:
-    """The config node of a ``Config`` dataclass.
+def node(config_cls: type, name: str, parent: tuple[str, type] | None = None) -> dict[str, Any]:
+    """The config node of a registry entry's ``Config`` dataclass.
 
     Args:
         config_cls: the dataclass.
-        name: the registry name the node carries as ``name`` (None: no ``name`` key).
+        name: the registry name the node carries as ``name``.
         parent: (name, Config) of the entry whose node this one composes; the node then
             holds only the fields that are new or whose default differs.
     """
@@ -77,12 +77,14 @@ def node(config_cls: type, name: str | None = None, parent: tuple[str, type] | N
     groups = {f.name: f.metadata["group"] for f in dataclasses.fields(config_cls) if "group" in f.metadata}
     entries: list[Any] = [parent[0]] if parent else []
     for key, group in groups.items():
-        if key not in inherited or inherited[key] != values[key]:
+        if key not in inherited:
             entries.append({group: values[key]})
+        elif inherited[key] != values[key]:  # the parent's node chose another
+            entries.append({f"override {group}": values[key]})
     own = {k: v for k, v in values.items() if k not in groups and (k not in inherited or inherited[k] != v)}
     # _self_ first where no parent is composed, so that ``name`` leads the printed config
     order = [*entries, "_self_"] if parent else ["_self_", *entries]
-    return {"defaults": order, **({"name": name} if name else {}), **own}
+    return {"defaults": order, "name": name, **own}
 
 
 def parent_entry(reg: registry.Registry[Any], cls: type) -> tuple[str, type] | None:

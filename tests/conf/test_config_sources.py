@@ -28,10 +28,10 @@ def preset_files() -> list[Path]:
     return sorted(p for d in PRESET_DIRS for p in (CONF / d).rglob("*.yaml"))
 
 
-def composed(conf_dir: Path, overrides: list[str]) -> dict[str, Any]:
+def composed(conf_dir: Path, overrides: list[str], primary: str | None = "train") -> dict[str, Any]:
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(conf_dir), version_base="1.3"):
-        cfg = compose("train", overrides=overrides)
+        cfg = compose(primary, overrides=overrides)
     return OmegaConf.to_container(cfg, resolve=False)
 
 
@@ -92,9 +92,9 @@ def test_a_bare_component_composes_to_its_dataclass_defaults(group, name):
     cls = registry.ALL[kind].get(name)
     expected = {"name": name, **store.defaults(cls.Config)}
     if group == "deformer/weights":
-        cfg = composed(CONF, [f"deformer=lbs", f"deformer/weights={name}"])["deformer"]["weights"]
+        cfg = composed(CONF, ["+deformer=lbs", f"deformer/weights={name}"], None)["deformer"]["weights"]
     else:
-        cfg = composed(CONF, [f"{group}={name}"])[group]
+        cfg = composed(CONF, [f"+{group}={name}"], None)[group]
     if "weights" in expected:  # the weight source's own node, with its defaults
         source = sw.WEIGHT_SOURCES.get(expected["weights"])
         expected["weights"] = {"name": expected["weights"], **store.defaults(source.Config)}

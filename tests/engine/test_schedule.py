@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from avatarkit.deformers.lbs import LBS
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
@@ -68,15 +69,16 @@ def test_hugs_position_lr_is_position_init_times_smpl_spatial_over_30000_steps(i
 def test_gart_position_and_interval_lrs_at_the_3000_step_profile():
     sched, lr = run_schedule("gart", 3000)
     assert lr["means_scale_by_extent"] is False  # LR_P is used as it is
+    extra = {**LBS.learning_rates, **lr["extra"]}  # the deformer's own rates, as the trainer reads them
     for step in [0, 1499, 1500, 1501, 2250, 2999]:
         ours = sched.lr("means", step, lr["means"], lr["means_final"])
         assert ours == pytest.approx(official_expon(step, 1.6e-4, 1.6e-6, lr_delay_mult=0.01, max_steps=3000)), step
         for group, init, final in [("weight_source.correction", 1e-4, 1e-5), ("weight_source.extra", 3e-5, 3e-6)]:
-            ours = sched.lr(group, step, lr["extra"][group], lr["extra_final"][group])
+            ours = sched.lr(group, step, extra[group], lr["extra_final"][group])
             theirs = official_interval(step, 1500, 3000, init, final, lr_delay_mult=0.01)
             assert ours == pytest.approx(theirs, rel=1e-12, abs=0), (group, step)
         # The latent-bone MLP keeps LR_W_REST_BONES, stepped only once pose optimisation starts.
-        assert sched.lr("latent", step, lr["extra"]["latent"], lr["extra"]["latent"]) == (3e-5 if step >= 1500 else 0)
+        assert sched.lr("latent", step, extra["latent"], extra["latent"]) == (3e-5 if step >= 1500 else 0)
 
 
 def test_a_horizon_equal_to_the_run_scales_with_it():
