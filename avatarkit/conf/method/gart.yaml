@@ -32,12 +32,10 @@ train:
   random_background: true  # RAND_BG_FLAG
 
 lr:
-  means: 1.6e-4            # LR_P, not multiplied by a scene extent
-  means_final: 1.6e-6      # LR_P_FINAL, over TOTAL_steps
+  # LR_P 1.6e-4 decaying to LR_P_FINAL 1.6e-6 over TOTAL_steps, LR_S 5e-3 and LR_O 0.05 are
+  # the defaults (lr.means, means_final, scales, opacities); LR_P is not multiplied by a scene extent:
   means_scale_by_extent: false
   quats: 5.0e-3
-  scales: 5.0e-3
-  opacities: 0.05
   sh_dc: 5.0e-3
   sh_rest: 2.5e-4          # LR_SPH / 20
   extra:
