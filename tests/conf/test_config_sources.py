@@ -115,6 +115,7 @@ def test_no_component_yaml_copies_a_dataclass(group):
 
 
 def test_an_entry_extending_another_composes_it():
+    from avatarkit.deformers import DEFORMERS
     from avatarkit.densifiers import DENSIFIERS
 
     assert store.parent_entry(DEFORMERS, DEFORMERS.get("pose_residual"))[0] == "lbs"
