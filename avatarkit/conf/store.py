@@ -108,3 +108,7 @@ def register() -> None:
             store.store(group=group, name=name, node=node(cls.Config, name, parent_entry(reg, cls)))
     for section, cls in settings_classes().items():
         store.store(group="settings", name=section, package=section, node=defaults(cls))
+    # The protocol presets (conf/protocol/) compose this node `@_here_` and hold what differs.
+    from avatarkit.eval.protocol import Protocol
+
+    store.store(group="settings", name="protocol", node=plain(dataclasses.asdict(Protocol())))

@@ -20,7 +20,10 @@ from avatarkit.deformers import skinning_weights as sw
 
 CONF = Path(store.__file__).resolve().parent
 #: Folders whose files compose a node and state what differs, and how to select each file.
-PRESET_DIRS = {"method": "method", "deformer": "deformer", "densifier": "densifier", "debug": "debug", "data": "data"}
+PRESET_DIRS = {"method": "method", "deformer": "deformer", "densifier": "densifier", "debug": "debug", "data": "data",
+               "protocol": "protocol"}
+#: The command config a preset folder belongs to, where it is not `train`.
+PRIMARY = {"protocol": "eval"}
 
 
 def preset_files() -> list[Path]:
@@ -68,7 +71,7 @@ def test_a_preset_sets_no_key_to_the_value_it_would_inherit(path, tmp_path):
     stripped = yaml.safe_dump({"defaults": defaults} if defaults else {})
     (copy / path.relative_to(CONF)).write_text(header + stripped)
     overrides, package = selection(path)
-    inherited = composed(copy, overrides)
+    inherited = composed(copy, overrides, PRIMARY.get(package[0] if package else "", "train"))
     for prefix in package:
         inherited = inherited[prefix]
     # OmegaConf's YAML reading (5.0e5 is a float), as Hydra reads the file

@@ -5,17 +5,11 @@
 # with test-time pose refinement on the test split (solver.py testtime_pose_optimization:
 # SGD, lr 3e-3, 300 steps, ×0.5 every 70 as tg_fitting_eval passes it). Results without
 # refinement are reported too (split `test`); refined ones as `test_tto`.
+defaults:
+  - /settings/protocol@_here_   # Protocol's defaults (avatarkit/eval/protocol.py): nerfbaselines'
+  - _self_
 name: gart
 mirrors: "GART (Lei et al. CVPR 2024), PeopleSnapshot: test_utils + solver.py test-time pose optimisation"
 background: [1.0, 1.0, 1.0]
-quantize: true
-region: full
-extra_regions: []
-bbox_inclusive: true
-fill_outside_box: false
-box_margin: 0.05
-psnr: image
-ssim: skimage
-lpips: {net: alex, rescale: false, scale: 1.0}
-tto: {enabled: true, splits: [test], steps: 300, lr: 3.0e-3, decay_every: 70, decay_factor: 0.5,
-      optimizer: sgd, params: [global_orient, body_pose, transl]}
+lpips: {rescale: false}
+tto: {enabled: true}

@@ -2,17 +2,14 @@
 # outside the projected 3D box of the posed SMPL (grown by 5 cm) set to the background,
 # float images clamped to 0..1 (no rounding), full image. PSNR per channel then averaged,
 # the 3DGS SSIM, LPIPS-VGG on 0..1 inputs; tables show LPIPS* = LPIPS × 1000.
+defaults:
+  - /settings/protocol@_here_   # Protocol's defaults (avatarkit/eval/protocol.py): nerfbaselines'
+  - _self_
 name: gauhuman
 mirrors: "GauHuman (Hu & Liu CVPR 2024), render.py: bound-mask fill, 3DGS SSIM, LPIPS-VGG (LPIPS* ×1000)"
 background: [0.0, 0.0, 0.0]
 quantize: false
-region: full
-extra_regions: []
-bbox_inclusive: true
 fill_outside_box: true
-box_margin: 0.05
 psnr: channel_mean
 ssim: 3dgs
 lpips: {net: vgg, rescale: false, scale: 1000.0}
-tto: {enabled: false, splits: [test], steps: 300, lr: 3.0e-3, decay_every: 70, decay_factor: 0.5,
-      optimizer: sgd, params: [global_orient, body_pose, transl]}

@@ -5,17 +5,12 @@
 # averaged (3DGS psnr on [3, H, W]), the 3DGS SSIM and lpipsPyTorch's default LPIPS
 # (AlexNet) on 0..1 inputs. The paper's numbers come from this code, not from the repo's
 # metrics.py (LPIPS-VGG): the maintainer says so in GaussianAvatars issue #35.
+defaults:
+  - /settings/protocol@_here_   # Protocol's defaults (avatarkit/eval/protocol.py): nerfbaselines'
+  - _self_
 name: gaussianavatars
 mirrors: "GaussianAvatars (Qian et al. CVPR 2024), train.py training_report: 3DGS PSNR/SSIM, LPIPS-AlexNet"
-background: dataset
 quantize: false
-region: full
-extra_regions: []
-bbox_inclusive: true
-fill_outside_box: false
-box_margin: 0.05
 psnr: channel_mean
 ssim: 3dgs
-lpips: {net: alex, rescale: false, scale: 1.0}
-tto: {enabled: false, splits: [test], steps: 300, lr: 3.0e-3, decay_every: 70, decay_factor: 0.5,
-      optimizer: sgd, params: [global_orient, body_pose, transl]}
+lpips: {rescale: false}
