@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from avatarkit.rotations import quat_to_rotmat, rotmat_to_quat
+
 #: Degree-0 real spherical harmonic, Y_0^0; rgb = 0.5 + SH_C0 · f_dc.
 SH_C0 = 0.28209479177387814
 
@@ -15,24 +17,97 @@ def inverse_sigmoid(x: Tensor) -> Tensor:
     return torch.log(x / (1 - x))
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Gaussians:
     """World-space Gaussians of one frame, activated, as a rasterizer takes them.
 
-    Either ``quats`` + ``scales`` or ``covars`` describe the shape; either ``sh`` (with
-    ``sh_degree``) or ``colors`` the appearance. ``sh_frames``, where set, says that the SH
-    coefficients are expressed in a per-Gaussian frame (GART): the colour seen along a world
-    direction d is SH(frameᵀ·d), evaluated outside the rasterizer.
+    The shape has two forms, one subclass each: :class:`QuatScaleGaussians` (a rotation and
+    three scales) and :class:`CovarianceGaussians` (a 3×3 covariance, where a deformer
+    pushes a general linear map into Σ). Code that needs one form asks for it
+    (:meth:`quat_scale`, :meth:`axis_scales`), never tests fields for None.
+
+    ``sh_frames``, where set, says that the SH coefficients are expressed in a per-Gaussian
+    frame (GART): the colour seen along a world direction d is SH(frameᵀ·d), evaluated
+    outside the rasterizer.
     """
 
     means: Tensor  # [N, 3]
     opacities: Tensor  # [N]
-    quats: Tensor | None = None  # [N, 4] wxyz
-    scales: Tensor | None = None  # [N, 3] linear
-    covars: Tensor | None = None  # [N, 3, 3]
-    sh: Tensor | None = None  # [N, K, 3]
-    colors: Tensor | None = None  # [N, 3]
+    sh: Tensor  # [N, K, 3]
     sh_frames: Tensor | None = None  # [N, 3, 3], columns = the frame's axes in world space
+
+    def raster_shape(self) -> dict[str, Tensor | None]:
+        """The shape as ``RasterInputs`` takes it: ``quats`` and ``scales``, or ``covars``."""
+        raise NotImplementedError
+
+    def quat_scale(self) -> tuple[Tensor, Tensor]:
+        """Unit quaternions, wxyz [N, 4], and linear scales [N, 3] (as 3DGS files store them)."""
+        raise NotImplementedError
+
+    def covariances(self) -> Tensor:
+        """Σ of each Gaussian. [N, 3, 3]"""
+        raise NotImplementedError
+
+    def axis_scales(self) -> Tensor:
+        """The standard deviation along each principal axis, detached (densifiers' size tests). [N, 3]"""
+        raise NotImplementedError
+
+
+@dataclass(kw_only=True)
+class QuatScaleGaussians(Gaussians):
+    quats: Tensor  # [N, 4] wxyz
+    scales: Tensor  # [N, 3] linear
+
+    def raster_shape(self) -> dict[str, Tensor | None]:
+        return {"quats": self.quats, "scales": self.scales, "covars": None}
+
+    def quat_scale(self) -> tuple[Tensor, Tensor]:
+        return torch.nn.functional.normalize(self.quats, dim=-1), self.scales
+
+    def covariances(self) -> Tensor:
+        L = quat_to_rotmat(torch.nn.functional.normalize(self.quats, dim=-1)) * self.scales[..., None, :]  # R·S
+        return L @ L.transpose(-1, -2)
+
+    def axis_scales(self) -> Tensor:
+        return self.scales.detach()
+
+
+@dataclass(kw_only=True)
+class CovarianceGaussians(Gaussians):
+    covars: Tensor  # [N, 3, 3]
+
+    def raster_shape(self) -> dict[str, Tensor | None]:
+        return {"quats": None, "scales": None, "covars": self.covars}
+
+    def quat_scale(self) -> tuple[Tensor, Tensor]:
+        # float64 eigenvectors: float32's lose the axes of nearly round or very thin Gaussians
+        quats, scales = covariance_to_quat_scale(self.covars.double())
+        return quats.to(self.covars.dtype), scales.to(self.covars.dtype)
+
+    def covariances(self) -> Tensor:
+        return self.covars
+
+    def axis_scales(self) -> Tensor:
+        return torch.linalg.eigvalsh(self.covars.detach()).clamp_min(0).sqrt()
+
+
+def covariance_to_quat_scale(covars: Tensor) -> tuple[Tensor, Tensor]:
+    """Rotation and scales of covariances: Σ = R·diag(s²)·Rᵀ with det R = +1.
+
+    The eigenvectors (one flipped where needed so det = +1) give the quaternion, the square
+    roots of the eigenvalues the scales; Σ = R·S²·Rᵀ holds exactly, whatever matrix made Σ.
+
+    Args:
+        covars: symmetric positive semi-definite matrices (symmetrised here). [N, 3, 3]
+
+    Returns:
+        Unit quaternions, wxyz [N, 4], and scales (standard deviations) [N, 3].
+    """
+    sym = 0.5 * (covars + covars.transpose(-1, -2))  # [N, 3, 3]
+    evals, evecs = torch.linalg.eigh(sym)  # [N, 3], [N, 3, 3] (columns)
+    flip = torch.linalg.det(evecs) < 0  # [N]
+    evecs = torch.where(flip[:, None, None], evecs * evecs.new_tensor([1.0, 1.0, -1.0]), evecs)
+    return rotmat_to_quat(evecs), evals.clamp_min(0).sqrt()
 
 
 def fused_adam(groups: list[dict], eps: float) -> torch.optim.Adam:

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from avatarkit.body_models import BodyModelOutput
 from avatarkit.deformers import DEFORMERS, Deformer
-from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.gaussians import Gaussians, GaussianSet, QuatScaleGaussians, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
 
 
@@ -37,7 +37,7 @@ class VertexSkinning(Deformer):
         v = gaussians["vertex"]  # [N]
         A = torch.einsum("nj,jxy->nxy", self.body.lbs_weights[v], posed.joint_transforms[0])  # [N, 4, 4]
         rest = posed.v_shaped[0, v] + gaussians["means"]  # [N, 3]
-        return Gaussians(means=(A[:, :3, :3] @ rest[..., None])[..., 0] + A[:, :3, 3],  # [N, 3]
+        return QuatScaleGaussians(means=(A[:, :3, :3] @ rest[..., None])[..., 0] + A[:, :3, 3],  # [N, 3]
                          quats=quat_multiply(rotmat_to_quat(A[:, :3, :3]), gaussians["quats"]),  # [N, 4]
                          scales=gaussians["scales"].exp(), opacities=torch.sigmoid(gaussians["opacities"])[:, 0],
                          sh=torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1))  # fmt: skip

@@ -72,3 +72,24 @@ def test_optimizer_is_fused_adam_and_steps_as_the_per_op_adam():
     for p, q in zip(params, ref_params):
         torch.testing.assert_close(p.detach(), q.detach(), rtol=1e-6, atol=1e-6)
         torch.testing.assert_close(fused.state[p]["exp_avg_sq"], ref.state[q]["exp_avg_sq"], rtol=1e-6, atol=0)
+
+
+def test_the_two_shape_forms_describe_the_same_gaussians():
+    from avatarkit.gaussians import CovarianceGaussians, QuatScaleGaussians
+
+    g = torch.Generator().manual_seed(1)
+    n = 40
+    common = dict(means=torch.randn(n, 3, generator=g), opacities=torch.rand(n, generator=g),
+                  sh=torch.randn(n, 4, 3, generator=g))  # fmt: skip
+    scales = torch.rand(n, 3, generator=g) * 0.2 + 0.01
+    a = QuatScaleGaussians(quats=torch.randn(n, 4, generator=g) * 3, scales=scales, **common)  # unnormalised
+    b = CovarianceGaussians(covars=a.covariances(), **common)
+    assert a.raster_shape()["covars"] is None and b.raster_shape()["quats"] is None
+    # the principal standard deviations agree whichever form holds them (eigvalsh sorts them)
+    torch.testing.assert_close(b.axis_scales(), scales.sort(-1).values, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(a.axis_scales(), scales)
+    # a covariance's quaternion and scales rebuild that covariance
+    rebuilt = QuatScaleGaussians(quats=b.quat_scale()[0], scales=b.quat_scale()[1], **common)
+    torch.testing.assert_close(rebuilt.covariances(), b.covars, rtol=1e-4, atol=1e-7)
+    q, _ = a.quat_scale()
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(n))

@@ -91,18 +91,16 @@ class Avatar(nn.Module):
         sh_degree = self.sh_degree if sh_degree is None else sh_degree
         settings = self.settings if render_mode is None else replace(self.settings, render_mode=render_mode)
         K, w2c, W, H = scaled_camera(frame, image_scale)
-        colors = gs.colors
+        colors = None
         if gs.sh_frames is not None:  # SH in per-Gaussian frames: colour computed here
             centre = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3]).to(gs.means)  # [3]
             local = torch.einsum("nij,ni->nj", gs.sh_frames, gs.means - centre)  # frameᵀ·d [N, 3]
             colors = sh_to_rgb(sh_degree, local, gs.sh)  # [N, 3]
         inputs = RasterInputs(
             means=gs.means,
-            quats=gs.quats,
-            scales=gs.scales,
+            **gs.raster_shape(),
             opacities=gs.opacities,
             colors=gs.sh if colors is None else colors,
-            covars=gs.covars,
             viewmats=torch.as_tensor(w2c)[None].to(gs.means),
             Ks=torch.as_tensor(K)[None].to(gs.means),
             width=W,

@@ -34,7 +34,7 @@ from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.pose_networks import GaussianResidual, LatentBones, PoseRefiner, pose_features
 from avatarkit.errors import AvatarkitError
-from avatarkit.gaussians import SH_C0, Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.gaussians import SH_C0, CovarianceGaussians, Gaussians, GaussianSet, QuatScaleGaussians, inverse_sigmoid
 from avatarkit.rotations import quat_to_rotmat, rotmat_to_quat
 
 log = logging.getLogger(__name__)
@@ -335,8 +335,8 @@ class LBS(Deformer):
                       sh_frames=frames if self.cfg.sh_in_frame else None)  # fmt: skip
         if self.cfg.shape_output == "covariance":
             covars = frames @ torch.diag_embed(scales**2) @ frames.transpose(1, 2)
-            return Gaussians(covars=covars, **common)
-        return Gaussians(quats=F.normalize(rotmat_to_quat(frames), dim=-1), scales=scales, **common)
+            return CovarianceGaussians(covars=covars, **common)
+        return QuatScaleGaussians(quats=F.normalize(rotmat_to_quat(frames), dim=-1), scales=scales, **common)
 
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         means, frames, scales, logits = self.skin(gaussians, posed)

@@ -30,7 +30,7 @@ from avatarkit.body_models.cage import cluster
 from avatarkit.deformers.base import DEFORMERS
 from avatarkit.deformers.lbs import LBS
 from avatarkit.errors import AvatarkitError
-from avatarkit.gaussians import Gaussians, GaussianSet
+from avatarkit.gaussians import CovarianceGaussians, Gaussians, GaussianSet
 from avatarkit.rotations import quat_to_rotmat
 
 
@@ -121,5 +121,5 @@ class TetCage(LBS):
         scales = gaussians["scales"].exp()
         covars = frames @ torch.diag_embed(scales**2) @ frames.transpose(1, 2)
         sh = torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1)
-        return Gaussians(means=means, covars=covars, opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1), sh=sh,
+        return CovarianceGaussians(means=means, covars=covars, opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1), sh=sh,
                          sh_frames=frames if self.cfg.sh_in_frame else None)  # fmt: skip

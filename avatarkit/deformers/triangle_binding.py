@@ -13,7 +13,7 @@ from avatarkit.body_models.base import BodyModel, BodyModelOutput
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.pose_networks import FloaterRotation, pose_features
 from avatarkit.errors import AvatarkitError
-from avatarkit.gaussians import Gaussians, GaussianSet, inverse_sigmoid
+from avatarkit.gaussians import Gaussians, GaussianSet, QuatScaleGaussians, inverse_sigmoid
 from avatarkit.rotations import quat_multiply, rotmat_to_quat
 
 
@@ -119,7 +119,7 @@ class TriangleBinding(Deformer):
             turned = anchor + (turn @ (means - anchor)[..., None])[..., 0]
             means = torch.where(floating[:, None], turned, means)
             quats = torch.where(floating[:, None], quat_multiply(rotmat_to_quat(turn), quats), quats)
-        return Gaussians(
+        return QuatScaleGaussians(
             means=means,
             quats=quats,
             scales=kb * gaussians["scales"].exp(),  # [N, 3]

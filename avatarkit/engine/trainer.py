@@ -268,7 +268,7 @@ class Trainer:
         with timer.stage("densifier"):
             self.densifier.step_post_backward(
                 StepContext(step=self.step, gaussians=g, means2d=out.meta.means2d, radii=out.meta.radii,
-                            world_scales=gs.scales if gs.scales is not None else _covar_scales(gs.covars),
+                            world_scales=gs.axis_scales(),
                             width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
                             schedule=self.schedule.densify, deformer=self.avatar.deformer,
                             error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
@@ -428,7 +428,3 @@ def _peak_rss_mb() -> float:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
-
-def _covar_scales(covars: torch.Tensor) -> torch.Tensor:
-    """Square roots of the eigenvalues of 3D covariances, as world scales. [N, 3]"""
-    return torch.linalg.eigvalsh(covars.detach()).clamp_min(0).sqrt()

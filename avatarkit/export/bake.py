@@ -5,9 +5,8 @@ and may express its SH in a per-Gaussian frame, with the colour computed outside
 rasterizer (``Gaussians.sh_frames``). A file only holds quaternions, scales and SH seen
 along world directions, so both are converted here:
 
-- a covariance goes through a symmetric eigendecomposition: the eigenvectors (one
-  flipped where needed so det = +1) give the quaternion, the square roots of the
-  eigenvalues the scales. Σ = R·S²·Rᵀ holds exactly, whatever matrix made Σ.
+- a covariance goes through a symmetric eigendecomposition
+  (:func:`avatarkit.gaussians.covariance_to_quat_scale`), exact whatever matrix made Σ.
 - SH in per-Gaussian frames are re-expanded in world directions by least squares over a
   fixed set of directions. For orthonormal frames this is exact at every degree (each SH
   band is closed under rotations and reflections, so the rotated colour function lies in
@@ -24,9 +23,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from avatarkit.gaussians import SH_C0, Gaussians
+from avatarkit.gaussians import Gaussians, QuatScaleGaussians
 from avatarkit.rasterizers.sh import sh_basis
-from avatarkit.rotations import rotmat_to_quat
 
 #: Directions over which SH are refitted; a Fibonacci sphere, far more than the 16 unknowns.
 FIT_DIRECTIONS = 256
@@ -47,7 +45,7 @@ class Baked:
         notes: what was approximated, in words, for the command to print.
     """
 
-    gaussians: Gaussians
+    gaussians: QuatScaleGaussians
     sh_degree: int
     notes: list[str] = field(default_factory=list)
 
@@ -57,62 +55,33 @@ def bake(gs: Gaussians, sh_degree: int) -> Baked:
 
     Args:
         gs: world-space Gaussians of one frame, as a deformer returns them. [N, ·]
-        sh_degree: the SH degree the avatar renders with (ignored for precomputed colours).
+        sh_degree: the SH degree the avatar renders with.
 
     Returns:
         The baked Gaussians, detached, float32, on the CPU.
     """
     notes: list[str] = []
     means = gs.means.detach().cpu().double()  # [N, 3]
-    if gs.covars is not None:
-        quats, scales = covariance_to_quat_scale(gs.covars.detach().cpu().double())
-    elif gs.quats is not None and gs.scales is not None:
-        quats = torch.nn.functional.normalize(gs.quats.detach().cpu().double(), dim=-1)  # [N, 4]
-        scales = gs.scales.detach().cpu().double()  # [N, 3]
-    else:
-        raise ValueError("Gaussians need either covars or both quats and scales")
-    if gs.sh is not None:
-        k = (sh_degree + 1) ** 2
-        if gs.sh.shape[1] < k:
-            raise ValueError(f"sh_degree {sh_degree} needs {k} SH coefficients, the Gaussians have {gs.sh.shape[1]}")
-        sh = gs.sh[:, :k].detach().cpu().double()  # [N, K, 3]
-        degree = sh_degree
-        if gs.sh_frames is not None:
-            sh, residual, deviation = world_sh(sh, gs.sh_frames.detach().cpu().double(), degree)
-            if deviation > ORTHONORMAL_TOLERANCE:
-                notes.append(
-                    f"SH frames are not orthonormal (largest |FᵀF − I| {deviation:.3g}): view-dependent colour "
-                    f"refitted in world directions, worst colour error {residual:.3g}"
-                )
-    elif gs.colors is not None:
-        sh = ((gs.colors.detach().cpu().double() - 0.5) / SH_C0)[:, None, :]  # [N, 1, 3]
-        degree = 0
-    else:
-        raise ValueError("Gaussians need SH coefficients or precomputed colours")
-    baked = Gaussians(
+    quats, scales = (t.detach().cpu().double() for t in gs.quat_scale())  # [N, 4], [N, 3]
+    k = (sh_degree + 1) ** 2
+    if gs.sh.shape[1] < k:
+        raise ValueError(f"sh_degree {sh_degree} needs {k} SH coefficients, the Gaussians have {gs.sh.shape[1]}")
+    sh = gs.sh[:, :k].detach().cpu().double()  # [N, K, 3]
+    if gs.sh_frames is not None:
+        sh, residual, deviation = world_sh(sh, gs.sh_frames.detach().cpu().double(), sh_degree)
+        if deviation > ORTHONORMAL_TOLERANCE:
+            notes.append(
+                f"SH frames are not orthonormal (largest |FᵀF − I| {deviation:.3g}): view-dependent colour "
+                f"refitted in world directions, worst colour error {residual:.3g}"
+            )
+    baked = QuatScaleGaussians(
         means=means.float(),
         opacities=gs.opacities.detach().cpu().float(),
         quats=quats.float(),
         scales=scales.float(),
         sh=sh.float(),
     )
-    return Baked(baked, degree, notes)
-
-
-def covariance_to_quat_scale(covars: Tensor) -> tuple[Tensor, Tensor]:
-    """Rotation and scales of covariances: Σ = R·diag(s²)·Rᵀ with det R = +1.
-
-    Args:
-        covars: symmetric positive semi-definite matrices (symmetrised here). [N, 3, 3]
-
-    Returns:
-        Unit quaternions, wxyz [N, 4], and scales (standard deviations) [N, 3].
-    """
-    sym = 0.5 * (covars + covars.transpose(-1, -2))  # [N, 3, 3]
-    evals, evecs = torch.linalg.eigh(sym)  # [N, 3], [N, 3, 3] (columns)
-    flip = torch.linalg.det(evecs) < 0  # [N]
-    evecs = torch.where(flip[:, None, None], evecs * evecs.new_tensor([1.0, 1.0, -1.0]), evecs)
-    return rotmat_to_quat(evecs), evals.clamp_min(0).sqrt()
+    return Baked(baked, sh_degree, notes)
 
 
 def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float64) -> Tensor:

@@ -11,7 +11,7 @@ from plyfile import PlyData, PlyElement
 from avatarkit.atomic import replacing
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.bake import bake
-from avatarkit.gaussians import Gaussians, inverse_sigmoid
+from avatarkit.gaussians import Gaussians, QuatScaleGaussians, inverse_sigmoid
 
 #: f_rest property counts of SH degrees 0..3, from which readers infer the degree.
 REST_COUNTS = {3 * ((d + 1) ** 2 - 1): d for d in range(4)}
@@ -67,7 +67,7 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     return n
 
 
-def read_ply(path: Path) -> tuple[Gaussians, int]:
+def read_ply(path: Path) -> tuple[QuatScaleGaussians, int]:
     """Reads an INRIA 3DGS PLY into activated world-space Gaussians and their SH degree."""
     try:
         vertex = PlyData.read(str(path))["vertex"]
@@ -88,7 +88,7 @@ def read_ply(path: Path) -> tuple[Gaussians, int]:
     n, k = len(vertex.data), (degree + 1) ** 2
     dc = cols("f_dc_0", "f_dc_1", "f_dc_2")[:, None]  # [N, 1, 3]
     rest_sh = cols(*[f"f_rest_{i}" for i in range(rest)]).reshape(n, 3, k - 1).transpose(1, 2)  # [N, k-1, 3]
-    gs = Gaussians(
+    gs = QuatScaleGaussians(
         means=cols("x", "y", "z"),
         opacities=torch.sigmoid(cols("opacity")[:, 0]),
         quats=torch.nn.functional.normalize(cols("rot_0", "rot_1", "rot_2", "rot_3"), dim=-1),

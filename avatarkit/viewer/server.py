@@ -249,7 +249,7 @@ class AvatarViewer:
                 assert self.static is not None and self.static_rasterizer is not None
                 K, w2c, W, H = scaled_camera(frame, 1.0)
                 inputs = RasterInputs(
-                    means=gs.means, quats=gs.quats, scales=gs.scales, opacities=gs.opacities, colors=gs.sh,
+                    means=gs.means, **gs.raster_shape(), opacities=gs.opacities, colors=gs.sh,
                     viewmats=torch.as_tensor(w2c)[None], Ks=torch.as_tensor(K)[None], width=W, height=H,
                     sh_degree=self.static[1], backgrounds=torch.ones(1, 3),
                 )  # fmt: skip

@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from avatarkit import registry
 from avatarkit.conf import store
+from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers import skinning_weights as sw
 
 CONF = Path(store.__file__).resolve().parent
@@ -74,6 +75,9 @@ def test_a_preset_sets_no_key_to_the_value_it_would_inherit(path, tmp_path):
     inherited = composed(copy, overrides, PRIMARY.get(package[0] if package else "", "train"))
     for prefix in package:
         inherited = inherited[prefix]
+    if "lr" in inherited:  # a deformer's networks' rates default to its class's learning_rates
+        deformer = DEFORMERS.get(inherited["deformer"]["name"])
+        inherited["lr"]["extra"] = {**deformer.learning_rates, **inherited["lr"]["extra"]}
     # OmegaConf's YAML reading (5.0e5 is a float), as Hydra reads the file
     own = OmegaConf.to_container(OmegaConf.create(own))
     same = [".".join(p) for p, v in leaves(own) if lookup(inherited, p) == v and type(lookup(inherited, p)) is type(v)]

@@ -61,8 +61,7 @@ def canonical_args(variant, shape):
 
 def flat(gs) -> torch.Tensor:
     """Every output of a world-space Gaussian batch side by side. [N, ·]"""
-    shape = gs.covars.flatten(1) if gs.covars is not None else torch.cat([gs.quats, gs.scales], 1)
-    parts = [gs.means, shape, gs.opacities[:, None], gs.sh.flatten(1)]
+    parts = [gs.means, gs.covariances().flatten(1), gs.opacities[:, None], gs.sh.flatten(1)]
     if gs.sh_frames is not None:
         parts.append(gs.sh_frames.flatten(1))
     return torch.cat(parts, 1)
@@ -79,9 +78,7 @@ def test_canonical_pose_is_identity(body, variant):
     frames = quat_to_rotmat(torch.nn.functional.normalize(gs["quats"], dim=-1))
     S2 = torch.diag_embed(gs["scales"].detach().exp() ** 2)
     expected = frames @ S2 @ frames.transpose(1, 2)
-    got = out.covars if out.covars is not None else (
-        quat_to_rotmat(out.quats) @ torch.diag_embed(out.scales**2) @ quat_to_rotmat(out.quats).transpose(1, 2))
-    assert torch.allclose(got, expected, atol=tol * float(S2.max()) + 1e-9)
+    assert torch.allclose(out.covariances(), expected, atol=tol * float(S2.max()) + 1e-9)
 
 
 @pytest.mark.parametrize("variant", ["triangle_binding", "triangle_binding-barycentric-floaters"])

@@ -29,11 +29,6 @@ SCHEDULE = [f"train.iterations={STEPS}", f"schedule.paper_iterations={STEPS}", "
             f"schedule.densify_until={STEPS}", "schedule.densify_every=2", "++schedule.floors.densify_every=1"]  # fmt: skip
 
 
-def world_covariances(gs) -> torch.Tensor:
-    """[N, 3, 3] of a deformer's output, whichever shape form it has."""
-    return gs.covars if gs.covars is not None else covariances(gs.quats, gs.scales.log())
-
-
 @pytest.mark.parametrize("case", CASES)
 def test_mcmc_trains_with_every_deformer_within_the_cap(case, tmp_path, monkeypatch):
     method, extra = CASES[case]
@@ -71,7 +66,7 @@ def test_mcmc_trains_with_every_deformer_within_the_cap(case, tmp_path, monkeypa
         assert torch.equal(g[key][dead], stored[key][sources]), key
     assert torch.allclose(after.means[dead], after.means[sources], atol=1e-6)
     assert torch.allclose(after.means[sources], before.means[sources], atol=1e-6)
-    cov_before, cov_after = world_covariances(before), world_covariances(after)
+    cov_before, cov_after = before.covariances(), after.covariances()
     assert torch.allclose(cov_after[dead], cov_after[sources], rtol=1e-5, atol=1e-5 * float(cov_after.abs().max()))
     # The world-space extent of every source shrinks by Eq. 9's factor (covariance by its square).
     drawn = sources.unique()

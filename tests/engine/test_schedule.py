@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from avatarkit.deformers.lbs import LBS
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.engine.trainer import Trainer
 from avatarkit.errors import AvatarkitError
@@ -68,7 +69,7 @@ def test_hugs_position_lr_is_position_init_times_smpl_spatial_over_30000_steps(i
 def test_gart_position_and_interval_lrs_at_the_3000_step_profile():
     sched, lr = run_schedule("gart", 3000)
     assert lr["means_scale_by_extent"] is False  # LR_P is used as it is
-    extra = lr["extra"]
+    extra = {**LBS.learning_rates, **lr["extra"]}  # the deformer's own rates, as the trainer reads them
     for step in [0, 1499, 1500, 1501, 2250, 2999]:
         ours = sched.lr("means", step, lr["means"], lr["means_final"])
         assert ours == pytest.approx(official_expon(step, 1.6e-4, 1.6e-6, lr_delay_mult=0.01, max_steps=3000)), step

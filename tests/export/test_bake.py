@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from avatarkit.export.bake import bake, covariance_to_quat_scale, world_sh
-from avatarkit.gaussians import Gaussians
+from avatarkit.export.bake import bake, world_sh
+from avatarkit.gaussians import QuatScaleGaussians, covariance_to_quat_scale
 from avatarkit.rasterizers.sh import sh_to_rgb
 from avatarkit.rotations import axis_angle_to_rotmat, quat_to_rotmat
 
@@ -66,7 +66,7 @@ def test_non_orthonormal_frames_are_fitted_and_reported():
     w = torch.rand(n, 1, 1, generator=g, dtype=torch.float64)
     frames = w * R0 + (1 - w) * (R0 @ axis_angle_to_rotmat(torch.full((n, 3), 0.2, dtype=torch.float64)))
     sh = torch.randn(n, 4, 3, generator=g, dtype=torch.float64) * 0.3
-    gs = Gaussians(means=torch.zeros(n, 3), opacities=torch.full((n,), 0.5),
+    gs = QuatScaleGaussians(means=torch.zeros(n, 3), opacities=torch.full((n,), 0.5),
                    quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), scales=torch.ones(n, 3), sh=sh.float(),
                    sh_frames=frames.float())  # fmt: skip
     baked = bake(gs, 1)
@@ -78,14 +78,3 @@ def test_non_orthonormal_frames_are_fitted_and_reported():
     got = sh_to_rgb(1, dirs, baked.gaussians.sh.double()[:, None].expand(n, 64, 4, 3))
     dc_only = sh_to_rgb(0, dirs, sh[:, None].expand(n, 64, 4, 3))
     assert (got - want).abs().max() < 0.2 * (dc_only - want).abs().max()
-
-
-def test_precomputed_colours_become_degree_zero():
-    colors = torch.rand(6, 3)
-    gs = Gaussians(means=torch.zeros(6, 3), opacities=torch.full((6,), 0.5), quats=torch.randn(6, 4),
-                   scales=torch.ones(6, 3), colors=colors)  # fmt: skip
-    baked = bake(gs, 3)
-    assert baked.sh_degree == 0 and baked.gaussians.sh.shape == (6, 1, 3)
-    rgb = sh_to_rgb(0, torch.ones(6, 3), baked.gaussians.sh)
-    np.testing.assert_allclose(rgb.numpy(), colors.numpy(), atol=1e-6)
-    assert math.isclose(float(baked.gaussians.quats.norm(dim=-1).max()), 1.0, rel_tol=1e-6)

@@ -6,7 +6,7 @@ import torch
 from plyfile import PlyData
 
 from avatarkit.export.ply import property_names, read_ply, write_ply
-from avatarkit.gaussians import Gaussians
+from avatarkit.gaussians import QuatScaleGaussians
 
 
 def spec_header(n: int, degree: int) -> str:
@@ -19,9 +19,9 @@ def spec_header(n: int, degree: int) -> str:
     return "\n".join([*lines, "end_header"]) + "\n"
 
 
-def random_gaussians(n: int, k: int, seed: int = 0) -> Gaussians:
+def random_gaussians(n: int, k: int, seed: int = 0) -> QuatScaleGaussians:
     g = torch.Generator().manual_seed(seed)
-    return Gaussians(
+    return QuatScaleGaussians(
         means=torch.randn(n, 3, generator=g),
         opacities=torch.rand(n, generator=g) * 0.9 + 0.05,
         quats=torch.randn(n, 4, generator=g),

@@ -15,6 +15,7 @@ import torch
 from plyfile import PlyData
 
 from avatarkit.export.ply import write_ply
+from avatarkit.gaussians import CovarianceGaussians
 from avatarkit.avatar.poses import dataset_pose
 from avatarkit.avatar.source import open_source
 from tiny_avatars import psnr, render_plain
@@ -122,7 +123,7 @@ def test_covariances_and_sh_frames_are_baked(tiny_gart, tmp_path):
         g.params["sh_rest"].copy_(torch.randn(g["sh_rest"].shape, generator=gen) * 0.4)
     pose = dataset_pose(source, "test", None)
     _, gs = source.posed(pose)
-    assert gs.covars is not None and gs.sh_frames is not None and source.sh_degree == 1
+    assert isinstance(gs, CovarianceGaussians) and gs.sh_frames is not None and source.sh_degree == 1
     write_ply(tmp_path / "gart.ply", gs, source.sh_degree)
     ply = read_inria_ply(tmp_path / "gart.ply")
     assert ply["degree"] == 1

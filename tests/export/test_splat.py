@@ -10,15 +10,15 @@ import numpy as np
 import torch
 
 from avatarkit.export.splat import encode_splat
-from avatarkit.gaussians import SH_C0, Gaussians
+from avatarkit.gaussians import SH_C0, QuatScaleGaussians
 
 N = 4000
 
 
-def _gaussians(seed: int = 0) -> Gaussians:
+def _gaussians(seed: int = 0) -> QuatScaleGaussians:
     g = torch.Generator().manual_seed(seed)
     quats = torch.randn(N, 4, generator=g, dtype=torch.float64)
-    return Gaussians(
+    return QuatScaleGaussians(
         means=torch.randn(N, 3, generator=g, dtype=torch.float64),
         opacities=torch.rand(N, generator=g, dtype=torch.float64),
         quats=quats / quats.norm(dim=1, keepdim=True),
