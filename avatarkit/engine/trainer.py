@@ -24,6 +24,7 @@ from avatarkit.checks import check_range
 from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
 from avatarkit.data.images import write_rgba
+from avatarkit.deformers import DEFORMERS
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
 from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, resize_image, training_shape
@@ -176,16 +177,22 @@ class Trainer:
 
     def _lr_curves(self, scheduled: set[str]) -> dict[str, tuple[float, float]]:
         """(initial, final) rate of every group whose rate follows the schedule, by group name:
-        ``means`` (always) and each ``lr.extra`` prefix that decays or starts late."""
+        ``means`` (always) and each ``lr.extra`` prefix that decays or starts late.
+
+        A method's schedule may name groups of its own deformer's networks; with another
+        deformer swapped in (``gart`` with ``deformer=triangle_binding``) those groups do not
+        exist and their schedule has nothing to apply to. A name that no registered deformer
+        has is a typo and refused."""
         lr = self.lrs
         scale = self.extent if lr.means_scale_by_extent else 1.0
         extra = {**self.avatar.deformer.learning_rates, **lr.extra}
+        known = {"means", *extra, *(k for name in DEFORMERS.names() for k in DEFORMERS.get(name).learning_rates)}
         for what, names in (("lr.extra_final", set(lr.extra_final)), ("schedule", scheduled)):
-            unknown = sorted(names - set(extra) - {"means"})
+            unknown = sorted(names - known)
             if unknown:
-                raise AvatarkitError(f"{what} names learning-rate group(s) {unknown}; groups: {sorted({'means', *extra})}")
+                raise AvatarkitError(f"{what} names learning-rate group(s) {unknown}; groups: {sorted(known)}")
         curves = {"means": (lr.means * scale, lr.means_final * scale)}
-        for key in (scheduled | set(lr.extra_final)) - {"means"}:
+        for key in (scheduled | set(lr.extra_final)) & set(extra):
             curves[key] = (extra[key], lr.extra_final.get(key, extra[key]))
         return curves
 

@@ -38,10 +38,8 @@ lr:
   quats: 5.0e-3
   sh_dc: 5.0e-3
   sh_rest: 2.5e-4          # LR_SPH / 20
-  extra:
-    weight_source.correction: 1.0e-4  # LR_W
-    weight_source.extra: 3.0e-5       # LR_W_REST
-    latent: 3.0e-5                    # LR_W_REST_BONES, constant
+  # LR_W 1e-4 (weight_source.correction), LR_W_REST 3e-5 (weight_source.extra) and
+  # LR_W_REST_BONES 3e-5, constant (latent): the deformer's own rates (LBS.learning_rates)
   extra_final:             # decaying from W_START_STEP to TOTAL_steps
     weight_source.correction: 1.0e-5  # LR_W_FINAL
     weight_source.extra: 3.0e-6       # LR_W_REST_FINAL

@@ -19,10 +19,7 @@ data:
   background: [0.0, 0.0, 0.0]
 # train.sh_degree 3: the default
 
-lr:
-  extra:
-    weight_source.offsets: 5.0e-5
-    refiner: 5.0e-5
+# lr.extra: weight_source.offsets and refiner 5e-5, the deformer's own rates (LBS.learning_rates)
 
 loss:
   l1: 1.0
