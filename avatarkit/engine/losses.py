@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from avatarkit.engine.ssim_kernel import FusedSSIM
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -26,11 +28,17 @@ class LossConfig:
 
 
 @functools.lru_cache(maxsize=8)
-def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """1-D Gaussian filtering of length-``n`` signals with zero padding, as a banded matrix. [n, n]"""
+def _window(size: int, sigma: float, dtype: torch.dtype) -> Tensor:
+    """The normalised 1-D Gaussian window, computed in float64 whatever ``dtype``. [size]"""
     x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
     taps = torch.exp(-(x**2) / (2 * sigma**2))
-    taps = taps / taps.sum()
+    return (taps / taps.sum()).to(dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """1-D Gaussian filtering of length-``n`` signals with zero padding, as a banded matrix. [n, n]"""
+    taps = _window(size, sigma, torch.float64)
     i = torch.arange(n)
     offset = i[None, :] - i[:, None] + size // 2  # [n, n] tap index of input j for output i
     inside = (offset >= 0) & (offset < size)
@@ -39,6 +47,28 @@ def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: to
 
 def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM with a Gaussian window (the 3DGS training loss's variant, zero padding).
+
+    float32 and float64 CPU images go through the fused numba kernel
+    (:mod:`avatarkit.engine.ssim_kernel`), differentiable w.r.t. ``a``; anything else
+    (CUDA, other dtypes, an even window, a target that requires grad) through
+    :func:`ssim_torch`, the reference.
+
+    Args:
+        a, b: images in 0..1. [H, W, C]
+
+    Returns:
+        Scalar mean SSIM.
+    """
+    fused = (a.device.type == "cpu" and b.device.type == "cpu" and a.dtype in (torch.float32, torch.float64)
+             and b.dtype == a.dtype and size % 2 == 1 and not (b.requires_grad and torch.is_grad_enabled()))  # fmt: skip
+    if not fused:
+        return ssim_torch(a, b, size, sigma)
+    want_grad = a.requires_grad and torch.is_grad_enabled()
+    return FusedSSIM.apply(a, b, _window(size, sigma, a.dtype), want_grad)
+
+
+def ssim_torch(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM with a Gaussian window (the 3DGS training loss's variant, zero padding), in PyTorch.
 
     The window is separable, so the five local moments are filtered together by two
     matrix products with banded blur matrices: far faster on CPU than 2-D convolutions.
