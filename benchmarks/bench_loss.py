@@ -54,8 +54,9 @@ def main() -> None:
     if losses.ssim is not losses.ssim_torch:
         paths["kernel"] = losses.ssim
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; L1 {cfg.l1} + D-SSIM {cfg.ssim}, float32")
-    print("| size | " + " | ".join(f"{p} fwd+bwd (ms)" for p in paths) + (" | pytorch / kernel |" if len(paths) > 1 else " |"))
-    print("|---" * (len(paths) + 1 + (len(paths) > 1)) + "|")
+    columns = [f"{p} fwd+bwd (ms)" for p in paths] + (["pytorch / kernel"] if len(paths) > 1 else [])
+    print("| size | " + " | ".join(columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
     for size in args.sizes:
         gen = torch.Generator().manual_seed(size)
         gt = torch.rand(size, size, 3, generator=gen)

@@ -59,9 +59,10 @@ def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     Returns:
         Scalar mean SSIM.
     """
-    fused = (a.device.type == "cpu" and b.device.type == "cpu" and a.dtype in (torch.float32, torch.float64)
-             and b.dtype == a.dtype and size % 2 == 1 and not (b.requires_grad and torch.is_grad_enabled()))  # fmt: skip
-    if not fused:
+    on_cpu = a.device.type == "cpu" and b.device.type == "cpu"
+    kernel_dtype = a.dtype in (torch.float32, torch.float64) and b.dtype == a.dtype
+    target_grad = b.requires_grad and torch.is_grad_enabled()
+    if not (on_cpu and kernel_dtype and size % 2 == 1) or target_grad:
         return ssim_torch(a, b, size, sigma)
     want_grad = a.requires_grad and torch.is_grad_enabled()
     return FusedSSIM.apply(a, b, _window(size, sigma, a.dtype), want_grad)

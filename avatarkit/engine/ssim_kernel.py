@@ -28,6 +28,8 @@ cancels there, so both paths round alike; the row sums are float64.
 
 from __future__ import annotations
 
+import sys
+
 import numba
 import numpy as np
 import torch
@@ -35,13 +37,14 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from avatarkit.rasterizers.cpu_kernels import JIT, next_item  # the project's numba cache and settings
+from avatarkit.rasterizers import kernel_cache
 from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 
 #: Rows per work item: enough that the halo's extra horizontal filtering stays small,
 #: few enough that a 128² image gives both cores several items per channel.
 BAND = 32
 #: Below this many values (pixels × channels) one thread does the work: waking another costs more than it saves.
-MIN_PARALLEL_VALUES = 0
+MIN_PARALLEL_VALUES = 1 << 17
 
 
 @numba.njit(inline="always", **JIT)
@@ -182,7 +185,9 @@ def gradient_worker(counter, x, y, taps, scale, partials, grad):
                 grad[row, j, c] = scale[0] * (m[0, j] + (xv + xv) * m[1, j] + y[row, j, c] * m[2, j])
 
 
-def mean_ssim(x: np.ndarray, y: np.ndarray, taps: np.ndarray, want_grad: bool, threads: int) -> tuple[float, np.ndarray | None]:
+def mean_ssim(
+    x: np.ndarray, y: np.ndarray, taps: np.ndarray, want_grad: bool, threads: int
+) -> tuple[float, np.ndarray | None]:
     """Mean SSIM of two images and, with ``want_grad``, its gradient w.r.t. ``x``.
 
     Args:
@@ -217,6 +222,7 @@ class FusedSSIM(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, a: Tensor, b: Tensor, taps: Tensor, want_grad: bool) -> Tensor:  # noqa: D102
+        kernel_cache.announce()
         x, y = a.detach().contiguous().numpy(), b.detach().contiguous().numpy()
         threads = usable_cores() if x.size >= MIN_PARALLEL_VALUES else 1
         mean, grad = mean_ssim(x, y, taps.numpy(), want_grad, threads)
@@ -229,3 +235,12 @@ class FusedSSIM(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None, None, None]:  # noqa: D102
         (grad,) = ctx.saved_tensors
         return grad * grad_out, None, None, None
+
+
+def _warm_up() -> None:
+    """Compiles the float32 variant that training calls (float64 serves gradient checks)."""
+    x = np.linspace(0.0, 1.0, 9 * 7 * 3, dtype=np.float32).reshape(9, 7, 3)
+    mean_ssim(x, x[::-1].copy(), np.full(11, 1 / 11, np.float32), True, 1)
+
+
+kernel_cache.register(sys.modules[__name__], _warm_up)

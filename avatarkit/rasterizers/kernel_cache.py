@@ -6,6 +6,8 @@ new checkout compiles once, which takes about a minute on two cores. ``announce`
 one line before that happens, so a run does not sit silently at step 0, and
 ``python -m avatarkit.rasterizers.precompile`` (run by ``tools/install.sh``) compiles
 every variant that training, evaluation and rendering call, ahead of their first run.
+Kernel modules outside the rasterizer (the training loss's SSIM) ``register`` here, so
+that both cover them too: they import this module, never the other way round.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from types import ModuleType
+from typing import Callable
 
 import numba
 import torch
@@ -21,12 +25,19 @@ from numba.core.registry import CPUDispatcher
 from avatarkit.rasterizers import cpu_kernels, cpu_projection
 
 _announced = threading.Event()
+#: Other kernel modules by name, each with a function that calls every variant the commands use.
+_registered: dict[str, tuple[ModuleType, Callable[[], None]]] = {}
+
+
+def register(module: ModuleType, warm_up: Callable[[], None]) -> None:
+    """Adds a module's kernels to those ``cold`` checks and ``compile_all`` compiles."""
+    _registered[module.__name__] = (module, warm_up)
 
 
 def kernels() -> list[CPUDispatcher]:
     """The kernels called from Python (inlined helpers have no cache of their own)."""
     found = []
-    for module in (cpu_kernels, cpu_projection):
+    for module in (cpu_kernels, cpu_projection, *(m for m, _ in _registered.values())):
         for value in vars(module).values():
             if isinstance(value, CPUDispatcher) and value.targetoptions.get("inline", "never") == "never":
                 found.append(value)
@@ -51,12 +62,13 @@ def announce() -> None:
         return
     _announced.set()
     if cold():
-        print(f"avatarkit: compiling the cpu rasterizer's kernels for this checkout (about a minute on two cores; "
-              f"cached in {numba.config.CACHE_DIR})", file=sys.stderr, flush=True)  # fmt: skip
+        print(f"avatarkit: compiling the cpu kernels (rasterizer, SSIM loss) for this checkout "
+              f"(about a minute on two cores; cached in {numba.config.CACHE_DIR})", file=sys.stderr, flush=True)  # fmt: skip
 
 
 def compile_all() -> float:
-    """Renders tiny scenes forward and backward through every path the commands use.
+    """Renders tiny scenes forward and backward through every path the commands use, then
+    runs the registered modules' warm-ups.
 
     Returns:
         Seconds taken (short when every kernel was already in the cache).
@@ -86,5 +98,7 @@ def compile_all() -> float:
                                          width=32, height=32, backgrounds=torch.ones(1, 3), rasterize_mode=mode,
                                          backend="cpu", **inputs)  # fmt: skip
             (render.sum() + alpha.sum()).backward()
+    for _, warm_up in _registered.values():
+        warm_up()
     return time.perf_counter() - start
 

@@ -8,6 +8,7 @@ import torch
 
 from avatarkit.engine import ssim_kernel
 from avatarkit.engine.losses import _window, ssim, ssim_torch
+from avatarkit.rasterizers import kernel_cache
 
 
 def pair(H, W, C=3, dtype=torch.float64, seed=0):
@@ -89,3 +90,8 @@ def test_other_inputs_take_the_pytorch_path():
     target = gt.clone().requires_grad_()
     ssim(pred, target).backward()
     assert target.grad is not None and target.grad.abs().sum() > 0
+
+
+def test_the_kernel_cache_covers_the_ssim_kernels():
+    names = {k.py_func.__name__ for k in kernel_cache.kernels()}
+    assert {"ssim_worker", "gradient_worker"} <= names

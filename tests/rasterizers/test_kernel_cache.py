@@ -24,7 +24,7 @@ def test_announces_compilation_once_per_process(monkeypatch, capsys):
     rasterize(means, **args)
     rasterize(means, **args)
     err = capsys.readouterr().err
-    assert err.count("compiling the cpu rasterizer's kernels") == 1 and "cached in" in err
+    assert err.count("compiling the cpu kernels") == 1 and "cached in" in err
 
 
 def test_warm_cache_stays_silent(monkeypatch, capsys):
