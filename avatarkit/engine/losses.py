@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from avatarkit.engine.ssim_kernel import FusedSSIM
+from avatarkit.engine.ssim_kernel import FusedL1SSIM
 
 
 @dataclass(frozen=True)
@@ -45,10 +45,32 @@ def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: to
     return torch.where(inside, taps[offset.clamp(0, size - 1)], 0.0).to(dtype=dtype, device=device)
 
 
+def _fused(a: Tensor, b: Tensor, size: int) -> bool:
+    """Whether the numba kernels take these images: float32/float64 on the CPU, an odd window
+    (its own transpose), and no gradient wanted for the target (they give the prediction's only)."""
+    on_cpu = a.device.type == "cpu" and b.device.type == "cpu"
+    kernel_dtype = a.dtype in (torch.float32, torch.float64) and b.dtype == a.dtype
+    return on_cpu and kernel_dtype and size % 2 == 1 and not (b.requires_grad and torch.is_grad_enabled())
+
+
+def l1_and_ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> tuple[Tensor, Tensor]:
+    """Mean absolute error and mean SSIM (as :func:`ssim`), fused in one kernel where :func:`ssim` fuses.
+
+    Args:
+        a, b: images in 0..1. [H, W, C]
+
+    Returns:
+        Scalars mean |a − b| and mean SSIM.
+    """
+    if not _fused(a, b, size):
+        return (a - b).abs().mean(), ssim_torch(a, b, size, sigma)
+    return FusedL1SSIM.apply(a, b, _window(size, sigma, a.dtype), a.requires_grad and torch.is_grad_enabled())
+
+
 def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     """Mean SSIM with a Gaussian window (the 3DGS training loss's variant, zero padding).
 
-    float32 and float64 CPU images go through the fused numba kernel
+    float32 and float64 CPU images go through the fused numba kernels
     (:mod:`avatarkit.engine.ssim_kernel`), differentiable w.r.t. ``a``; anything else
     (CUDA, other dtypes, an even window, a target that requires grad) through
     :func:`ssim_torch`, the reference.
@@ -59,13 +81,9 @@ def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     Returns:
         Scalar mean SSIM.
     """
-    on_cpu = a.device.type == "cpu" and b.device.type == "cpu"
-    kernel_dtype = a.dtype in (torch.float32, torch.float64) and b.dtype == a.dtype
-    target_grad = b.requires_grad and torch.is_grad_enabled()
-    if not (on_cpu and kernel_dtype and size % 2 == 1) or target_grad:
+    if not _fused(a, b, size):
         return ssim_torch(a, b, size, sigma)
-    want_grad = a.requires_grad and torch.is_grad_enabled()
-    return FusedSSIM.apply(a, b, _window(size, sigma, a.dtype), want_grad)
+    return l1_and_ssim(a, b, size, sigma)[1]
 
 
 def ssim_torch(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
@@ -114,11 +132,15 @@ def photometric(cfg: LossConfig, pred: Tensor, gt: Tensor, mask: Tensor | None =
     if cfg.mask_normalised:
         assert mask is not None, "mask_normalised needs the mask"
         area = mask.sum().clamp_min(1.0)
+    if cfg.l1 and cfg.ssim:
+        mae, s = l1_and_ssim(pred, gt)  # on the CPU, one kernel for both and their gradient
+    else:
+        mae = (pred - gt).abs().mean() if cfg.l1 else None
+        s = ssim(pred, gt) if cfg.ssim else None
     if cfg.l1:
-        error = (pred - gt).abs()
-        terms["l1"] = cfg.l1 * (error.mean() if area is None else error.sum() / area)
+        terms["l1"] = cfg.l1 * (mae if area is None else mae * pred.numel() / area)
     if cfg.ssim:
-        d_ssim = 1 - ssim(pred, gt)
+        d_ssim = 1 - s
         terms["ssim"] = cfg.ssim * (d_ssim if area is None else d_ssim * area / (pred.shape[0] * pred.shape[1]))
     return terms
 

@@ -1,4 +1,4 @@
-"""numba kernels of the training SSIM: its mean over an image and the gradient w.r.t. the prediction.
+"""numba kernels of the training loss's mean L1 and mean SSIM, and their gradient w.r.t. the prediction.
 
 The SSIM is the 3DGS training variant (:func:`avatarkit.engine.losses.ssim_torch`): per
 channel, a separable Gaussian window G with zero padding filters five moment images,
@@ -7,7 +7,7 @@ channel, a separable Gaussian window G with zero padding filters five moment ima
 
     S = A1 A2 / (B1 B2),  A1 = 2 μx μy + C1,  A2 = 2 σxy + C2,  B1 = μx² + μy² + C1,  B2 = σxx + σyy + C2.
 
-The loss is L = mean S over N = C·H·W values. Through the moments, at each pixel
+The term is L = mean S over N = C·H·W values. Through the moments, at each pixel
 
     ∂S/∂μx  = 2 μy (A2 − A1) / (B1 B2) − 2 μx S (1/B1 − 1/B2),
     ∂S/∂Exx = −S / B2,
@@ -16,10 +16,12 @@ The loss is L = mean S over N = C·H·W values. Through the moments, at each pix
 and since μx = G x, Exx = G x², Exy = G (x y), the chain rule through a linear filter is
 its transpose: ∂L/∂x = (Gᵀ ∂S/∂μx + 2 x · Gᵀ ∂S/∂Exx + y · Gᵀ ∂S/∂Exy) / N. An odd,
 symmetric window with zero padding is its own transpose (tap k − i equals tap i − k),
-so the gradient filters three maps with the same window. Both passes run over
+so the gradient filters three maps with the same window. The forward pass keeps the
+three maps; the backward pass filters them and adds the L1 term's w₁ sign(x − y), for
+whatever weights the loss gives the two terms. Both passes run over
 (channel, band of rows) items: each horizontally filters its band and the window's
 halo of rows, then filters vertically. Every value is computed by one item, whichever
-worker runs it, and the mean sums per-row sums in row order, so the results do not
+worker runs it, and the means sum per-row sums in row order, so the results do not
 depend on the number of threads.
 
 The moments are float32 for float32 images, like the PyTorch path: σ = E[x²] − μ²
@@ -36,8 +38,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from avatarkit.rasterizers.cpu_kernels import JIT, next_item  # the project's numba cache and settings
 from avatarkit.rasterizers import kernel_cache
+from avatarkit.rasterizers.cpu_kernels import JIT, next_item  # the project's numba cache and settings
 from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 
 #: Rows per work item: enough that the halo's extra horizontal filtering stays small,
@@ -90,9 +92,21 @@ def filter_column(rows, first, row, height, taps, out):
                     o[j] += t * h[j]
 
 
+@numba.njit(inline="always", **JIT)
+def ssim_terms(m, j, c1, c2):
+    """A1, A2, B1, B2 of the SSIM at column ``j`` from the filtered moments ``m`` [5, W] (μx, μy, Exx, Eyy, Exy)."""
+    mx, my = m[0, j], m[1, j]
+    a1 = mx * my + mx * my + c1
+    a2 = (m[4, j] - mx * my) + (m[4, j] - mx * my) + c2
+    b1 = mx * mx + my * my + c1
+    b2 = m[2, j] - mx * mx + m[3, j] - my * my + c2
+    return a1, a2, b1, b2
+
+
 @numba.njit(**JIT)
-def ssim_worker(counter, x, y, taps, consts, want_grad, row_sums, partials):
-    """One worker of the forward pass: SSIM row sums and, with ``want_grad``, the maps ∂S/∂(μx, Exx, Exy).
+def forward_worker(counter, x, y, taps, consts, want_grad, ssim_sums, abs_sums, partials):
+    """One worker of the forward pass: per-row sums of S and |x − y|, and with ``want_grad`` the
+    maps ∂S/∂(μx, Exx, Exy).
 
     Args:
         counter: shared work counter (``next_item``). [1] int64
@@ -101,7 +115,8 @@ def ssim_worker(counter, x, y, taps, consts, want_grad, row_sums, partials):
         taps: the window. [2r + 1]
         consts: C1, C2, 1, in the images' dtype (a float64 literal would promote float32 arithmetic). [3]
         want_grad: whether to write ``partials``.
-        row_sums: per channel and row, the sum of S. [C, H] float64
+        ssim_sums: per channel and row, the sum of S. [C, H] float64
+        abs_sums: per channel and row, the sum of |x − y|. [C, H] float64
         partials: ∂S/∂μx, ∂S/∂Exx, ∂S/∂Exy per pixel. [3, C, H, W]
     """
     H, W, C = x.shape
@@ -126,23 +141,17 @@ def ssim_worker(counter, x, y, taps, consts, want_grad, row_sums, partials):
             filter_rows(padded, taps, rows[:, row - first])
         for row in range(r0, r1):
             filter_column(rows, first, row, H, taps, m)
-            total = 0.0
+            total, l1 = 0.0, 0.0
             for j in range(W):
-                mx, my = m[0, j], m[1, j]
-                a1 = mx * my + mx * my + c1
-                a2 = (m[4, j] - mx * my) * (one + one) + c2
-                b1 = mx * mx + my * my + c1
-                b2 = m[2, j] - mx * mx + m[3, j] - my * my + c2
+                a1, a2, b1, b2 = ssim_terms(m, j, c1, c2)
                 s_row[j] = a1 * a2 / (b1 * b2)
                 total += s_row[j]
-            row_sums[c, row] = total
+                l1 += abs(x[row, j, c] - y[row, j, c])
+            ssim_sums[c, row], abs_sums[c, row] = total, l1
             if want_grad:
                 for j in range(W):
+                    a1, a2, b1, b2 = ssim_terms(m, j, c1, c2)
                     mx, my, s = m[0, j], m[1, j], s_row[j]
-                    a1 = mx * my + mx * my + c1
-                    a2 = (m[4, j] - mx * my) * (one + one) + c2
-                    b1 = mx * mx + my * my + c1
-                    b2 = m[2, j] - mx * mx + m[3, j] - my * my + c2
                     inv = one / (b1 * b2)
                     partials[0, c, row, j] = (my + my) * (a2 - a1) * inv - (mx + mx) * s * (one / b1 - one / b2)
                     partials[1, c, row, j] = -s / b2
@@ -150,20 +159,22 @@ def ssim_worker(counter, x, y, taps, consts, want_grad, row_sums, partials):
 
 
 @numba.njit(**JIT)
-def gradient_worker(counter, x, y, taps, scale, partials, grad):
-    """One worker of the gradient: ∂L/∂x = scale · (G ∂S/∂μx + 2x · G ∂S/∂Exx + y · G ∂S/∂Exy).
+def backward_worker(counter, x, y, taps, weights, partials, grad):
+    """One worker of the backward pass: with w_s, w_1 = ``weights``,
+    ∂L/∂x = w_s (G ∂S/∂μx + 2x · G ∂S/∂Exx + y · G ∂S/∂Exy) + w_1 sign(x − y).
 
     Args:
         counter: shared work counter (``next_item``). [1] int64
         x: prediction. [H, W, C]
         y: target. [H, W, C]
         taps: the window. [2r + 1]
-        scale: 1 / N, in the images' dtype. [1]
-        partials: ∂S/∂μx, ∂S/∂Exx, ∂S/∂Exy per pixel (``ssim_worker``). [3, C, H, W]
-        grad: ∂(mean S)/∂x. [H, W, C]
+        weights: ∂L/∂(mean S) / N and ∂L/∂(mean |x − y|) / N, in the images' dtype. [2]
+        partials: ∂S/∂μx, ∂S/∂Exx, ∂S/∂Exy per pixel (``forward_worker``). [3, C, H, W]
+        grad: ∂L/∂x. [H, W, C]
     """
     H, W, C = x.shape
     r = taps.size // 2
+    w_ssim, w_l1 = weights[0], weights[1]
     padded = np.zeros((3, W + 2 * r), x.dtype)
     rows = np.empty((3, BAND + 2 * r, W), x.dtype)
     m = np.empty((3, W), x.dtype)
@@ -181,66 +192,83 @@ def gradient_worker(counter, x, y, taps, scale, partials, grad):
         for row in range(r0, r1):
             filter_column(rows, first, row, H, taps, m)
             for j in range(W):
-                xv = x[row, j, c]
-                grad[row, j, c] = scale[0] * (m[0, j] + (xv + xv) * m[1, j] + y[row, j, c] * m[2, j])
+                xv, yv = x[row, j, c], y[row, j, c]
+                g = w_ssim * (m[0, j] + (xv + xv) * m[1, j] + yv * m[2, j])
+                grad[row, j, c] = g + w_l1 * np.sign(xv - yv)  # sign(0) = 0, as autograd's |·|
 
 
-def mean_ssim(
+def l1_and_ssim(
     x: np.ndarray, y: np.ndarray, taps: np.ndarray, want_grad: bool, threads: int
-) -> tuple[float, np.ndarray | None]:
-    """Mean SSIM of two images and, with ``want_grad``, its gradient w.r.t. ``x``.
+) -> tuple[float, float, np.ndarray | None]:
+    """Mean absolute error and mean SSIM of two images, and what their gradient needs.
 
     Args:
         x: prediction, float32 or float64. [H, W, C]
         y: target, same dtype and shape. [H, W, C]
         taps: the window, odd length, symmetric, same dtype. [2r + 1]
-        want_grad: whether to compute the gradient.
+        want_grad: whether to keep ∂S/∂(μx, Exx, Exy) for ``l1_and_ssim_grad``.
         threads: worker threads (the caller's included); the results do not depend on it.
 
     Returns:
-        The mean over every pixel and channel, and ∂mean/∂x [H, W, C] or None.
+        mean |x − y| and mean S over every pixel and channel, and the partials [3, C, H, W] or None.
     """
     H, W, C = x.shape
     consts = np.array([0.01**2, 0.03**2, 1.0], x.dtype)
-    row_sums = np.empty((C, H), np.float64)
+    ssim_sums, abs_sums = np.empty((C, H), np.float64), np.empty((C, H), np.float64)
     partials = np.empty((3, C, H, W) if want_grad else (3, 0, 0, 0), x.dtype)
-    run_workers(ssim_worker, (x, y, taps, consts, want_grad, row_sums, partials), threads)
-    mean = float(row_sums.sum()) / (C * H * W)
-    if not want_grad:
-        return mean, None
+    run_workers(forward_worker, (x, y, taps, consts, want_grad, ssim_sums, abs_sums, partials), threads)
+    n = C * H * W
+    return float(abs_sums.sum()) / n, float(ssim_sums.sum()) / n, partials if want_grad else None
+
+
+def l1_and_ssim_grad(x: np.ndarray, y: np.ndarray, taps: np.ndarray, partials: np.ndarray, d_l1: float,
+                     d_ssim: float, threads: int) -> np.ndarray:  # fmt: skip
+    """Gradient w.r.t. ``x`` of a loss with ∂L/∂(mean |x − y|) = ``d_l1`` and ∂L/∂(mean S) = ``d_ssim``.
+
+    Args:
+        x, y, taps, threads: as for ``l1_and_ssim``.
+        partials: ``l1_and_ssim``'s third result. [3, C, H, W]
+
+    Returns:
+        ∂L/∂x. [H, W, C]
+    """
     grad = np.empty_like(x)
-    run_workers(gradient_worker, (x, y, taps, np.array([1.0 / (C * H * W)], x.dtype), partials, grad), threads)
-    return mean, grad
+    weights = np.array([d_ssim / x.size, d_l1 / x.size], x.dtype)
+    run_workers(backward_worker, (x, y, taps, weights, partials, grad), threads)
+    return grad
 
 
-class FusedSSIM(torch.autograd.Function):
-    """Mean SSIM of CPU images by ``mean_ssim``, differentiable w.r.t. the prediction only.
+class FusedL1SSIM(torch.autograd.Function):
+    """Mean absolute error and mean SSIM of CPU images, differentiable w.r.t. the prediction only.
 
-    The forward computes the gradient too when it will be needed (one pass over the
-    moments instead of keeping them); the backward only scales it.
+    One backward kernel gives the gradient of any weighting of the two, so the L1 term
+    costs no PyTorch ops over the image either way.
     """
 
     @staticmethod
-    def forward(ctx, a: Tensor, b: Tensor, taps: Tensor, want_grad: bool) -> Tensor:  # noqa: D102
+    def forward(ctx, a: Tensor, b: Tensor, taps: Tensor, want_grad: bool) -> tuple[Tensor, Tensor]:  # noqa: D102
         kernel_cache.announce()
-        x, y = a.detach().contiguous().numpy(), b.detach().contiguous().numpy()
-        threads = usable_cores() if x.size >= MIN_PARALLEL_VALUES else 1
-        mean, grad = mean_ssim(x, y, taps.numpy(), want_grad, threads)
-        if grad is not None:
-            ctx.save_for_backward(torch.from_numpy(grad))
-        return torch.tensor(mean, dtype=a.dtype)
+        a, b = a.detach().contiguous(), b.detach().contiguous()
+        ctx.threads = usable_cores() if a.numel() >= MIN_PARALLEL_VALUES else 1
+        l1, ssim, partials = l1_and_ssim(a.numpy(), b.numpy(), taps.numpy(), want_grad, ctx.threads)
+        if partials is not None:
+            ctx.save_for_backward(a, b, taps, torch.from_numpy(partials))
+        return torch.tensor(l1, dtype=a.dtype), torch.tensor(ssim, dtype=a.dtype)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, grad_out: Tensor) -> tuple[Tensor, None, None, None]:  # noqa: D102
-        (grad,) = ctx.saved_tensors
-        return grad * grad_out, None, None, None
+    def backward(ctx, d_l1: Tensor, d_ssim: Tensor) -> tuple[Tensor, None, None, None]:  # noqa: D102
+        a, b, taps, partials = (t.numpy() for t in ctx.saved_tensors)
+        grad = l1_and_ssim_grad(a, b, taps, partials, float(d_l1), float(d_ssim), ctx.threads)
+        return torch.from_numpy(grad), None, None, None
 
 
 def _warm_up() -> None:
     """Compiles the float32 variant that training calls (float64 serves gradient checks)."""
     x = np.linspace(0.0, 1.0, 9 * 7 * 3, dtype=np.float32).reshape(9, 7, 3)
-    mean_ssim(x, x[::-1].copy(), np.full(11, 1 / 11, np.float32), True, 1)
+    taps = np.full(11, 1 / 11, np.float32)
+    _, _, partials = l1_and_ssim(x, x[::-1].copy(), taps, True, 1)
+    l1_and_ssim_grad(x, x[::-1].copy(), taps, partials, 1.0, 1.0, 1)
 
 
 kernel_cache.register(sys.modules[__name__], _warm_up)

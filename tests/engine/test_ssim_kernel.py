@@ -1,4 +1,4 @@
-"""The fused SSIM kernel against the PyTorch path it replaces: values, gradients, thread count."""
+"""The fused L1 + SSIM kernels against the PyTorch path they replace: values, gradients, thread count."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from avatarkit.engine import ssim_kernel
+from avatarkit.engine import losses, ssim_kernel
 from avatarkit.engine.losses import _window, ssim, ssim_torch
 from avatarkit.rasterizers import kernel_cache
 
@@ -59,14 +59,41 @@ def test_gradcheck():
     pred, gt = pair(9, 7, 2, seed=2)
     assert torch.autograd.gradcheck(lambda a: ssim(a, gt), (pred.requires_grad_(),))
 
+    def weighted(a):
+        l1, s = losses.l1_and_ssim(a, gt)
+        return 0.8 * l1 - 0.3 * s
+
+    assert torch.autograd.gradcheck(weighted, (pred,))
+
 
 def test_results_do_not_depend_on_the_thread_count():
     pred, gt = pair(100, 70, dtype=torch.float32, seed=3)
     x, y, taps = pred.numpy(), gt.numpy(), _window(11, 1.5, torch.float32).numpy()
-    runs = [ssim_kernel.mean_ssim(x, y, taps, True, threads) for threads in (1, 2, 3)]
-    for mean, grad in runs[1:]:
-        assert mean == runs[0][0]
-        assert np.array_equal(grad, runs[0][1])
+    runs = []
+    for threads in (1, 2, 3):
+        l1, s, partials = ssim_kernel.l1_and_ssim(x, y, taps, True, threads)
+        runs.append((l1, s, ssim_kernel.l1_and_ssim_grad(x, y, taps, partials, 0.8, -0.2, threads)))
+    for l1, s, grad in runs[1:]:
+        assert (l1, s) == runs[0][:2]
+        assert np.array_equal(grad, runs[0][2])
+
+
+@pytest.mark.parametrize("mask_normalised", [False, True])
+def test_photometric_terms_and_gradient_match_the_pytorch_path(mask_normalised):
+    pred, gt = pair(37, 29, seed=6)
+    pred[:4] = gt[:4]  # ties: |·|'s gradient is 0 there, as autograd's
+    mask = (torch.rand(37, 29, 1, generator=torch.Generator().manual_seed(7)) > 0.5).double()
+    a = pred.clone().requires_grad_()
+    terms = losses.photometric(losses.LossConfig(l1=0.8, ssim=0.2, mask_normalised=mask_normalised), a, gt, mask)
+    sum(terms.values()).backward()
+    ref = pred.clone().requires_grad_()
+    error, share = (ref - gt).abs(), mask.sum() / (37 * 29) if mask_normalised else 1.0
+    ref_terms = {"l1": 0.8 * (error.sum() / mask.sum() if mask_normalised else error.mean()),
+                 "ssim": 0.2 * (1 - ssim_torch(ref, gt)) * share}  # fmt: skip
+    sum(ref_terms.values()).backward()
+    for k in ("l1", "ssim"):
+        assert float(terms[k].detach()) == pytest.approx(float(ref_terms[k].detach()), rel=1e-12)
+    torch.testing.assert_close(a.grad, ref.grad, rtol=1e-9, atol=1e-12 * float(ref.grad.abs().max()))
 
 
 def test_cropped_views_and_no_grad():
@@ -83,9 +110,9 @@ def test_cropped_views_and_no_grad():
 
 def test_other_inputs_take_the_pytorch_path():
     pred, gt = pair(12, 10, dtype=torch.float32, seed=5)
-    assert type(ssim(pred.requires_grad_(), gt).grad_fn).__name__ == "FusedSSIMBackward"
+    assert type(ssim(pred.requires_grad_(), gt).grad_fn).__name__ == "FusedL1SSIMBackward"
     half = ssim(pred.detach().bfloat16().requires_grad_(), gt.bfloat16())
-    assert half.dtype == torch.bfloat16 and type(half.grad_fn).__name__ != "FusedSSIMBackward"
+    assert half.dtype == torch.bfloat16 and type(half.grad_fn).__name__ != "FusedL1SSIMBackward"
     # A target that requires grad gets its gradient from autograd.
     target = gt.clone().requires_grad_()
     ssim(pred, target).backward()
@@ -93,5 +120,5 @@ def test_other_inputs_take_the_pytorch_path():
 
 
 def test_the_kernel_cache_covers_the_ssim_kernels():
-    names = {k.py_func.__name__ for k in kernel_cache.kernels()}
-    assert {"ssim_worker", "gradient_worker"} <= names
+    listed = kernel_cache.kernels()
+    assert all(any(k is w for k in listed) for w in (ssim_kernel.forward_worker, ssim_kernel.backward_worker))
