@@ -5,10 +5,11 @@ images with ``requires_grad`` on the prediction: forward, then ``backward()`` of
 sum of its terms. Each path is timed in the same process, alternating rounds, as the
 median of ``--repeats`` calls per round (the best round's median is reported):
 
-- ``pytorch``: the SSIM of five moment images filtered by banded blur matrices, and
-  autograd (``losses.ssim_torch``);
-- ``kernel``: what ``photometric`` calls on CPU tensors (``losses.ssim``), where it
-  differs from the PyTorch path.
+- ``pytorch``: L1 in PyTorch ops and the SSIM of five moment images filtered by banded
+  blur matrices (``losses.ssim_torch``), with autograd: what ``photometric`` runs
+  where the kernels do not apply (``losses._fused`` false);
+- ``kernel``: what ``photometric`` runs on float32 CPU images, L1 and SSIM fused in the
+  numba kernels of ``avatarkit.engine.ssim_kernel``.
 
 The synthetic subjects train at 128² (``conf/synth.yaml``; GART crops to the mask's box).
 
@@ -50,11 +51,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     cfg = losses.LossConfig()
-    paths = {"pytorch": losses.ssim_torch}
-    if losses.ssim is not losses.ssim_torch:
-        paths["kernel"] = losses.ssim
+    paths = {"pytorch": lambda *args: False, "kernel": losses._fused}
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; L1 {cfg.l1} + D-SSIM {cfg.ssim}, float32")
-    columns = [f"{p} fwd+bwd (ms)" for p in paths] + (["pytorch / kernel"] if len(paths) > 1 else [])
+    columns = [f"{p} fwd+bwd (ms)" for p in paths] + ["pytorch / kernel"]
     print("| size | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for size in args.sizes:
@@ -64,11 +63,9 @@ def main() -> None:
         best = {p: float("inf") for p in paths}
         for _ in range(args.rounds):
             for name, fn in paths.items():
-                with mock.patch.object(losses, "ssim", fn):
+                with mock.patch.object(losses, "_fused", fn):
                     best[name] = min(best[name], median_ms(cfg, pred, gt, args.repeats))
-        cells = [f"{best[p]:.2f}" for p in paths]
-        if len(paths) > 1:
-            cells.append(f"{best['pytorch'] / best['kernel']:.2f}×")
+        cells = [f"{best[p]:.2f}" for p in paths] + [f"{best['pytorch'] / best['kernel']:.2f}×"]
         print(f"| {size}² | " + " | ".join(cells) + " |", flush=True)
 
 
