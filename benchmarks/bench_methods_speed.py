@@ -127,11 +127,14 @@ def remove_worktree(tree: Tree) -> None:
 
 
 def precompile(tree: Tree) -> None:
-    """Compiles (or loads) the tree's kernels before any timed run, where the tree can."""
-    if (tree.path / "avatarkit" / "rasterizers" / "precompile.py").exists():
-        say(f"{tree.label}: compiling or loading the cpu rasterizer's kernels")
-        subprocess.run([sys.executable, "-m", "avatarkit.rasterizers.precompile"], env=child_env(tree),
-                       cwd=tempfile.gettempdir(), check=True, capture_output=True)  # fmt: skip
+    """Compiles (or loads) the tree's kernels before any timed run, where the tree can
+    (the command moved from the rasterizer package to the commands when the loss got kernels)."""
+    for module in ("avatarkit.commands.precompile", "avatarkit.rasterizers.precompile"):
+        if (tree.path / (module.replace(".", "/") + ".py")).exists():
+            say(f"{tree.label}: compiling or loading the cpu kernels")
+            subprocess.run([sys.executable, "-m", module], env=child_env(tree), cwd=tempfile.gettempdir(),
+                           check=True, capture_output=True)  # fmt: skip
+            return
 
 
 def train_args(method: str, steps: int | None, extra: list[str], outputs: Path) -> list[str]:

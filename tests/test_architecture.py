@@ -20,9 +20,9 @@ COMPONENTS = ("body_models", "deformers", "densifiers", "rasterizers", "data")
 UPPER = ("engine", "eval", "export", "viewer", "commands")
 #: The packages that open a trained avatar; they use avatarkit.avatar, not the trainer's engine.
 AVATAR_USERS = ("eval", "export", "viewer")
-#: engine modules these may use: the photometric loss (pure functions), which eval's
-#: test-time pose refinement fits with, as training does.
-ENGINE_SHARED = ("avatarkit.engine.losses",)
+#: engine modules these may use: the photometric loss (pure functions) and its numba kernels,
+#: which eval's test-time pose refinement fits with, as training does.
+ENGINE_SHARED = ("avatarkit.engine.losses", "avatarkit.engine.ssim_kernel")
 
 
 def module_name(path: Path) -> str:
@@ -122,7 +122,8 @@ def test_eval_export_and_viewer_do_not_import_the_engine():
 
 
 def test_the_shared_engine_modules_import_no_other_engine_module():
-    assert [t for m in ENGINE_SHARED for t in imports()[m] if package_of(t) == "engine"] == []
+    shared = [t for m in ENGINE_SHARED for t in imports()[m] if package_of(t) == "engine"]
+    assert [t for t in shared if t not in ENGINE_SHARED] == []
 
 
 def test_no_two_modules_import_each_other():

@@ -13,8 +13,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   # lpips only for its small linear-head weights and as a test reference; its torchvision
   # dependency does not import beside CPU torch, so it is installed without dependencies.
   .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps "lpips>=0.1.4"
-  # The cpu rasterizer's kernels, compiled once per checkout here rather than in the
+  # The cpu kernels (rasterizer, training loss), compiled once per checkout here rather than in the
   # first training step (numba keys its cache on the source files' paths and times).
-  .venv/bin/python -m avatarkit.rasterizers.precompile
+  .venv/bin/python -m avatarkit.commands.precompile
   echo "$want" > "$stamp"
 fi

@@ -4,7 +4,7 @@ numba compiles a kernel on its first call and keeps the machine code in the JIT 
 (``$AVATARKIT_CACHE/numba``), keyed by the source file's path and modification time: a
 new checkout compiles once, which takes about a minute on two cores. ``announce`` prints
 one line before that happens, so a run does not sit silently at step 0, and
-``python -m avatarkit.rasterizers.precompile`` (run by ``tools/install.sh``) compiles
+``python -m avatarkit.commands.precompile`` (run by ``tools/install.sh``) compiles
 every variant that training, evaluation and rendering call, ahead of their first run.
 Kernel modules outside the rasterizer (the training loss's SSIM) ``register`` here, so
 that both cover them too: they import this module, never the other way round.

@@ -1,9 +1,10 @@
-"""``python -m avatarkit.rasterizers.precompile``: compiles the cpu backend's kernels now, and the
-training loss's SSIM kernels.
+"""``python -m avatarkit.commands.precompile``: compiles the cpu kernels now, the rasterizer's and
+the training loss's (L1 + SSIM).
 
 ``tools/install.sh`` runs it, so that the first training step of a new checkout does not
-wait for numba (see :mod:`avatarkit.rasterizers.kernel_cache`). A command, like the
-command line, so it may import the engine.
+wait for numba (see :mod:`avatarkit.rasterizers.kernel_cache`). It sits with the commands
+because it spans two layers: the loss's kernels live in the engine, which the rasterizer
+package does not import.
 """
 
 from __future__ import annotations
