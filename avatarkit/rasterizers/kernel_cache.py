@@ -6,7 +6,7 @@ new checkout compiles once, which takes about a minute on two cores. ``announce`
 one line before that happens, so a run does not sit silently at step 0, and
 ``python -m avatarkit.commands.precompile`` (run by ``tools/install.sh``) compiles
 every variant that training, evaluation and rendering call, ahead of their first run.
-Kernel modules outside the rasterizer (the training loss's SSIM) ``register`` here, so
+Kernel modules outside the rasterizer (the training loss's L1 + SSIM) ``register`` here, so
 that both cover them too: they import this module, never the other way round.
 """
 
