@@ -32,6 +32,7 @@ from avatarkit import memory
 from avatarkit.body_models.base import BodyModel, BodyModelOutput
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.base import DEFORMERS, Deformer
+from avatarkit.deformers.neighbour_std import neighbour_std
 from avatarkit.deformers.pose_networks import GaussianResidual, LatentBones, PoseRefiner, pose_features
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import SH_C0, CovarianceGaussians, Gaussians, GaussianSet, QuatScaleGaussians, inverse_sigmoid
@@ -372,14 +373,16 @@ class LBS(Deformer):
         k = min(cfg.knn_std_k, len(x))
         if k < 2:  # a std needs two samples
             return {}
-        _, idx = cKDTree(x).query(x, k=k)
+        _, idx = cKDTree(x).query(x, k=k, workers=torch.get_num_threads())  # each query as on one thread
         idx = torch.as_tensor(np.asarray(idx).reshape(len(x), k))
-        terms = {}
-        for name, (w, get) in attrs.items():
-            values = get()
-            if values.shape[1]:  # no higher SH at degree 0: no term, as GART sets it to zero
-                terms[name] = w * values[idx].std(1).mean()
-        return terms
+        # One gather for all attributes: no higher SH at degree 0 means no term, as GART sets it to zero.
+        values = {name: get() for name, (_, get) in attrs.items()}
+        values = {name: v for name, v in values.items() if v.shape[1]}  # [N, C] each
+        if not values:
+            return {}
+        std = neighbour_std(torch.cat(list(values.values()), 1), idx)  # [N, ΣC]
+        parts = std.split([v.shape[1] for v in values.values()], 1)
+        return {name: attrs[name][0] * part.mean() for name, part in zip(values, parts)}
 
 
 @DEFORMERS.register("pose_residual")

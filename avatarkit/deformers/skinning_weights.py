@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
 from avatarkit.registry import Registry
@@ -211,10 +212,42 @@ def diffused_weight_grid(bounds: Bounds, shape: tuple[int, int, int], vertices: 
     return grid
 
 
+class TotalVariation(torch.autograd.Function):
+    """GART's TV with a hand-written backward: autograd's ``diff``/``abs``/``mean`` chain
+    allocates five grid-sized tensors a step for the 24-channel correction grid; this writes
+    the gradient into one. Where neighbours are equal the gradient is zero, as ``abs``'s."""
+
+    @staticmethod
+    def forward(ctx, volume: Tensor) -> Tensor:
+        ctx.save_for_backward(volume)
+        return sum(neighbour_differences(volume, d).abs_().mean() for d in (1, 2, 3)) / 3
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (volume,) = ctx.saved_tensors
+        out = torch.zeros_like(volume)
+        for d in (1, 2, 3):
+            n = volume.shape[d] - 1
+            if not n:  # a single layer has no differences along d (their mean is NaN, as GART's)
+                continue
+            count = volume.numel() // (n + 1) * n  # the differences along d
+            step = neighbour_differences(volume, d).sign_().mul_(grad / (3 * count))
+            out.narrow(d, 1, n).add_(step)
+            out.narrow(d, 0, n).sub_(step)
+        return out
+
+
+def neighbour_differences(volume: Tensor, dim: int) -> Tensor:
+    """volume[i + 1] − volume[i] along ``dim``, a new tensor. [..., n − 1 along dim, ...]"""
+    n = volume.shape[dim] - 1
+    return volume.narrow(dim, 1, n) - volume.narrow(dim, 0, n)
+
+
 def total_variation(volume: Tensor) -> Tensor:
     """GART's TV: the mean absolute difference of neighbouring cells along each axis, averaged
     over the three axes. volume [C, D, H, W]"""
-    return sum(volume.diff(dim=d).abs().mean() for d in (1, 2, 3)) / 3
+    return TotalVariation.apply(volume)
 
 
 def magnitude(volume: Tensor) -> Tensor:
