@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import avatarkit  # noqa: F401  (its OpenMP wait policy applies only if set before torch loads)
 import numpy as np
 import torch
 from scipy.spatial import cKDTree

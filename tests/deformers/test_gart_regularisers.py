@@ -96,3 +96,21 @@ def test_total_variation_gradcheck():
     g = torch.Generator().manual_seed(4)
     volume = torch.randn(2, 3, 4, 5, generator=g, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(sw.total_variation, (volume,))
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    """Sizes above PyTorch's parallel grain (32k elements), float32 as in training."""
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(6000, 3, generator=g)
+    idx = torch.as_tensor(cKDTree(x.numpy()).query(x.numpy(), k=3)[1])
+    values, volume = torch.randn(6000, 20, generator=g), torch.randn(8, 8, 32, 32, generator=g)
+    before, results = torch.get_num_threads(), []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            std, std_grad = values_and_grads(lambda v: neighbour_std(v, idx), values, 0.3)
+            tv, tv_grad = values_and_grads(sw.total_variation, volume, 0.3)
+            results.append((std, std_grad, tv, tv_grad))
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(a, b) for a, b in zip(*results))
