@@ -83,3 +83,13 @@ def test_bad_writer_arguments(tmp_path):
         write_flame(tmp_path / "x.pkl", variant="nope")
     with pytest.raises(AvatarkitError, match=r"must end in \.npz"):
         write_smpl(tmp_path / "x.pkl", fmt="npz")
+
+
+def test_child_build_reports_its_error(tmp_path):
+    """The Anny-derived default files are built in a child process; its failure reaches
+    the caller as the child's own message, and nothing is left at the path."""
+    from avatarkit.body_models.files import build_in_child
+
+    with pytest.raises(AvatarkitError, match=r"from Anny failed: usage: python -m avatarkit.body_models.files"):
+        build_in_child("head", tmp_path / "head.pkl")
+    assert not any(tmp_path.iterdir())

@@ -35,6 +35,8 @@ Variants: ``procedural`` (seeded synthetic meshes, built in about a second) and 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -182,20 +184,45 @@ def write_smpl(
     return save(pack(arrays, SMPL_PARENTS, fmt), _target(path, f"SMPL_{gender.upper()}", fmt), fmt)
 
 
+#: kind → (writer, the counts in the cached file's name) of ``default_model_file``.
+DEFAULT_FILES = {"flame": (write_flame, "s300_e100"), "smpl": (write_smpl, "neutral_b10")}
+
+
 def default_model_file(kind: str) -> Path:
     """The cached generated model file for ``kind`` (``flame`` or ``smpl``), built on first use.
 
     Anny-derived when the optional ``anny`` package is installed (the subject looks like a
     person), procedural otherwise. Files live under ``cache_dir("models")``, named by
-    variant, counts, seed and ``GENERATOR_VERSION``.
+    variant, counts, seed and ``GENERATOR_VERSION``. An Anny-derived file is built in a
+    child process: Anny's models and derived data take over a gigabyte, which a process
+    does not hand back, so building it inside a training run doubled that run's peak memory.
     """
     from avatarkit.body_models.files.anny import anny_available
 
     variant = "anny" if anny_available() else "procedural"
-    if kind == "flame":
-        path = cache_dir("models") / f"flame_{variant}_s300_e100_seed0_v{GENERATOR_VERSION}.pkl"
-        return path if path.is_file() else write_flame(path, variant=variant)
-    if kind == "smpl":
-        path = cache_dir("models") / f"smpl_{variant}_neutral_b10_seed0_v{GENERATOR_VERSION}.pkl"
-        return path if path.is_file() else write_smpl(path, variant=variant)
-    raise AvatarkitError(f"no default model file for {kind!r}; use 'flame' or 'smpl'")
+    if kind not in DEFAULT_FILES:
+        raise AvatarkitError(f"no default model file for {kind!r}; use 'flame' or 'smpl'")
+    write, counts = DEFAULT_FILES[kind]
+    path = cache_dir("models") / f"{kind}_{variant}_{counts}_seed0_v{GENERATOR_VERSION}.pkl"
+    if path.is_file():
+        return path
+    if variant == "procedural":
+        return write(path, variant=variant)
+    print(f"avatarkit: building the Anny-derived {kind.upper()} model file, once (about 2 minutes): {path}",
+          file=sys.stderr, flush=True)  # fmt: skip
+    build_in_child(kind, path)
+    return path
+
+
+def build_in_child(kind: str, path: Path) -> None:
+    """Runs ``python -m avatarkit.body_models.files KIND PATH`` with this interpreter and this
+    ``avatarkit`` (a subprocess, not multiprocessing, so no ``__main__`` guard is needed)."""
+    import avatarkit
+
+    package_root = str(Path(avatarkit.__file__).resolve().parents[1])
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+    done = subprocess.run([sys.executable, "-m", "avatarkit.body_models.files", kind, str(path)],
+                          env=env, capture_output=True, text=True)  # fmt: skip
+    if done.returncode != 0 or not path.is_file():
+        said = done.stderr.strip().splitlines()[-1:] or [f"exit status {done.returncode}"]
+        raise AvatarkitError(f"building {path} from Anny failed: {said[0]}")
