@@ -8,6 +8,7 @@ from typing import Any, Sequence
 import numpy as np
 import scipy.sparse
 
+from avatarkit.safe_io.npyfiles import MAX_ARRAY_BYTES, load_npz
 from avatarkit.safe_io.pickles import load_pickle
 from avatarkit.body_models.regions import REGIONS, REGIONS_KEY
 from avatarkit.errors import AvatarkitError
@@ -49,9 +50,7 @@ def resolve(model_path: str, kind: str, candidates: Sequence[str]) -> Path:
 
 def _read(path: Path) -> dict[str, Any]:
     if path.suffix == ".npz":
-        from avatarkit.safe_io.npyfiles import load_npz  # headers checked before any array is read
-
-        return load_npz(path)
+        return load_npz(path)  # headers checked before any array is read
     if path.suffix == ".pkl":
         return load_pickle(path)
     raise AvatarkitError(f"{path}: model files must end in .pkl or .npz")
@@ -74,6 +73,10 @@ def load_model_file(path: str | Path, num_joints: int) -> dict[str, Any]:
         raise AvatarkitError(f"{path}: missing key(s) {missing}; found {sorted(data)}")
     for key, value in list(data.items()):
         if scipy.sparse.issparse(value):
+            rows, cols = value.shape
+            if rows * cols * 8 > MAX_ARRAY_BYTES:
+                raise AvatarkitError(f"{path}: key '{key}' declares a sparse [{rows}, {cols}], {rows * cols * 8} bytes "
+                                     f"as the dense array it becomes, more than the {MAX_ARRAY_BYTES} a model file may hold")  # fmt: skip
             data[key] = value.toarray()
     sizes = {"J": num_joints, "P": 9 * (num_joints - 1), "3": 3, "2": 2}
     for key, dims in REQUIRED_KEYS.items():

@@ -138,8 +138,46 @@ def load_pickle(path: Path) -> dict[str, Any]:
             value = value.value()
             if value is None:
                 raise AvatarkitError(f"{path}: key '{key}' is a chumpy expression without a stored array")
+        if scipy.sparse.issparse(value):
+            value = checked_sparse(value, f"{path}: key '{key}'")
         out[key] = value
     return out
+
+
+def checked_sparse(value: Any, where: str) -> Any:
+    """The unpickled sparse matrix ``value`` rebuilt from its parts, once they are checked.
+
+    Unpickling sets a matrix's fields as the file declares them, unchecked, and scipy's
+    conversions index memory with them: an index past the shape crashed the process in
+    ``toarray()``. Here the shape must be two non-negative integers, the parts 1-D number
+    arrays, and the indices within the shape (scipy's full format check).
+
+    Args:
+        value: a csc/csr/coo matrix or array as the unpickler built it.
+        where: the file and key, for messages.
+    """
+    state = vars(value)
+    shape = state.get("_shape")
+    if not (isinstance(shape, tuple) and len(shape) == 2 and all(isinstance(n, (int, np.integer)) and n >= 0 for n in shape)):
+        raise AvatarkitError(f"{where}: a sparse matrix's shape must be two non-negative integers, found {shape!r}")
+    coo = value.format == "coo"
+    if coo and "coords" in state:  # scipy >= 1.13 keeps (row, col) as one tuple
+        state = {**state, "row": state["coords"][0], "col": state["coords"][1]}
+    names = ("data", "row", "col") if coo else ("data", "indices", "indptr")
+    parts = [state.get(name) for name in names]
+    for name, part in zip(names, parts):
+        kinds = "fiu" if name == "data" else "iu"
+        if not isinstance(part, np.ndarray) or part.ndim != 1 or part.dtype.kind not in kinds:
+            found = f"{part.dtype} {list(part.shape)}" if isinstance(part, np.ndarray) else type(part).__name__
+            raise AvatarkitError(f"{where}: sparse part '{name}' must be a 1-D array of numbers, found {found}")
+    try:
+        if coo:
+            return type(value)((parts[0], (parts[1], parts[2])), shape=shape)
+        rebuilt = type(value)(tuple(parts), shape=shape)
+        rebuilt.check_format(full_check=True)
+        return rebuilt
+    except (ValueError, TypeError, IndexError) as exc:
+        raise AvatarkitError(f"{where}: inconsistent sparse matrix ({exc})") from None
 
 
 class _LegacyPickler(pickle._Pickler):  # type: ignore[name-defined]

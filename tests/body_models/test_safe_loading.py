@@ -104,6 +104,44 @@ def test_object_arrays_in_npz_are_refused(tmp_path, smpl_files):
         load_model_file(path, 24)
 
 
+def _corrupt_regressor(J: scipy.sparse.csc_matrix, how: str) -> object:
+    """``J`` with one field set as a crafted file could declare it (unpickling checks nothing)."""
+    J = J.copy()
+    if how == "shape":
+        J._shape = (24, 10**12)
+    elif how == "shape_type":
+        J._shape = "24x6890"
+    elif how == "index":
+        J.indices[0] = 10**9
+    elif how == "pointer":
+        J.indptr[-1] = 10**9
+    elif how == "part":
+        J.data = [0.5] * J.nnz
+    elif how == "coo_shape":  # a consistent coo matrix whose dense form would take 175 TiB
+        J = J.tocoo()
+        J._shape = (24, 10**12)
+    return J
+
+
+@pytest.mark.parametrize("how,message", [
+    ("shape", "inconsistent sparse matrix"),
+    ("shape_type", "shape must be two non-negative integers"),
+    ("index", r"inconsistent sparse matrix \(indices must be < 24\)"),
+    ("pointer", "inconsistent sparse matrix"),
+    ("part", "sparse part 'data' must be a 1-D array of numbers, found list"),
+    ("coo_shape", r"declares a sparse \[24, 1000000000000\]"),
+])  # fmt: skip
+def test_crafted_sparse_regressor_is_refused(tmp_path, smpl_files, how, message):
+    """Before the check, a J_regressor index past its shape crashed the process (SIGSEGV in
+    scipy's toarray) and a declared shape of 10^12 columns asked for 175 TiB."""
+    data = load_pickle(smpl_files["pkl"])
+    data["J_regressor"] = _corrupt_regressor(data["J_regressor"], how)
+    path = tmp_path / "crafted.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=2))
+    with pytest.raises(AvatarkitError, match=f"crafted.pkl: key 'J_regressor'.*{message}"):
+        load_model_file(path, 24)
+
+
 def test_missing_file_and_folder(tmp_path):
     with pytest.raises(AvatarkitError, match="model file not found"):
         build("flame", model_path=str(tmp_path / "nope.pkl"))
