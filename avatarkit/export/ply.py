@@ -67,8 +67,48 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     return n
 
 
+#: Bytes of each PLY scalar type, by both of its names.
+_TYPE_BYTES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+               "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}  # fmt: skip
+#: A 3DGS PLY header is about 2 KiB; a longer one is refused rather than read line by line.
+MAX_HEADER_BYTES = 1 << 16
+
+
+def check_declared_rows(path: Path) -> None:
+    """Refuses a PLY whose header declares more rows than its body can hold, before plyfile
+    allocates them (an ASCII file that declared 10^9 vertices asked for 63 GiB).
+
+    A binary row takes the sum of its properties' sizes (a list at least its count's); an
+    ASCII row at least two bytes a property (a digit and a separator). A file that is not a
+    PLY at all is left to plyfile, which says so.
+    """
+    with open(path, "rb") as f:
+        head = f.read(MAX_HEADER_BYTES)
+    if not head.startswith(b"ply"):
+        return
+    end = head.find(b"end_header")
+    if end < 0:
+        raise AvatarkitError(f"{path}: no 'end_header' in the first {MAX_HEADER_BYTES} bytes; not a PLY header")
+    newline = head.find(b"\n", end)
+    body = path.stat().st_size - (newline + 1 if newline >= 0 else len(head))
+    ascii_rows, elements = False, []  # elements: [name, declared rows, least bytes a row]
+    for words in (line.split() for line in head[:end].decode("ascii", "replace").splitlines()):
+        if words[:1] == ["format"] and len(words) > 1:
+            ascii_rows = words[1] == "ascii"
+        elif words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and len(words) > 2 and elements:
+            elements[-1][2] += 2 if ascii_rows else _TYPE_BYTES.get(words[2] if words[1] == "list" else words[1], 1)
+    need = sum(rows * max(row_bytes, 1) for _, rows, row_bytes in elements)
+    if need > body:
+        declared = ", ".join(f"{rows} '{name}'" for name, rows, _ in elements)
+        raise AvatarkitError(f"{path}: the header declares {declared} rows, at least {need} bytes, and the file holds "
+                             f"{body} after its header; truncated or damaged")  # fmt: skip
+
+
 def read_ply(path: Path) -> tuple[QuatScaleGaussians, int]:
     """Reads an INRIA 3DGS PLY into activated world-space Gaussians and their SH degree."""
+    check_declared_rows(Path(path))
     try:
         vertex = PlyData.read(str(path))["vertex"]
     except Exception as exc:  # plyfile raises several types for torn or foreign files
@@ -87,7 +127,9 @@ def read_ply(path: Path) -> tuple[QuatScaleGaussians, int]:
 
     n, k = len(vertex.data), (degree + 1) ** 2
     dc = cols("f_dc_0", "f_dc_1", "f_dc_2")[:, None]  # [N, 1, 3]
-    rest_sh = cols(*[f"f_rest_{i}" for i in range(rest)]).reshape(n, 3, k - 1).transpose(1, 2)  # [N, k-1, 3]
+    rest_sh = torch.zeros(n, 0, 3)  # [N, k-1, 3]
+    if rest:
+        rest_sh = cols(*[f"f_rest_{i}" for i in range(rest)]).reshape(n, 3, k - 1).transpose(1, 2)
     gs = QuatScaleGaussians(
         means=cols("x", "y", "z"),
         opacities=torch.sigmoid(cols("opacity")[:, 0]),

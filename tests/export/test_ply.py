@@ -69,11 +69,12 @@ def test_header_order_and_values_round_trip(tmp_path):
     np.testing.assert_allclose(np.stack([v[f"f_dc_{i}"] for i in range(3)], 1), gs.sh[:, 0].numpy(), rtol=1e-6)
 
 
-def test_reader_inverts_the_writer(tmp_path):
-    gs = random_gaussians(9, 4)
-    write_ply(tmp_path / "b.ply", gs, 1)
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+def test_reader_inverts_the_writer(tmp_path, sh_degree):
+    gs = random_gaussians(9, (sh_degree + 1) ** 2)
+    write_ply(tmp_path / "b.ply", gs, sh_degree)
     back, degree = read_ply(tmp_path / "b.ply")
-    assert degree == 1
+    assert degree == sh_degree
     np.testing.assert_allclose(back.sh.numpy(), gs.sh.numpy(), rtol=1e-6)
     np.testing.assert_allclose(back.scales.numpy(), gs.scales.numpy(), rtol=1e-5)
     np.testing.assert_allclose(back.opacities.numpy(), gs.opacities.numpy(), rtol=1e-5)
@@ -87,3 +88,26 @@ def test_non_finite_gaussians_are_refused(tmp_path):
     with pytest.raises(AvatarkitError, match="1 of 4 Gaussians have NaN"):
         write_ply(tmp_path / "c.ply", gs, 0)
     assert not (tmp_path / "c.ply").exists()
+
+
+@pytest.mark.parametrize("fmt,rows", [("binary_little_endian", 10**9), ("binary_big_endian", 10**14), ("ascii", 10**9)])
+def test_declared_rows_past_the_file_are_refused_before_reading(tmp_path, fmt, rows):
+    """An ASCII file that declared 10^9 vertices made plyfile ask for 63 GiB; the header's
+    counts are now checked against the file's size first."""
+    from avatarkit.errors import AvatarkitError
+
+    header = spec_header(rows, 0).replace("binary_little_endian", fmt)
+    path = tmp_path / "big.ply"
+    path.write_bytes(header.encode() + b"0 " * 17 * 2)
+    with pytest.raises(AvatarkitError, match=rf"big.ply: the header declares {rows} 'vertex' rows, at least \d+ bytes, "
+                                              r"and the file holds 68 after its header"):  # fmt: skip
+        read_ply(path)
+
+
+def test_header_without_end_is_refused(tmp_path):
+    from avatarkit.errors import AvatarkitError
+
+    path = tmp_path / "endless.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\n" + b"comment padding\n" * 10_000)
+    with pytest.raises(AvatarkitError, match="endless.ply: no 'end_header' in the first 65536 bytes"):
+        read_ply(path)
