@@ -11,6 +11,10 @@ writes this layout.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +86,58 @@ def pinhole_and_distortion(model: str, params: np.ndarray, where: str) -> tuple[
                          "(SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV)")  # fmt: skip
 
 
+#: Memory the COLMAP reader may take: its interpreter, plus a multiple of the model's bytes.
+READER_BASE_BYTES = 2 << 30
+READER_BYTES_PER_FILE_BYTE = 64
+
+#: Reads a model with pycolmap under an address-space limit and prints what ``read_model``
+#: needs as JSON. pycolmap trusts the counts in binary files: a 200-byte model declaring
+#: 10^12 track elements took 16.7 GB before failing, one declaring 10^8 keypoints in an
+#: image loaded, at 5.7 GB. Here such a file fails within its limit instead.
+_READER = r"""
+import json, sys
+try:
+    import resource
+    resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[2]),) * 2)
+except ImportError:  # not POSIX: no bound
+    pass
+try:
+    import pycolmap
+    rec = pycolmap.Reconstruction(sys.argv[1])
+except MemoryError as exc:
+    sys.exit("MEMORY " + " ".join(str(exc).split()))
+except Exception as exc:
+    sys.exit(f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+images = []
+for im in rec.images.values():
+    cam = rec.cameras[im.camera_id]
+    pose = im.cam_from_world().matrix().tolist() if im.has_pose else None
+    images.append({"name": im.name, "camera_id": im.camera_id, "model": cam.model_name, "params": list(cam.params),
+                   "width": int(cam.width), "height": int(cam.height), "cam_from_world": pose})
+print(json.dumps(images))
+"""
+
+
+def _read_images(folder: Path) -> list[dict[str, Any]]:
+    """The model's images with their cameras, read in a child process whose memory is
+    bounded by the model's size (see ``_READER``)."""
+    files = sorted(p for p in folder.iterdir() if p.is_file())
+    limit = READER_BASE_BYTES + READER_BYTES_PER_FILE_BYTE * sum(p.stat().st_size for p in files)
+    # One malloc arena and one OpenMP thread: on a many-core machine their reserved address
+    # space alone would approach the bound.
+    env = os.environ | {"MALLOC_ARENA_MAX": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", _READER, str(folder), str(limit)], env=env, capture_output=True, text=True)
+    if done.returncode == 0:
+        return json.loads(done.stdout)
+    listed = ", ".join(p.name for p in files) or "no files"
+    said = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
+    if said.startswith("MEMORY"):
+        raise AvatarkitError(f"{folder}: the COLMAP model [{listed}] declares more than its files hold (reading it "
+                             f"needed over {limit >> 20} MiB, the bound for files of their size: {said[7:]}); "
+                             "truncated or damaged")  # fmt: skip
+    raise AvatarkitError(f"{folder}: not a readable COLMAP model [{listed}] ({said})")
+
+
 def read_model(folder: Path) -> dict[str, ColmapCamera]:
     """The registered cameras of a COLMAP model folder, by camera name.
 
@@ -89,34 +145,26 @@ def read_model(folder: Path) -> dict[str, ColmapCamera]:
         folder: holds ``cameras``, ``images`` (and ``points3D``, 4.x ``rigs``/``frames``)
             as ``.bin`` or ``.txt``.
     """
-    import pycolmap
-
     if not folder.is_dir():
         raise AvatarkitError(f"{folder}: COLMAP model folder missing (set data.model)")
-    try:
-        rec = pycolmap.Reconstruction(str(folder))
-    except Exception as exc:  # pycolmap reports missing and damaged files as ValueError/RuntimeError
-        files = ", ".join(sorted(p.name for p in folder.iterdir() if p.is_file())) or "no files"
-        why = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
-        raise AvatarkitError(f"{folder}: not a readable COLMAP model [{files}] ({why})") from exc
     cameras: dict[str, ColmapCamera] = {}
     first: dict[str, str] = {}
-    for image in sorted(rec.images.values(), key=lambda im: im.name):
-        where = f"{folder}: image '{image.name}'"
-        if not image.has_pose:
+    for image in sorted(_read_images(folder), key=lambda im: im["name"]):
+        where = f"{folder}: image '{image['name']}'"
+        if image["cam_from_world"] is None:
             raise AvatarkitError(f"{where} has no pose (not registered)")
-        name = camera_name(image.name)
+        name = camera_name(image["name"])
         if name in cameras:
             raise AvatarkitError(f"{where} is a second image of camera '{name}' (first: '{first[name]}'); keep one per camera")
-        cam = rec.cameras[image.camera_id]
-        f, dist = pinhole_and_distortion(cam.model_name, np.asarray(cam.params), f"{where} (camera {image.camera_id})")
+        f, dist = pinhole_and_distortion(image["model"], np.asarray(image["params"], np.float64),
+                                         f"{where} (camera {image['camera_id']})")  # fmt: skip
         K = np.array([[f[0], 0, f[2]], [0, f[1], f[3]], [0, 0, 1]])
         w2c = np.eye(4)
-        w2c[:3] = np.asarray(image.cam_from_world().matrix())
+        w2c[:3] = np.asarray(image["cam_from_world"], np.float64)
         if not (np.isfinite(K).all() and np.isfinite(w2c).all() and f[0] > 0 and f[1] > 0):
             raise AvatarkitError(f"{where}: non-finite or non-positive camera parameters")
-        cameras[name] = ColmapCamera(name, readonly(K), readonly(w2c), int(cam.width), int(cam.height), dist)
-        first[name] = image.name
+        cameras[name] = ColmapCamera(name, readonly(K), readonly(w2c), image["width"], image["height"], dist)
+        first[name] = image["name"]
     if not cameras:
         raise AvatarkitError(f"{folder}: the COLMAP model has no registered images")
     return cameras

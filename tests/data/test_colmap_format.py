@@ -101,3 +101,29 @@ def test_layout_problems_are_named(tmp_path):
         read_model(root / "sparse" / "0")
     with pytest.raises(AvatarkitError, match="not a readable COLMAP model"):
         _build(tmp_path / "a", model="images")
+
+
+def _binary_model(folder, keypoints: int, track: int):
+    """A one-camera, one-image, one-point COLMAP 3.x binary model whose image declares
+    ``keypoints`` 2D points and whose point declares ``track`` track elements, none stored."""
+    import struct
+
+    folder.mkdir(parents=True)
+    camera = struct.pack("<iiQQ4d", 1, 1, W, H, 10, 11, 4, 3)  # PINHOLE
+    (folder / "cameras.bin").write_bytes(struct.pack("<Q", 1) + camera)
+    image = struct.pack("<I4d3dI", 1, 1, 0, 0, 0, 0, 0, 2, 1) + b"cam00.png\0" + struct.pack("<Q", keypoints)
+    (folder / "images.bin").write_bytes(struct.pack("<Q", 1) + image)
+    point = struct.pack("<Q3d3Bd", 1, 0, 0, 0, 1, 2, 3, 0.1) + struct.pack("<Q", track)
+    (folder / "points3D.bin").write_bytes(struct.pack("<Q", 1) + point)
+    return folder
+
+
+@pytest.mark.parametrize("keypoints,track", [(10**8, 0), (0, 10**9), (10**12, 0)])
+def test_declared_counts_past_the_files_are_refused(tmp_path, keypoints, track):
+    """pycolmap trusts the counts in binary files: a 200-byte model declaring 10^9 track
+    elements took 15.6 GB before failing, and 10^8 keypoints loaded at 5.7 GB. The
+    reader's memory is now bounded by the model's size."""
+    assert read_model(_binary_model(tmp_path / "ok", 0, 0))["cam00"].width == W
+    with pytest.raises(AvatarkitError, match=r"bad: the COLMAP model \[cameras.bin, images.bin, points3D.bin\] declares "
+                                             r"more than its files hold \(reading it needed over 2048 MiB"):  # fmt: skip
+        read_model(_binary_model(tmp_path / "bad", keypoints, track))
