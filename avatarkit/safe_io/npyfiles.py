@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from avatarkit.safe_io.pickles import SafeUnpickler
+from avatarkit.safe_io.pickles import SafeUnpickler, checked_stream
 from avatarkit.errors import AvatarkitError
 
 
@@ -97,7 +97,7 @@ def load_npy(path: Path, expected: tuple[int | None, ...] | None = None, max_byt
             if not dtype.hasobject:
                 f.seek(0)
                 return np.load(f, allow_pickle=False)
-            array = _DataUnpickler(f, path).load()
+            array = _DataUnpickler(checked_stream(f, path), path).load()
     except AvatarkitError:
         raise
     except (ValueError, OSError, EOFError, pickle.UnpicklingError, TypeError, KeyError, IndexError) as exc:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import pickletools
 import struct
 from pathlib import Path
 from typing import Any
@@ -114,6 +115,25 @@ class SafeUnpickler(pickle.Unpickler):
         return text.encode("latin1")
 
 
+def checked_stream(f: Any, path: Path) -> io.BytesIO:
+    """The rest of ``f`` in memory, once every length its pickle opcodes declare is found
+    to fit the bytes that follow.
+
+    The C unpickler allocates a declared length before reading it (a 20-byte pickle
+    declaring 10^15 bytes raised a bare MemoryError), and a buffered file's ``read(n)``
+    allocates ``n``; pickletools' reader, over the bytes in memory, allocates nothing it
+    has not read. The file's own size bounds what is read.
+    """
+    stream = io.BytesIO(f.read())
+    try:
+        for _ in pickletools.genops(stream):
+            pass
+    except ValueError as exc:
+        raise AvatarkitError(f"{path}: not a whole pickle ({exc}); truncated or damaged") from None
+    stream.seek(0)
+    return stream
+
+
 def load_pickle(path: Path) -> dict[str, Any]:
     """Safely loads a model pickle into plain numpy arrays and scipy sparse matrices.
 
@@ -125,7 +145,7 @@ def load_pickle(path: Path) -> dict[str, Any]:
     """
     with open(path, "rb") as f:
         try:
-            data = SafeUnpickler(f, path).load()
+            data = SafeUnpickler(checked_stream(f, path), path).load()
         except AvatarkitError:
             raise
         except Exception as exc:

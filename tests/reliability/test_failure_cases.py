@@ -305,6 +305,26 @@ def test_npy_header_declaring_1e12_values_is_refused(tmp_path: Path):
     assert out["grew_mb"] < RSS_SLACK_MB, out
 
 
+@pytest.mark.parametrize("declared", [10**10, 10**15])
+@pytest.mark.parametrize("suffix", [".npy", ".pkl"])
+def test_pickle_declaring_more_bytes_than_its_file_is_refused(tmp_path: Path, declared: int, suffix: str):
+    """A pickled ``annots.npy`` or a model pickle whose BINBYTES8 declares 10^15 bytes raised a
+    bare MemoryError (the C unpickler allocates a declared length before reading it)."""
+    pickled = b"\x80\x04\x8e" + struct.pack("<Q", declared) + b"abc."
+    path = tmp_path / f"annots{suffix}"
+    if suffix == ".npy":
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "|O", "fortran_order": False, "shape": ()})
+        path.write_bytes(header.getvalue() + pickled)
+        out = probe("from avatarkit.safe_io.npyfiles import load_npy", f"load_npy({str(path)!r})")
+    else:
+        path.write_bytes(pickled)
+        out = probe("from avatarkit.safe_io.pickles import load_pickle", f"load_pickle({str(path)!r})")
+    assert out["error"] is not None and path.name in out["error"], out
+    assert f"not a whole pickle (expected {declared} bytes in a bytes8, but only 4 remain)" in out["error"], out
+    assert out["grew_mb"] < RSS_SLACK_MB, out
+
+
 # ---------------------------------------------------------------------------------------
 # 6. A truncated JPEG was trained on (libjpeg only warned).
 
