@@ -14,6 +14,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from avatarkit.data.images import MAX_PIXELS, MAX_SIDE, image_size
 from avatarkit.errors import AvatarkitError
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
@@ -67,6 +68,10 @@ class Source:
         if not cap.isOpened():
             raise AvatarkitError(f"{self.path}: cannot be opened as a video (OpenCV/FFmpeg)")
         try:
+            w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            if not (0 < w <= MAX_SIDE and 0 < h <= MAX_SIDE and w * h <= MAX_PIXELS):
+                raise AvatarkitError(f"{self.path}: the video declares {w}x{h} frames; pictures may have at most "
+                                     f"{MAX_PIXELS} pixels and {MAX_SIDE} a side")  # fmt: skip
             i = 0
             while last is None or i <= last:
                 ok, picture = cap.read()
@@ -80,7 +85,9 @@ class Source:
 
 
 def read_picture(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    """An image file as uint8 BGR (or gray with ``cv2.IMREAD_GRAYSCALE``), refusing damaged files."""
+    """An image file as uint8 BGR (or gray with ``cv2.IMREAD_GRAYSCALE``), refusing damaged
+    files and, from its header, sizes past the datasets' bounds (``data/images.py``)."""
+    image_size(path)
     data = cv2.imread(str(path), flags)
     if data is None:
         what = "file missing" if not path.is_file() else "cannot be decoded (truncated or not an image)"

@@ -270,6 +270,18 @@ def test_huge_png_is_refused_from_its_header(copy: Path, json_size: str):
     assert out["grew_mb"] < RSS_SLACK_MB, out
 
 
+def test_preprocess_picture_is_refused_from_its_header(tmp_path: Path):
+    """``avatarkit preprocess`` decoded its input pictures with OpenCV, which allocates up
+    to 2^30 pixels from the header; it now applies the datasets' bound first."""
+    image = tmp_path / "cam00" / "000000.png"
+    image.parent.mkdir()
+    _png_declaring(image, 30000, 30000)
+    out = probe("from avatarkit.preprocess.sources import read_picture; from pathlib import Path",
+                f"read_picture(Path({str(image)!r}))")  # fmt: skip
+    assert out["error"] is not None and "000000.png: the header declares 30000x30000 pixels" in out["error"], out
+    assert out["grew_mb"] < RSS_SLACK_MB, out
+
+
 # ---------------------------------------------------------------------------------------
 # 5. An npz/npy whose header declared 10^12 values was allocated.
 
