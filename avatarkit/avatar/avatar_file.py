@@ -28,6 +28,7 @@ from avatarkit.atomic import replacing
 from avatarkit.data.base import check_rotation
 from avatarkit.digest import file_digest
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import yaml_text
 from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
 FORMAT = "avatarkit-avatar-1"
@@ -135,7 +136,7 @@ def read(path: Path) -> dict[str, Any]:
 def _max_gaussians(config: str, path: Path) -> int:
     """The cap the stored run config's densifier sets (0: none)."""
     try:
-        cfg = yaml.safe_load(config)
+        cfg = yaml_text.load(config, f"{path}: 'config'")
     except yaml.YAMLError as exc:
         raise AvatarkitError(f"{path}: 'config' is not valid YAML ({exc.__class__.__name__})") from exc
     if not isinstance(cfg, dict) or not all(isinstance(cfg.get(k), dict) for k in ("body_model", "deformer")):

@@ -9,6 +9,7 @@ from typing import Any
 import yaml
 
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import yaml_text
 
 
 def read(run_dir: Path) -> dict[str, Any]:
@@ -19,7 +20,7 @@ def read(run_dir: Path) -> dict[str, Any]:
     """
     path = Path(run_dir) / "config.yaml"
     try:
-        cfg = yaml.safe_load(path.read_text())
+        cfg = yaml_text.load(path.read_text(), str(path))
     except FileNotFoundError:
         raise AvatarkitError(f"{path}: missing; not a run folder") from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -25,6 +25,7 @@ from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
+from avatarkit.safe_io import yaml_text
 
 
 @dataclass
@@ -173,7 +174,7 @@ def save_avatar(path: Path, source: AvatarSource) -> Path:
 def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSource:
     """Rebuilds an avatar from an avatar file: body model, deformer state and Gaussians."""
     state = avatar_file.read(path)
-    cfg = yaml.safe_load(state["config"])
+    cfg = yaml_text.load(state["config"], f"{path}: 'config'")
     body_cfg = dict(cfg["body_model"])
     if body_model_path:
         body_cfg["model_path"] = str(body_model_path)

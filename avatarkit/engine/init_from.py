@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import yaml
-
 from avatarkit.avatar import avatar_file
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import yaml_text
 
 if TYPE_CHECKING:  # the trainer imports nothing of this module; the annotation only names it
     from avatarkit.engine.trainer import Trainer
@@ -21,7 +20,7 @@ def start_training_from(trainer: Trainer, path: Path) -> None:
     tensors of the same trailing shapes (so the same SH degree), the same deformer state.
     """
     state = avatar_file.read(path)
-    saved = yaml.safe_load(state["config"])
+    saved = yaml_text.load(state["config"], f"{path}: 'config'")
     for key in ("body_model", "deformer"):
         if saved[key]["name"] != trainer.cfg[key]["name"]:
             raise AvatarkitError(f"{path}: the avatar uses {key} '{saved[key]['name']}', this run "

@@ -553,6 +553,50 @@ def test_yaml_error_names_the_file_and_line(run: Path, tmp_path: Path):
     assert "subscriptable" not in one_line(info.value, str(run_dir / "config.yaml"), "found int")
 
 
+def laughs(levels: int) -> str:
+    """YAML anchors that stand for 10**levels integers in 10 + levels lines."""
+    lines = ["a0: &a0 [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]"]
+    lines += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, levels)]
+    return "\n".join(lines) + "\n"
+
+
+def test_config_aliases_are_bounded_by_what_they_expand_to(run: Path, tmp_path: Path):
+    """Was: `train resume=` on a config.yaml with 9 lines of anchors (10^9 values) ran 2 min 46 s
+    to 4.1 GB and ended in a bare MemoryError; the config hash expanded every alias."""
+    from avatarkit.avatar import run_config
+
+    run_dir = Path(shutil.copytree(run, tmp_path / "run"))
+    own = (run / "config.yaml").read_text()
+    (run_dir / "config.yaml").write_text(own + "notes: &n [1, 2]\nmore_notes: *n\n")  # aliases as safe_dump writes
+    cfg = run_config.read(run_dir)
+    assert cfg["more_notes"] == cfg["notes"] == [1, 2]
+    (run_dir / "config.yaml").write_text(laughs(7) + own)  # 10^7 values: past the bound
+    with pytest.raises(AvatarkitError) as info:
+        run_config.read(run_dir)
+    one_line(info.value, str(run_dir / "config.yaml"), "aliases expand to more than 1,000,000")
+    result = cli("train", f"resume={run_dir}", f"outputs={tmp_path / 'outputs'}", cwd=tmp_path)
+    assert result.returncode != 0 and "aliases expand" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "outputs").exists()
+    (run_dir / "config.yaml").write_text("a: &a [*a]\n" + own)
+    with pytest.raises(AvatarkitError) as info:
+        run_config.read(run_dir)
+    one_line(info.value, str(run_dir / "config.yaml"), "recursive")
+    (run_dir / "config.yaml").write_text("[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(AvatarkitError) as info:
+        run_config.read(run_dir)
+    one_line(info.value, str(run_dir / "config.yaml"), "nested deeper")
+
+
+def test_avatar_file_config_aliases_are_bounded(avatar_state: dict, tmp_path: Path):
+    from avatarkit.avatar import avatar_file
+
+    path = tmp_path / "laughs.avatar"
+    torch.save({**avatar_state, "config": laughs(7) + avatar_state["config"]}, path)
+    with pytest.raises(AvatarkitError) as info:
+        avatar_file.read(path)
+    one_line(info.value, str(path), "'config'", "aliases expand")
+
+
 def test_singular_camera_in_an_avatar_file_names_it(avatar_state: dict, tmp_path: Path):
     from avatarkit.avatar import avatar_file
 
