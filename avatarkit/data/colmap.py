@@ -154,6 +154,8 @@ def read_model(folder: Path) -> dict[str, ColmapCamera]:
         if image["cam_from_world"] is None:
             raise AvatarkitError(f"{where} has no pose (not registered)")
         name = camera_name(image["name"])
+        if name in ("", ".", "..") or "\x00" in name:  # the name becomes the camera's frames folder
+            raise AvatarkitError(f"{where}: its folder '{name}' is not a camera name; expected <camera>/<frame> or <camera>.<ext>")
         if name in cameras:
             raise AvatarkitError(f"{where} is a second image of camera '{name}' (first: '{first[name]}'); keep one per camera")
         f, dist = pinhole_and_distortion(image["model"], np.asarray(image["params"], np.float64),

@@ -17,6 +17,7 @@ import numpy as np
 
 from avatarkit.data.base import DATASETS, ROTATION_TOLERANCE, SPLITS, DatasetFormat, Frame, check_rotation, fov_to_focal
 from avatarkit.data.images import image_size
+from avatarkit.data.listed_paths import listed_path
 from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.errors import AvatarkitError
 
@@ -113,9 +114,8 @@ def _camera_to_world(value: Any, where: str) -> np.ndarray:
     return c2w
 
 
-def _resolve(root: Path, rel: str) -> Path:
-    """A listed path below ``root``; Blender-style paths may omit the ``.png``."""
-    path = root / rel
+def _resolve(path: Path) -> Path:
+    """A listed image path; Blender-style paths may omit the ``.png``."""
     if not path.exists() and not path.suffix:
         return path.with_suffix(".png")
     return path
@@ -286,8 +286,8 @@ class NersembleFormat(DatasetFormat):
         if self._kind not in (None, kind):
             raise AvatarkitError(f"{where}: lists '{param_key}' but earlier frames use {self._kind} parameters")
         self._kind = kind
-        image = _resolve(self.root, _path_value(entry, "file_path", where))
-        mask = _resolve(self.root, _path_value(entry, "fg_mask_path", where)) if entry.get("fg_mask_path") else None
+        image = _resolve(self._listed(entry, "file_path", where))
+        mask = _resolve(self._listed(entry, "fg_mask_path", where)) if entry.get("fg_mask_path") else None
         w, h = _get(entry, top, "w"), _get(entry, top, "h")
         if w is None or h is None:
             w, h = image_size(image)  # the json lists none: the image header's
@@ -305,7 +305,11 @@ class NersembleFormat(DatasetFormat):
             camera=_number(entry.get("camera_index", 0), "camera_index", where, integer=True),
             split=split,
         )
-        return frame, self.root / _path_value(entry, param_key, where)
+        return frame, self._listed(entry, param_key, where)
+
+    def _listed(self, entry: dict, key: str, where: str) -> Path:
+        """A path the json lists, below the root or in a sequence folder beside it (UNION datasets)."""
+        return listed_path(self.root, _path_value(entry, key, where), where, key, siblings=True)
 
     def _assign_timesteps(self, parsed: list[tuple[Frame, Path]], json_path: Path) -> list[Frame]:
         """Registers each frame's parameter file under its timestep.

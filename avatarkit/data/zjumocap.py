@@ -22,6 +22,7 @@ import numpy as np
 from avatarkit.data.base import DATASETS, SPLITS, Frame
 from avatarkit.data.captured import CapturedFormat, Lens, opencv_to_avatarkit_K, readonly
 from avatarkit.data.images import image_size
+from avatarkit.data.listed_paths import listed_path
 from avatarkit.data.nersemble import find_body_model
 from avatarkit.safe_io.npyfiles import load_npy
 from avatarkit.data.smpl_params import numeric, pelvis_joint, shape_vector, zju_to_smplx
@@ -109,7 +110,7 @@ class ZjuMocapFormat(CapturedFormat):
             frames = []
             for t in frame_ids[split]:
                 for c in cameras[split]:
-                    image = self.root / ims[t][c]
+                    image = listed_path(self.root, ims[t][c], f"{annots_path}: ims[{t}]", "ims")
                     if c not in sizes:
                         sizes[c] = image_size(image)
                     cam = cams[c]

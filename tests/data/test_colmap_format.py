@@ -101,6 +101,11 @@ def test_layout_problems_are_named(tmp_path):
         read_model(root / "sparse" / "0")
     with pytest.raises(AvatarkitError, match="not a readable COLMAP model"):
         _build(tmp_path / "a", model="images")
+    root = _capture(tmp_path / "e")  # the image's folder names the camera's frames folder
+    images = root / "sparse" / "0" / "images.txt"
+    images.write_text(images.read_text().replace("cam01/000000.png", "cam01/../000000.png"))
+    with pytest.raises(AvatarkitError, match=r"image 'cam01/../000000.png': its folder '..' is not a camera name"):
+        _build(root)
 
 
 def _binary_model(folder, keypoints: int, track: int):

@@ -1,5 +1,6 @@
 """The nersemble loader on hand-written GaussianAvatars-layout data."""
 
+import json
 import math
 
 import cv2
@@ -93,3 +94,48 @@ def test_body_model_path_and_missing_root(root, tmp_path):
     assert _build(root).body_model_path == root / "body_model" / "flame.npz"
     with pytest.raises(AvatarkitError, match="transforms_train.json"):
         _build(tmp_path / "nowhere")
+
+
+def _relist(root, key: str, value: str) -> None:
+    """The first train frame's ``key`` set to ``value``."""
+    path = root / "transforms_train.json"
+    listing = json.loads(path.read_text())
+    listing["frames"][0][key] = value
+    path.write_text(json.dumps(listing))
+
+
+def test_union_datasets_read_sequences_beside_the_root(tmp_path):
+    """VHAP's combine_nerf_datasets.py lists '../<sequence>/images/…' in the combined folder."""
+    sequence = write_ga_dataset(tmp_path / "306_EMO-1")
+    union = tmp_path / "UNION_306"
+    union.mkdir()
+    for split in ("train", "val", "test"):
+        listing = json.loads((sequence / f"transforms_{split}.json").read_text())
+        for frame in listing["frames"]:
+            for key in ("file_path", "fg_mask_path", "flame_param_path"):
+                frame[key] = f"../{sequence.name}/{frame[key]}"
+        (union / f"transforms_{split}.json").write_text(json.dumps(listing))
+    (union / "canonical_flame_param.npz").write_bytes((sequence / "canonical_flame_param.npz").read_bytes())
+    ds = _build(union)
+    f = ds.frames("train")[0]
+    assert f.image_path.is_file() and f.image_path.parent.parent.name == sequence.name
+    np.testing.assert_allclose(ds.body_params(0)["betas"], flame_npz(0)["shape"], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("file_path", "../../etc/passwd", "leads outside"),
+        ("file_path", "images/../../..", "leads outside"),
+        ("file_path", "..", "leads outside"),
+        ("fg_mask_path", "/etc/passwd", "absolute path"),
+        ("flame_param_path", "C:\\Users\\x.npz", "absolute path"),
+        ("file_path", "images/a\x00b.png", "NUL"),
+    ],
+)
+def test_listed_paths_leading_elsewhere_are_refused(root, key, value, message):
+    _relist(root, key, value)
+    with pytest.raises(AvatarkitError) as info:
+        _build(root)
+    text = str(info.value)
+    assert "transforms_train.json" in text and f"'{key}'" in text and message in text, text

@@ -186,3 +186,13 @@ def test_smpl_params_folder_and_mask_folder_are_found(tmp_path):
     assert ds.frames("train")[0].mask_path.parent.parent.name == "mask"
     assert "smpl_params" in ds._params_source(0)
     ds.validate()
+
+
+@pytest.mark.parametrize("listed", ["../Camera_B1/000000.jpg", "/etc/passwd", "Camera_B1/../../x.jpg"])
+def test_image_paths_leading_outside_the_root_are_refused(tmp_path, listed):
+    root = _subject(tmp_path / "subject")
+    annots = load_npy(root / "annots.npy")
+    annots["ims"][0]["ims"][0] = listed
+    save_pickled_npy(root / "annots.npy", annots)
+    with pytest.raises(AvatarkitError, match=r"annots.npy: ims\[0\]: 'ims' is .*(leads outside|absolute path)"):
+        _build(root)
