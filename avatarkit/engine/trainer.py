@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import resource
 import signal
 import sys
@@ -12,7 +13,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
@@ -80,6 +81,20 @@ class LearningRates:
     body: float = 1e-4  # trainable parts of the body model (the cage's offsets)
     extra: dict[str, float] = field(default_factory=dict)  # deformer networks, by parameter prefix
     extra_final: dict[str, float] = field(default_factory=dict)  # lr.extra groups that decay: their final rate
+
+
+def _open_log(path: Path) -> TextIO:
+    """The metrics log, for appending; a line torn by a killed run is ended first, so the
+    resumed run's lines stay whole."""
+    torn = False
+    if path.is_file() and path.stat().st_size:
+        with path.open("rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+    log = path.open("a")
+    if torn:
+        log.write("\n")
+    return log
 
 
 def config_hash(cfg: dict[str, Any]) -> str:
@@ -309,7 +324,7 @@ class Trainer:
         checkpoint and exit with 130 / 143; ``avatarkit train resume=<run>`` continues.
         """
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        log = (self.run_dir / "metrics.jsonl").open("a")
+        log = _open_log(self.run_dir / "metrics.jsonl")
         total = self.schedule.iterations
         start = time.perf_counter() - self.elapsed
         last: dict[str, float] = {}

@@ -290,12 +290,22 @@ def _warm_up(run: LoadedRun, splits: list[str]) -> None:
 
 
 def _train_stats(run_dir: Path) -> dict[str, float | None]:
-    """Training time (and peak memory, where the trainer logged it) from ``metrics.jsonl``."""
+    """Training time (and peak memory, where the trainer logged it) from ``metrics.jsonl``.
+
+    The last line that parses counts: a training killed while it wrote a line leaves a torn
+    one, which a resumed run continues on the same line.
+    """
     log = run_dir / "metrics.jsonl"
     last: dict[str, Any] = {}
-    if log.is_file():
-        lines = [line for line in log.read_text().splitlines() if line.strip()]
-        last = json.loads(lines[-1]) if lines else {}
+    lines = log.read_text(errors="replace").splitlines() if log.is_file() else []
+    for line in reversed(lines):
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict):
+            last = entry
+            break
     return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": last.get("peak_memory_mb")}
 
 

@@ -56,9 +56,14 @@ def load_results(run_dirs: list[Path]) -> list[dict[str, Any]]:
     out = []
     for run_dir in run_dirs:
         for path in sorted(run_dir.glob("results*.json")):
-            data = json.loads(path.read_text())
-            if data.get("format") != "avatarkit-results-1":
-                raise AvatarkitError(f"{path}: not an avatarkit results file (format {data.get('format')!r})")
+            try:
+                data = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise AvatarkitError(f"{path}: not valid JSON ({exc}); avatarkit writes results files whole, so this one "
+                                     "was written or edited elsewhere: move it out of the run folder") from None  # fmt: skip
+            if not isinstance(data, dict) or data.get("format") != "avatarkit-results-1":
+                found = data.get("format") if isinstance(data, dict) else type(data).__name__
+                raise AvatarkitError(f"{path}: not an avatarkit results file (format {found!r})")
             data["_path"] = str(path)
             out.append(data)
     return out

@@ -648,3 +648,32 @@ def test_checkpoint_refusal_drops_torchs_advice(tmp_path: Path):
         checkpoint.load(path)
     message = one_line(info.value, str(path), "not allowed")
     assert "weights_only" not in message and "add_safe_globals" not in message, message
+
+
+def test_torn_metrics_line_and_damaged_results_files_are_named(run: Path, tmp_path: Path):
+    """Was: eval of a run killed while it logged a line ended, after rendering every frame, in
+    'error: Unterminated string starting at: line 1 column 30' naming no file."""
+    from avatarkit.engine.trainer import _open_log
+    from avatarkit.eval.evaluate import _train_stats
+    from avatarkit.eval.table import load_results
+
+    run_dir = Path(shutil.copytree(run, tmp_path / "run"))
+    log = run_dir / "metrics.jsonl"
+    whole = log.read_text()
+    last = whole.splitlines()[-1]
+    log.write_text(whole + last[:30])  # killed while writing a line
+    assert _train_stats(run_dir)["train_time_s"] == json.loads(last)["elapsed_s"]
+    later = last.replace(str(json.loads(last)["elapsed_s"]), "12.5")
+    with _open_log(log) as resumed:  # a resumed run ends the torn line before its own
+        resumed.write(later + "\n")
+    assert log.read_text().splitlines() == [*whole.splitlines(), last[:30], later]
+    assert _train_stats(run_dir)["train_time_s"] == 12.5
+    results = run_dir / "results_x.json"
+    results.write_text('{"format": "avatarkit-res')
+    with pytest.raises(AvatarkitError) as info:
+        load_results([run_dir])
+    one_line(info.value, str(results), "not valid JSON")
+    results.write_text("[1, 2]")
+    with pytest.raises(AvatarkitError) as info:
+        load_results([run_dir])
+    one_line(info.value, str(results), "not an avatarkit results file")
