@@ -293,7 +293,7 @@ def _train_stats(run_dir: Path) -> dict[str, float | None]:
     """Training time (and peak memory, where the trainer logged it) from ``metrics.jsonl``.
 
     The last line that parses counts: a training killed while it wrote a line leaves a torn
-    one, which a resumed run continues on the same line.
+    one (which runs resumed before ``_open_log`` ended it went on writing after).
     """
     log = run_dir / "metrics.jsonl"
     last: dict[str, Any] = {}
