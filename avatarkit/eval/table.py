@@ -62,8 +62,8 @@ def load_results(run_dirs: list[Path]) -> list[dict[str, Any]]:
                 raise AvatarkitError(f"{path}: not valid JSON ({exc}); avatarkit writes results files whole, so this one "
                                      "was written or edited elsewhere: move it out of the run folder") from None  # fmt: skip
             if not isinstance(data, dict) or data.get("format") != "avatarkit-results-1":
-                found = data.get("format") if isinstance(data, dict) else type(data).__name__
-                raise AvatarkitError(f"{path}: not an avatarkit results file (format {found!r})")
+                found = f"format {data.get('format')!r}" if isinstance(data, dict) else f"a JSON {type(data).__name__}"
+                raise AvatarkitError(f"{path}: not an avatarkit results file ({found})")
             data["_path"] = str(path)
             out.append(data)
     return out

@@ -87,11 +87,10 @@ class Source:
 def read_picture(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     """An image file as uint8 BGR (or gray with ``cv2.IMREAD_GRAYSCALE``), refusing damaged
     files and, from its header, sizes past the datasets' bounds (``data/images.py``)."""
-    image_size(path)
+    image_size(path)  # also names a missing file
     data = cv2.imread(str(path), flags)
     if data is None:
-        what = "file missing" if not path.is_file() else "cannot be decoded (truncated or not an image)"
-        raise AvatarkitError(f"{path}: {what}")
+        raise AvatarkitError(f"{path}: cannot be decoded (truncated or not an image)")
     return data
 
 
