@@ -86,7 +86,7 @@ def table(method: str, overrides: list[str], steps: int, wall: float, count: int
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--method", default="gaussianavatars")
     parser.add_argument("--steps", type=int, default=5, help="profiled steps")
@@ -94,7 +94,14 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=12, help="ops listed, by self time")
     parser.add_argument("--set", action="append", default=[], metavar="OVERRIDE", help="an extra Hydra override")
     parser.add_argument("--out", type=Path, help="also write the table to this Markdown file")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.warmup < 0 or args.top < 1:
+        parser.error("--steps and --top must be at least 1, --warmup at least 0")
+    return args
+
+
+def main() -> None:
+    args = parse()
     overrides = [f"method={args.method}", *args.set]
     wall, count, events = profile(overrides, args.steps, args.warmup)
     text = table(args.method, args.set, args.steps, wall, count, events, args.top)
