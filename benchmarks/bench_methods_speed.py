@@ -260,8 +260,9 @@ def main(argv: list[str] | None = None) -> str:
                     say(f"[{done}/{total}] {method}, {tree.label}, round {r + 1}: "
                         f"{args.steps or 'full'} steps (load {os.getloadavg()[0]:.1f})")  # fmt: skip
                     start = time.perf_counter()
+                    name = f"{method}-{'working' if tree is head else 'baseline'}-{r}"  # HEAD may be the baseline
                     try:
-                        res = run_once(tree, method, args, work, f"{method}-{tree.commit[:8]}-{r}")
+                        res = run_once(tree, method, args, work, name)
                     except RunFailed as failed:
                         say(f"    failed, skipped: {failed}")
                         continue

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from functools import cached_property
+from typing import Any, Callable
 
 from torch import Tensor
 
@@ -54,7 +55,8 @@ class StepContext:
         gaussians: the trainable set, whose optimiser the densifier edits through it.
         means2d: screen-space means of the render, with ``.grad`` filled. [C, N, 2]
         radii: screen radii in pixels, 0 where culled. [C, N, 2]
-        world_scales: activated world-space scales of the rendered Gaussians. [N, 3]
+        world_scales_of: returns the activated world-space scales of the rendered Gaussians,
+            read as :attr:`world_scales`.
         width, height: image size of the render.
         extent: scene radius (3DGS's camera extent) that size thresholds are relative to.
         schedule: when to act.
@@ -67,13 +69,20 @@ class StepContext:
     gaussians: GaussianSet
     means2d: Tensor
     radii: Tensor
-    world_scales: Tensor
+    world_scales_of: Callable[[], Tensor]
     width: int
     height: int
     extent: float
     schedule: Schedule
     deformer: Deformer | None = None
     error: Tensor | None = None
+
+    @cached_property
+    def world_scales(self) -> Tensor:
+        """Activated world-space scales of the rendered Gaussians, computed on first use: for
+        posed covariances that is an eigendecomposition per Gaussian (5 % of a GauHuman step),
+        which ADC-style densifiers need on densification steps only. [N, 3]"""
+        return self.world_scales_of()
 
     @property
     def canonical_vertices(self) -> Tensor | None:

@@ -290,7 +290,7 @@ class Trainer:
         with timer.stage("densifier"):
             self.densifier.step_post_backward(
                 StepContext(step=self.step, gaussians=g, means2d=out.meta.means2d, radii=out.meta.radii,
-                            world_scales=gs.axis_scales(),
+                            world_scales_of=gs.axis_scales,
                             width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
                             schedule=self.schedule.densify, deformer=self.avatar.deformer,
                             error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip

@@ -54,7 +54,7 @@ def context(gs, step, seed=0, deformer=None):
     world = gs["scales"].detach().exp()
     error = torch.rand(64, 64, generator=g)
     schedule = Schedule(densify_from=1, densify_until=100, densify_every=2, opacity_reset_every=4, prune_big_after=0)
-    return StepContext(step=step, gaussians=gs, means2d=means2d, radii=radii, world_scales=world,
+    return StepContext(step=step, gaussians=gs, means2d=means2d, radii=radii, world_scales_of=lambda: world,
                        width=64, height=64, extent=1.0, schedule=schedule, deformer=deformer,
                        error=error)  # fmt: skip
 
@@ -196,3 +196,19 @@ def test_clone_and_split_follow_the_size_threshold():
     # 32 originals + 32 clones + 2 × 32 split children.
     assert len(gs) == 32 + 32 + 64
     assert torch.allclose(gs["scales"].detach()[-64:], torch.full((64, 3), -torch.log(torch.tensor(1.6))))
+
+
+@pytest.mark.parametrize("name", APPENDING)
+def test_world_scales_are_computed_only_on_steps_that_densify_or_prune(name):
+    """A posed covariance's scales cost an eigendecomposition per Gaussian: a step that
+    neither grows nor prunes does not ask for them, and one that does asks at most once."""
+    gs, _ = make_set()
+    densifier, deformer, calls = build(name), stand_in_deformer(gs), []
+    for step in range(1, 9):
+        ctx = context(gs, step, seed=step, deformer=deformer)
+        world = ctx.world_scales_of
+        ctx.world_scales_of = lambda world=world: calls.append(step) or world()
+        densifier.step_post_backward(ctx)
+        acts = ctx.schedule.densifies(step) or ctx.schedule.prunes(step)
+        assert calls.count(step) <= (1 if acts else 0)  # a prune by opacity alone needs none
+    assert calls  # growth needs them
