@@ -1,8 +1,8 @@
 """GART's regularisers at its default deformer config: the previous autograd formulas against
 the deformer's, term by term, forward + backward, on the same inputs in one process.
 
-The previous formulas are transcribed here (``values[idx].std(1)`` per attribute and
-``diff().abs().mean()``); rounds alternate old and new so that both see the same load.
+The previous formulas are transcribed here (``values[idx].std(1)`` per attribute,
+``diff().abs().mean()`` and ``norm(dim=0).mean()``); rounds alternate old and new so that both see the same load.
 
     python benchmarks/bench_gart_regularisers.py [--gaussians 18000] [--reps 15] [--threads 0]
 """
@@ -32,6 +32,10 @@ from avatarkit.gaussians import GaussianSet  # noqa: E402
 
 def old_tv(volume):
     return sum(volume.diff(dim=d).abs().mean() for d in (1, 2, 3)) / 3
+
+
+def old_magnitude(volume):
+    return volume.norm(dim=0).mean()
 
 
 def old_knn_std(gs, k):
@@ -66,6 +70,8 @@ def main() -> None:
     cases = {  # name: (old, new)
         "voxel TV (correction)": (lambda: old_tv(src.correction), lambda: sw.total_variation(src.correction)),
         "latent TV": (lambda: old_tv(src.extra), lambda: sw.total_variation(src.extra)),
+        "magnitude (correction)": (lambda: old_magnitude(src.correction), lambda: sw.magnitude(src.correction)),
+        "latent magnitude": (lambda: old_magnitude(src.extra), lambda: sw.magnitude(src.extra)),
         "k-NN std, 5 terms (with the query)": (lambda: old_knn_std(gs, cfg.knn_std_k),
                                                lambda: sum(deformer._knn_std(gs).values())),  # fmt: skip
         "regularisers(), all terms": (
@@ -94,8 +100,8 @@ def main() -> None:
 
 def old_all(deformer, gs, visible):
     src, wc = deformer.weight_source, deformer.weight_source.cfg
-    total = wc.tv * old_tv(src.correction) + wc.magnitude * sw.magnitude(src.correction)
-    total = total + wc.latent_tv * old_tv(src.extra) + wc.latent_magnitude * sw.magnitude(src.extra)
+    total = wc.tv * old_tv(src.correction) + wc.magnitude * old_magnitude(src.correction)
+    total = total + wc.latent_tv * old_tv(src.extra) + wc.latent_magnitude * old_magnitude(src.extra)
     total = total + old_knn_std(gs, deformer.cfg.knn_std_k)
     return total + deformer.cfg.small_scale * gs["scales"].exp().max(-1).values.pow(2).mean()
 

@@ -250,9 +250,29 @@ def total_variation(volume: Tensor) -> Tensor:
     return TotalVariation.apply(volume)
 
 
+class Magnitude(torch.autograd.Function):
+    """GART's magnitude term with a hand-written backward. ``norm(dim=0)`` reduces across the
+    channel planes cell by cell, 12 ms at 4 × 16 × 64 × 64 (the latent channels), where
+    squaring and summing the planes is one contiguous pass; its gradient v / (M·‖v‖) is one
+    grid-sized tensor, zero where a cell's norm is zero, as ``norm``'s."""
+
+    @staticmethod
+    def forward(ctx, volume: Tensor) -> Tensor:
+        norms = volume.reshape(volume.shape[0], -1).square().sum(0).sqrt_()  # [D·H·W]
+        ctx.save_for_backward(volume, norms)
+        return norms.mean()
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor) -> Tensor:
+        volume, norms = ctx.saved_tensors
+        scale = torch.where(norms > 0, grad / (norms.numel() * norms), 0.0)  # [D·H·W]
+        return volume * scale.view(1, *volume.shape[1:])
+
+
 def magnitude(volume: Tensor) -> Tensor:
     """GART's magnitude term: the L2 norm over channels, averaged over cells. volume [C, D, H, W]"""
-    return volume.norm(dim=0).mean()
+    return Magnitude.apply(volume)
 
 
 @WEIGHT_SOURCES.register("voxel")

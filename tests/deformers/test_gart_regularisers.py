@@ -1,8 +1,10 @@
-"""GART's k-NN std and voxel TV, hand-written backward against the autograd chains they replace.
+"""GART's k-NN std, voxel TV and magnitude, hand-written backward against the autograd chains
+they replace.
 
-The references are the formulas as the deformer computed them before (``values[idx].std(1)``
-and ``diff().abs().mean()``), in float64, values and gradients, with ties: duplicate points,
-equal attributes (a zero std) and equal neighbouring cells (a zero difference).
+The references are the formulas as the deformer computed them before (``values[idx].std(1)``,
+``diff().abs().mean()`` and ``norm(dim=0).mean()``), in float64, values and gradients, with ties: duplicate points,
+equal attributes (a zero std), equal neighbouring cells (a zero difference) and zero cells
+(a zero norm).
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ def reference_std(values, idx):
 def reference_tv(volume):
     """The old path: autograd through ``diff``, ``abs`` and ``mean``. volume [C, D, H, W]"""
     return sum(volume.diff(dim=d).abs().mean() for d in (1, 2, 3)) / 3
+
+
+def reference_magnitude(volume):
+    """The old path: autograd through ``norm`` over the channels and ``mean``. volume [C, D, H, W]"""
+    return volume.norm(dim=0).mean()
 
 
 def values_and_grads(fn, x, weight):
@@ -98,6 +105,24 @@ def test_total_variation_gradcheck():
     assert torch.autograd.gradcheck(sw.total_variation, (volume,))
 
 
+@pytest.mark.parametrize("shape", [(24, 4, 6, 7), (4, 1, 3, 3), (1, 2, 2, 2)])
+def test_magnitude_matches_autograd(shape):
+    g = torch.Generator().manual_seed(6)
+    volume = torch.randn(shape, generator=g, dtype=torch.float64)
+    volume[:, :, :2] = 0.0  # zero cells, as the correction grid at initialisation
+    new, new_grad = values_and_grads(sw.magnitude, volume, 0.3)
+    old, old_grad = values_and_grads(reference_magnitude, volume, 0.3)
+    torch.testing.assert_close(new, old, rtol=1e-12, atol=0)
+    torch.testing.assert_close(new_grad, old_grad, rtol=1e-12, atol=1e-15)
+    assert torch.equal(new_grad[:, :, :2], torch.zeros_like(new_grad[:, :, :2]))
+
+
+def test_magnitude_gradcheck():
+    g = torch.Generator().manual_seed(7)
+    volume = torch.randn(3, 2, 4, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(sw.magnitude, (volume,))
+
+
 def test_results_do_not_depend_on_the_thread_count():
     """Sizes above PyTorch's parallel grain (32k elements), float32 as in training."""
     g = torch.Generator().manual_seed(5)
@@ -110,7 +135,8 @@ def test_results_do_not_depend_on_the_thread_count():
             torch.set_num_threads(threads)
             std, std_grad = values_and_grads(lambda v: neighbour_std(v, idx), values, 0.3)
             tv, tv_grad = values_and_grads(sw.total_variation, volume, 0.3)
-            results.append((std, std_grad, tv, tv_grad))
+            mag, mag_grad = values_and_grads(sw.magnitude, volume, 0.3)
+            results.append((std, std_grad, tv, tv_grad, mag, mag_grad))
     finally:
         torch.set_num_threads(before)
     assert all(torch.equal(a, b) for a, b in zip(*results))
