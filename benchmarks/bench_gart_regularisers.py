@@ -2,7 +2,8 @@
 the deformer's, term by term, forward + backward, on the same inputs in one process.
 
 The previous formulas are transcribed here (``values[idx].std(1)`` per attribute,
-``diff().abs().mean()`` and ``norm(dim=0).mean()``); rounds alternate old and new so that both see the same load.
+``diff().abs().mean()`` and ``norm(dim=0).mean()``); rounds alternate old and new so that
+both see the same load.
 
     python benchmarks/bench_gart_regularisers.py [--gaussians 18000] [--reps 15] [--threads 0]
 """

@@ -70,9 +70,9 @@ def table(method: str, overrides: list[str], steps: int, wall: float, count: int
     groups: dict[str, float] = defaultdict(float)
     flops = 0.0
     for e in events:
-        name = "matmul" if e.key in MATMUL else "raster" if e.key in RASTERIZER else "loss" if e.key in LOSS_KERNEL else ""
-        if name:
-            groups[name] += per_step(e.self_cpu_time_total)
+        for name, keys in (("matmul", MATMUL), ("raster", RASTERIZER), ("loss", LOSS_KERNEL)):
+            if e.key in keys:
+                groups[name] += per_step(e.self_cpu_time_total)
         if e.key in MATMUL:
             flops += e.flops / steps
     rate = flops / (groups["matmul"] * 1e-3) / 1e9 if groups["matmul"] else 0.0

@@ -2,9 +2,9 @@
 they replace.
 
 The references are the formulas as the deformer computed them before (``values[idx].std(1)``,
-``diff().abs().mean()`` and ``norm(dim=0).mean()``), in float64, values and gradients, with ties: duplicate points,
-equal attributes (a zero std), equal neighbouring cells (a zero difference) and zero cells
-(a zero norm).
+``diff().abs().mean()`` and ``norm(dim=0).mean()``), in float64, values and gradients, with
+ties: duplicate points, equal attributes (a zero std), equal neighbouring cells (a zero
+difference) and zero cells (a zero norm).
 """
 
 from __future__ import annotations

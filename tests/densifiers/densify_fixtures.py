@@ -59,8 +59,9 @@ def context(gs, step=2, hot=None, grad=1.0, radii=1, deformer=None, error=None, 
         mask[hot] = True
     m2d.grad = (mask[None, :, None] * torch.full((1, n, 2), float(grad))).float()
     r = torch.as_tensor(radii, dtype=torch.int32).expand(n).reshape(1, n, 1).repeat(1, 1, 2)
-    return StepContext(step=step, gaussians=gs, means2d=m2d, radii=r,
-                       world_scales_of=lambda: gs["scales"].detach().exp(), width=WIDTH, height=HEIGHT,
+    world = gs["scales"].detach().exp()  # the step's scales, before the densifier edits the set
+    return StepContext(step=step, gaussians=gs, means2d=m2d, radii=r, world_scales_of=lambda: world,
+                       width=WIDTH, height=HEIGHT,
                        extent=extent, schedule=schedule, deformer=deformer, error=error)  # fmt: skip
 
 

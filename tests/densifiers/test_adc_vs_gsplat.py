@@ -67,9 +67,9 @@ def run_adc(params, moments, steps):
     for step, (grad, radii) in enumerate(steps, start=1):
         means2d = torch.zeros(1, N, 2, requires_grad=True)
         means2d.grad = grad.clone()
+        world = gs["scales"].detach().exp()
         ctx = StepContext(step=step, gaussians=gs, means2d=means2d, radii=radii, width=64, height=48,
-                          world_scales_of=lambda: gs["scales"].detach().exp(), extent=EXTENT,
-                          schedule=schedule)  # fmt: skip
+                          world_scales_of=lambda: world, extent=EXTENT, schedule=schedule)  # fmt: skip
         torch.manual_seed(step)
         densifier.step_post_backward(ctx)
     return {k: p.detach() for k, p in gs.params.items()}, {k: opt.state[p] for k, p in gs.params.items()}

@@ -68,9 +68,9 @@ def gaussian_set(n=40, seed=0, dead=(), adam=True):
 
 
 def context(gs, step):
-    means2d = torch.zeros(1, len(gs), 2, requires_grad=True)
+    means2d, world = torch.zeros(1, len(gs), 2, requires_grad=True), gs["scales"].detach().exp()
     return StepContext(step=step, gaussians=gs, means2d=means2d, radii=torch.ones(1, len(gs), 2, dtype=torch.int32),
-                       world_scales_of=lambda: gs["scales"].detach().exp(), width=64, height=64, extent=1.0,
+                       world_scales_of=lambda: world, width=64, height=64, extent=1.0,
                        schedule=EVERY_2)  # fmt: skip
 
 

@@ -55,8 +55,9 @@ def run_ours(params, moments, step, monkeypatch):
     for k, p in gs.params.items():
         with_moments(opt, p, moments[k])
     schedule = Schedule(densify_from=1, densify_until=100, densify_every=2, opacity_reset_every=0, prune_big_after=0)
+    world = gs["scales"].detach().exp()
     ctx = StepContext(step=step, gaussians=gs, means2d=torch.zeros(1, N, 2), radii=torch.ones(1, N, 2),
-                      world_scales_of=lambda: gs["scales"].detach().exp(), width=64, height=64, extent=1.0,
+                      world_scales_of=lambda: world, width=64, height=64, extent=1.0,
                       schedule=schedule)  # fmt: skip
     torch.manual_seed(step)
     build("mcmc", cap_max=CAP).step_post_backward(ctx)
