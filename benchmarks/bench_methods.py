@@ -30,6 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from avatarkit.eval.metrics import psnr
+
 METHODS = ["gaussianavatars", "gart", "hugs", "gauhuman"]
 HEAD_METHODS = {"gaussianavatars"}
 
@@ -49,11 +51,6 @@ def silhouette_band(mask: np.ndarray) -> np.ndarray:
     inside = (mask > 0.5).astype(np.uint8)
     kernel = np.ones((3, 3), np.uint8)
     return cv2.dilate(inside, kernel) != cv2.erode(inside, kernel)
-
-
-def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    """PSNR of one frame in [0, 1], over every pixel and channel (100 dB for an exact frame)."""
-    return float(-10 * np.log10(max(float(((pred - gt) ** 2).mean()), 1e-10)))
 
 
 def error_split(pred_dir: Path) -> dict[str, float]:
@@ -104,6 +101,13 @@ def report(run_dir: Path) -> dict:
     return results
 
 
+def print_table(rows: list[str]) -> None:
+    print("| method | subject | steps | novel view PSNR / SSIM | novel pose PSNR / SSIM | novel-view error: band / "
+          "interior / background | background cost (dB) | train min | Gaussians | seed |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=METHODS)
@@ -139,12 +143,6 @@ def main() -> None:
     for method, overrides in extra.items():
         print(f"\n{method}: {' '.join(overrides)}")
 
-
-def print_table(rows: list[str]) -> None:
-    print("| method | subject | steps | novel view PSNR / SSIM | novel pose PSNR / SSIM | novel-view error: band / "
-          "interior / background | background cost (dB) | train min | Gaussians | seed |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    print("\n".join(rows))
 
 if __name__ == "__main__":
     main()
