@@ -329,11 +329,10 @@ class VoxelWeights(WeightSource):
     def forward(self, x: Tensor) -> Tensor:
         """Weights over the body's joints then the extra channels. [N, J + K]"""
         u = self.bounds.normalise(x)
-        # Sampling is linear in the grid, so the frozen base is sampled without autograd and
-        # the full-grid sum base + correction is never formed.
-        with torch.no_grad():
-            base = sample_grid(self.base, u)
-        parts = [base + sample_grid(self.correction, u)]
+        # Sampling is linear in the grid, so base and correction are sampled apart and the
+        # full-grid sum is never formed. The frozen base still passes its slope to x, as
+        # GART's lookup of the sum does.
+        parts = [sample_grid(self.base, u) + sample_grid(self.correction, u)]
         if self.extra is not None:
             parts.append(sample_grid(self.extra, u))
         return torch.cat(parts, -1).to(x.dtype)

@@ -202,6 +202,48 @@ def test_voxel_weights_are_left_unnormalised(body):
     torch.testing.assert_close(w.sum(-1), torch.full((len(verts),), 1 + 0.01 * J + 2e-4), rtol=0, atol=1e-5)
 
 
+def gart_voxel_lookup(base, correction, extra, xyz, offset, scale, ratio):
+    """VoxelDeformer.forward: grid_sample of cat(base + correction, extra) at the normalised
+    canonical positions, whose z is scaled by the grid's H/D ratio. [N, J + K]"""
+    x = (xyz - offset) / scale
+    x = torch.cat([x[:, :2], x[:, 2:] * ratio], 1)
+    vol = torch.cat([base + correction, extra], 0)[None]
+    w = F.grid_sample(vol, x[None, :, None, None], align_corners=True, mode="bilinear", padding_mode="border")
+    return w[0, :, :, 0, 0].T
+
+
+def test_voxel_weights_and_their_gradients_are_garts_lookup(body):
+    """Values and gradients w.r.t. the positions, the correction and the latent channels.
+
+    GART's positions are parameters that the lookup differentiates through, base grid
+    included: moving a Gaussian changes the bones it follows.
+    """
+    verts, W = body(betas=torch.zeros(1, 10)).vertices[0].detach(), body.lbs_weights.detach()
+    vw = voxel(verts, W, resolution=16, smoothing=2, latent_bones=3)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        vw.correction.copy_(0.05 * torch.randn(vw.correction.shape, generator=g))
+        vw.extra.copy_(0.05 * torch.randn(vw.extra.shape, generator=g))
+    # Points inside the box and beyond it (border padding), on the body and off it.
+    lo, hi = verts.min(0).values, verts.max(0).values
+    xyz = (lo + (hi - lo) * (1.4 * torch.rand(300, 3, generator=g) - 0.2)).requires_grad_(True)
+    upstream = torch.randn(300, W.shape[1] + 3, generator=g)
+    got = vw(xyz)
+    (got * upstream).sum().backward()
+
+    b = vw.bounds
+    ref_x = xyz.detach().double().requires_grad_(True)
+    corr, extra = vw.correction.detach().double().requires_grad_(True), vw.extra.detach().double().requires_grad_(True)
+    ref = gart_voxel_lookup(vw.base.double(), corr, extra, ref_x, b.centre.double(), b.half_size[0].double(),
+                            b.half_size[0].double() / b.half_size[2].double())  # fmt: skip
+    (ref * upstream.double()).sum().backward()
+    torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(xyz.grad.double(), ref_x.grad, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(vw.correction.grad.double(), corr.grad, rtol=0, atol=1e-5)
+    torch.testing.assert_close(vw.extra.grad.double(), extra.grad, rtol=0, atol=1e-5)
+    assert ref_x.grad.abs().max() > 1.0  # the base's own slope reaches the positions
+
+
 def interpolation_bound(verts: np.ndarray, weights: np.ndarray, reach: np.ndarray) -> np.ndarray:
     """Per vertex, half the largest L1 distance of its weights to those of any vertex within its reach. [V]"""
     tree = cKDTree(verts)
