@@ -1,10 +1,10 @@
-"""``python -m avatarkit.commands.precompile``: compiles the cpu kernels now, the rasterizer's and
-the training loss's (L1 + SSIM).
+"""``python -m avatarkit.commands.precompile``: compiles the cpu kernels now: the rasterizer's, the
+training loss's (L1 + SSIM) and GART's voxel lookup.
 
 ``tools/install.sh`` runs it, so that the first training step of a new checkout does not
 wait for numba (see :mod:`avatarkit.rasterizers.kernel_cache`). It sits with the commands
-because it spans two layers: the loss's kernels live in the engine, which the rasterizer
-package does not import.
+because it spans layers: the loss's kernels live in the engine and the voxel lookup's in the
+deformers, which the rasterizer package does not import.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import sys
 
 import numba
 
+import avatarkit.deformers.voxel_kernel  # noqa: F401  (registers GART's voxel lookup)
 import avatarkit.engine.ssim_kernel  # noqa: F401  (registers the training loss's kernels)
 from avatarkit.rasterizers import kernel_cache
 

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
+from avatarkit.deformers.voxel_kernel import VoxelLookup
 from avatarkit.registry import Registry
 
 
@@ -329,6 +330,9 @@ class VoxelWeights(WeightSource):
     def forward(self, x: Tensor) -> Tensor:
         """Weights over the body's joints then the extra channels. [N, J + K]"""
         u = self.bounds.normalise(x)
+        if u.device.type == "cpu":  # one pass over the volume packed channel-last (voxel_kernel)
+            extra = self.extra if self.extra is not None else self.base.new_zeros((0, *self.base.shape[1:]))
+            return VoxelLookup.apply(u, self.base, self.correction, extra).to(x.dtype)
         # Sampling is linear in the grid, so base and correction are sampled apart and the
         # full-grid sum is never formed. The frozen base still passes its slope to x, as
         # GART's lookup of the sum does.

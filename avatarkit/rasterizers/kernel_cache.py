@@ -6,8 +6,9 @@ new checkout compiles once, which takes about a minute on two cores. ``announce`
 one line before that happens, so a run does not sit silently at step 0, and
 ``python -m avatarkit.commands.precompile`` (run by ``tools/install.sh``) compiles
 every variant that training, evaluation and rendering call, ahead of their first run.
-Kernel modules outside the rasterizer (the training loss's L1 + SSIM) ``register`` here, so
-that both cover them too: they import this module, never the other way round.
+Kernel modules outside the rasterizer (the training loss's L1 + SSIM, GART's voxel lookup)
+``register`` here, so that both cover them too: they import this module, never the other
+way round.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def announce() -> None:
         return
     _announced.set()
     if cold():
-        print(f"avatarkit: compiling the cpu kernels (rasterizer, SSIM loss) for this checkout "
+        print(f"avatarkit: compiling the cpu kernels (rasterizer, SSIM loss, voxel lookup) for this checkout "
               f"(about a minute on two cores; cached in {numba.config.CACHE_DIR})", file=sys.stderr, flush=True)  # fmt: skip
 
 
