@@ -1,9 +1,10 @@
-"""GART's regularisers at its default deformer config: the previous autograd formulas against
-the deformer's, term by term, forward + backward, on the same inputs in one process.
+"""GART's regularisers and voxel lookup at its default deformer config: the previous autograd
+formulas against the deformer's, term by term, forward + backward, on the same inputs in one
+process.
 
 The previous formulas are transcribed here (``values[idx].std(1)`` per attribute,
-``diff().abs().mean()`` and ``norm(dim=0).mean()``); rounds alternate old and new so that
-both see the same load.
+``diff().abs().mean()``, ``norm(dim=0).mean()`` and ``grid_sample`` of the three grids at
+the means); rounds alternate old and new so that both see the same load.
 
     python benchmarks/bench_gart_regularisers.py [--gaussians 18000] [--reps 15] [--threads 0]
 """
@@ -45,6 +46,11 @@ def old_knn_std(gs, k):
     return sum(0.001 * v[idx].std(1).mean() for v in attributes(gs))
 
 
+def old_lookup(src, x):
+    u = src.bounds.normalise(x)
+    return torch.cat([sw.sample_grid(src.base, u) + sw.sample_grid(src.correction, u), sw.sample_grid(src.extra, u)], -1)
+
+
 def attributes(gs):
     return [gs["quats"], gs["scales"].exp(), torch.sigmoid(gs["opacities"]), gs["sh_dc"].flatten(1),
             gs["sh_rest"].flatten(1)]  # fmt: skip
@@ -68,7 +74,10 @@ def main() -> None:
     with torch.no_grad():  # a non-zero correction, as after GART's step 1500
         src.correction.normal_(0, 0.01, generator=g)
     visible = torch.ones(len(gs), dtype=torch.bool)
+    upstream = torch.randn(len(gs), src.correction.shape[0] + src.extra.shape[0], generator=g)
     cases = {  # name: (old, new)
+        "voxel lookup at the means": (lambda: (old_lookup(src, gs["means"]) * upstream).sum(),
+                                      lambda: (src(gs["means"]) * upstream).sum()),  # fmt: skip
         "voxel TV (correction)": (lambda: old_tv(src.correction), lambda: sw.total_variation(src.correction)),
         "latent TV": (lambda: old_tv(src.extra), lambda: sw.total_variation(src.extra)),
         "magnitude (correction)": (lambda: old_magnitude(src.correction), lambda: sw.magnitude(src.correction)),
@@ -81,7 +90,8 @@ def main() -> None:
     }
     with torch.no_grad():
         old, new = (fn().item() for fn in cases["regularisers(), all terms"])
-    print(f"sum of the terms: before {old:.9g}, after {new:.9g}")
+        lookup = (old_lookup(src, gs["means"]) - src(gs["means"])).abs().max().item()
+    print(f"sum of the terms: before {old:.9g}, after {new:.9g}; voxel lookup: largest difference {lookup:.2g}")
     times = {(name, which): [] for name in cases for which in (0, 1)}
     for _ in range(args.reps):
         for name, fns in cases.items():
