@@ -67,6 +67,17 @@ def cell(u, n, D, H, W):
     return (z0 * H + y0) * W + x0, sx, sy, sz, tx, ty, tz, gx, gy, gz
 
 
+@numba.njit(inline="always", **JIT)
+def corners(s, sx, sy, sz, tx, ty, tz):
+    """The cell's 8 corner rows and their trilinear weights, in the order (z, y, x) = 000,
+    001, 010, 011, 100, …: bit 0 steps along x, bit 1 along y, bit 2 along z."""
+    ax, ay, az = 1.0 - tx, 1.0 - ty, 1.0 - tz
+    rows = (s, s + sx, s + sy, s + sy + sx, s + sz, s + sz + sx, s + sz + sy, s + sz + sy + sx)
+    weights = (az * ay * ax, az * ay * tx, az * ty * ax, az * ty * tx, tz * ay * ax, tz * ay * tx, tz * ty * ax,
+               tz * ty * tx)  # fmt: skip
+    return rows, weights
+
+
 @numba.njit(**JIT)
 def pack_worker(counter, base, correction, extra, packed):
     """packed[s, c] = base[c, s] + correction[c, s] for c < J, extra[c − J, s] after.
@@ -120,14 +131,12 @@ def lookup_worker(counter, u, packed, shape, out):
             break
         for n in range(item * CHUNK, min(N, (item + 1) * CHUNK)):
             s, sx, sy, sz, tx, ty, tz, _, _, _ = cell(u, n, D, H, W)
-            ax, ay, az = 1.0 - tx, 1.0 - ty, 1.0 - tz
-            w000, w001, w010, w011 = az * ay * ax, az * ay * tx, az * ty * ax, az * ty * tx
-            w100, w101, w110, w111 = tz * ay * ax, tz * ay * tx, tz * ty * ax, tz * ty * tx
-            r000, r001, r010, r011 = packed[s], packed[s + sx], packed[s + sy], packed[s + sy + sx]
-            r100, r101, r110, r111 = packed[s + sz], packed[s + sz + sx], packed[s + sz + sy], packed[s + sz + sy + sx]
+            rows, w = corners(s, sx, sy, sz, tx, ty, tz)
             for c in range(C):
-                out[n, c] = (w000 * r000[c] + w001 * r001[c] + w010 * r010[c] + w011 * r011[c]
-                             + w100 * r100[c] + w101 * r101[c] + w110 * r110[c] + w111 * r111[c])  # fmt: skip
+                value = 0.0
+                for k in range(8):
+                    value += w[k] * packed[rows[k], c]
+                out[n, c] = value
 
 
 @numba.njit(**JIT)
@@ -147,33 +156,18 @@ def backward_worker(counter, u, packed, shape, grad_out, want_u, grad_u, grad_pa
                 continue
             for n in range(N):
                 s, sx, sy, sz, tx, ty, tz, _, _, _ = cell(u, n, D, H, W)
-                ax, ay, az = 1.0 - tx, 1.0 - ty, 1.0 - tz
-                w000, w001, w010, w011 = az * ay * ax, az * ay * tx, az * ty * ax, az * ty * tx
-                w100, w101, w110, w111 = tz * ay * ax, tz * ay * tx, tz * ty * ax, tz * ty * tx
-                g = grad_out[n]
-                # The corners one at a time: with a clipped axis two of them are the same row.
-                for c in range(C):
-                    grad_packed[s, c] += w000 * g[c]
-                for c in range(C):
-                    grad_packed[s + sx, c] += w001 * g[c]
-                for c in range(C):
-                    grad_packed[s + sy, c] += w010 * g[c]
-                for c in range(C):
-                    grad_packed[s + sy + sx, c] += w011 * g[c]
-                for c in range(C):
-                    grad_packed[s + sz, c] += w100 * g[c]
-                for c in range(C):
-                    grad_packed[s + sz + sx, c] += w101 * g[c]
-                for c in range(C):
-                    grad_packed[s + sz + sy, c] += w110 * g[c]
-                for c in range(C):
-                    grad_packed[s + sz + sy + sx, c] += w111 * g[c]
+                rows, w = corners(s, sx, sy, sz, tx, ty, tz)
+                # One corner at a time: along an axis of one node two corners are the same row.
+                for k in range(8):
+                    for c in range(C):
+                        grad_packed[rows[k], c] += w[k] * grad_out[n, c]
             continue
         for n in range((item - 1) * CHUNK, min(N, item * CHUNK)):
             s, sx, sy, sz, tx, ty, tz, gx, gy, gz = cell(u, n, D, H, W)
+            rows, _ = corners(s, sx, sy, sz, tx, ty, tz)
             ax, ay, az = 1.0 - tx, 1.0 - ty, 1.0 - tz
-            r000, r001, r010, r011 = packed[s], packed[s + sx], packed[s + sy], packed[s + sy + sx]
-            r100, r101, r110, r111 = packed[s + sz], packed[s + sz + sx], packed[s + sz + sy], packed[s + sz + sy + sx]
+            r000, r001, r010, r011 = packed[rows[0]], packed[rows[1]], packed[rows[2]], packed[rows[3]]
+            r100, r101, r110, r111 = packed[rows[4]], packed[rows[5]], packed[rows[6]], packed[rows[7]]
             g = grad_out[n]
             dx = dy = dz = 0.0
             for c in range(C):
