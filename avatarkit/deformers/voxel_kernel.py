@@ -38,7 +38,8 @@ from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 CHUNK = 1024
 #: Grid nodes per work item of packing and unpacking.
 BLOCK = 512
-#: Below this many output values one thread does the work (waking another costs more).
+#: Below this many output values one thread does the work. The order of the SSIM kernel's
+#: measured threshold, where waking a second thread cost more than it saved; not tuned here.
 MIN_PARALLEL_VALUES = 1 << 16
 
 
