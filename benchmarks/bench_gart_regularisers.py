@@ -47,8 +47,7 @@ def old_knn_std(gs, k):
 
 
 def old_lookup(src, x):
-    u = src.bounds.normalise(x)
-    return torch.cat([sw.sample_grid(src.base, u) + sw.sample_grid(src.correction, u), sw.sample_grid(src.extra, u)], -1)
+    return sw.sample_volume(src.base, src.correction, src.extra, src.bounds.normalise(x))
 
 
 def attributes(gs):

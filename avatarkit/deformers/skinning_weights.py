@@ -129,6 +129,17 @@ def sample_grid(volume: Tensor, coords: Tensor) -> Tensor:
     return out[0, :, :, 0, 0].T
 
 
+def sample_volume(base: Tensor, correction: Tensor, extra: Tensor, coords: Tensor) -> Tensor:
+    """GART's lookup with ``grid_sample``: cat(base + correction, extra) at coords [N, 3].
+    base, correction [J, D, H, W], extra [K, D, H, W] (K may be 0) → [N, J + K]
+
+    Sampling is linear in the grid, so base and correction are sampled apart and the
+    full-grid sum is never formed; the frozen base still passes its slope to the coords,
+    as GART's lookup of the sum does.
+    """
+    return torch.cat([sample_grid(base, coords) + sample_grid(correction, coords), sample_grid(extra, coords)], -1)
+
+
 class OffsetNet(nn.Module):
     """GauHuman's LBS-offset MLP: 4 ReLU layers of ``width`` with the encoded input
     concatenated again after the third, then a linear layer to J; PyTorch's default init.
@@ -330,16 +341,10 @@ class VoxelWeights(WeightSource):
     def forward(self, x: Tensor) -> Tensor:
         """Weights over the body's joints then the extra channels. [N, J + K]"""
         u = self.bounds.normalise(x)
+        extra = self.extra if self.extra is not None else self.base.new_zeros((0, *self.base.shape[1:]))
         if u.device.type == "cpu":  # one pass over the volume packed channel-last (voxel_kernel)
-            extra = self.extra if self.extra is not None else self.base.new_zeros((0, *self.base.shape[1:]))
             return VoxelLookup.apply(u, self.base, self.correction, extra).to(x.dtype)
-        # Sampling is linear in the grid, so base and correction are sampled apart and the
-        # full-grid sum is never formed. The frozen base still passes its slope to x, as
-        # GART's lookup of the sum does.
-        parts = [sample_grid(self.base, u) + sample_grid(self.correction, u)]
-        if self.extra is not None:
-            parts.append(sample_grid(self.extra, u))
-        return torch.cat(parts, -1).to(x.dtype)
+        return sample_volume(self.base, self.correction, extra, u).to(x.dtype)
 
 
 class SkinningDecoder(nn.Module):

@@ -209,7 +209,7 @@ class VoxelLookup(torch.autograd.Function):
         out = np.empty((N, C), packed.dtype)
         run_workers(lookup_worker, (u_np, packed, shape, out), _threads(N * C))
         ctx.save_for_backward(torch.from_numpy(u_np), torch.from_numpy(packed))
-        ctx.dims, ctx.u_dtype = (J, K, D, H, W), u.dtype
+        ctx.dims, ctx.dtype, ctx.u_dtype = (J, K, D, H, W), dtype, u.dtype
         return torch.from_numpy(out)
 
     @staticmethod
@@ -219,7 +219,7 @@ class VoxelLookup(torch.autograd.Function):
         J, K, D, H, W = ctx.dims
         want_u, _, want_corr, want_extra = ctx.needs_input_grad
         want_grid = want_corr or (want_extra and K > 0)
-        g = grad.detach().to(torch.from_numpy(packed).dtype).contiguous().numpy()
+        g = grad.detach().to(ctx.dtype).contiguous().numpy()
         grad_u = np.empty((u.shape[0] if want_u else 0, 3), packed.dtype)
         grad_packed = np.zeros(packed.shape if want_grid else (0, packed.shape[1]), packed.dtype)
         shape = np.array([D, H, W], np.int64)

@@ -28,13 +28,6 @@ def points(n, dtype, seed=1):
     return u.requires_grad_(True)
 
 
-def reference(u, base, corr, extra):
-    parts = [sw.sample_grid(base, u) + sw.sample_grid(corr, u)]
-    if len(extra):
-        parts.append(sw.sample_grid(extra, u))
-    return torch.cat(parts, -1)
-
-
 def run(fn, u, base, corr, extra, upstream):
     leaves = [t.detach().clone().requires_grad_(True) for t in (u, corr, extra)]
     out = fn(leaves[0], base, leaves[1], leaves[2])
@@ -53,12 +46,12 @@ def test_values_and_gradients_match_grid_sample(J, K, shape, n, dtype):
     u = points(n, dtype)
     upstream = torch.randn(n, J + K, generator=torch.Generator().manual_seed(2), dtype=dtype)
     out, grads = run(voxel_kernel.VoxelLookup.apply, u, base, corr, extra, upstream)
-    ref, ref_grads = run(reference, u, base, corr, extra, upstream)
+    ref, ref_grads = run(lambda *a: sw.sample_volume(*a[1:], a[0]), u, base, corr, extra, upstream)
     tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-10)
     assert out.dtype == dtype and out.shape == (n, J + K)
     torch.testing.assert_close(out, ref, **tol)
     for name, got, want in zip(("u", "correction", "extra"), grads, ref_grads):
-        if want is None:  # no extra channels: nothing to differentiate
+        if want is None or want.numel() == 0:  # no extra channels: nothing to differentiate
             assert got is None or got.numel() == 0, name
             continue
         scale = max(1.0, float(want.abs().max()))
@@ -99,7 +92,7 @@ def test_voxel_weights_use_the_kernel_on_the_cpu():
     assert "VoxelLookup" in type(got.grad_fn).__name__
     with torch.no_grad():
         u = vw.bounds.normalise(x)
-        torch.testing.assert_close(got, reference(u, vw.base, vw.correction, vw.extra), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(got, sw.sample_volume(vw.base, vw.correction, vw.extra, u), rtol=1e-5, atol=1e-6)
 
 
 def test_the_kernel_cache_covers_the_voxel_kernels():
