@@ -114,8 +114,8 @@ def add_worktree(rev: str, parent: Path) -> Tree:
 
 
 def kernel_stamp(commit: str) -> int:
-    """Commit time of the last change to the rasterizer package at ``commit``."""
-    return int(git("log", "-1", "--format=%ct", commit, "--", "avatarkit/rasterizers"))
+    """Commit time of the last change to the rasterizer package or the numba runtime at ``commit``."""
+    return int(git("log", "-1", "--format=%ct", commit, "--", "avatarkit/rasterizers", "avatarkit/numba_runtime"))
 
 
 class RunFailed(Exception):

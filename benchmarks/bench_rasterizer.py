@@ -159,7 +159,7 @@ def stage_profile(n: int, res: int, repeats: int) -> dict[str, float]:
     """The cpu backend's forward+backward split into its stages (``bench_rasterizer_profile``)."""
     from bench_rasterizer_profile import profile
 
-    from avatarkit.rasterizers.cpu_pool import usable_cores
+    from avatarkit.numba_runtime.pool import usable_cores
 
     return profile(n, res, usable_cores(), repeats)
 
@@ -280,7 +280,7 @@ def bound_paragraph(scene: dict, measured_ms: float, stages: dict[str, float]) -
     proj_ms = stages["projection_fwd"] + stages["projection_bwd"]
     serial_ms = stages["binning"] + stages["gather"]
     n, res = scene["means"].shape[0], scene["width"]
-    from avatarkit.rasterizers.cpu_pool import usable_cores
+    from avatarkit.numba_runtime.pool import usable_cores
 
     per_pair = [stages[k] * 1e6 * usable_cores() / n for k in ("projection_fwd", "projection_bwd")]  # core-ns
     return (
@@ -323,7 +323,7 @@ def targets(rows: list[dict]) -> list[str]:
 def section(rows: list[dict], notes: list[str], backends: list[str], repeats: int, device: str, loads: tuple) -> str:
     import numba
 
-    from avatarkit.rasterizers.cpu_pool import usable_cores
+    from avatarkit.numba_runtime.pool import usable_cores
 
     lines = [
         "## Rasterizer",
@@ -417,7 +417,7 @@ def policy_line(policy: str, rows: list[dict]) -> str:
 
 THREADS_NOTE = (
     "- Threads: the cpu backend's kernels are plain `nogil` numba functions that "
-    "`avatarkit/rasterizers/cpu_pool.py` runs on the calling thread and one pool thread per further core; the "
+    "`avatarkit/numba_runtime/pool.py` runs on the calling thread and one pool thread per further core; the "
     "copies take work items (tiles heaviest first, chunks of Gaussians) from a shared atomic counter. Unlike "
     "numba's OpenMP layer this loads no second OpenMP runtime beside PyTorch's, whose spinning workers fought "
     "numba's over the two cores, and ends in no barrier that waits for a worker the system has not scheduled yet; "

@@ -1,13 +1,14 @@
 """The package's layering, read from its imports (module level and inside functions alike).
 
-docs/architecture.md draws the layers; this test keeps the code to the drawing:
-components never reach up into the engine or the commands, the tools that open a trained
-avatar (eval, export, viewer) never import the engine, and no two modules import each other.
+docs/architecture.md's table says which rooms each room may import; this test reads that
+table and keeps the code to it: every room on disk has a row, every import of a room's
+modules lies inside its row, and no import cycle of any length exists.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from functools import lru_cache
 from pathlib import Path
 
@@ -16,13 +17,9 @@ import pytest
 import avatarkit
 
 ROOT = Path(avatarkit.__file__).parent
-COMPONENTS = ("body_models", "deformers", "densifiers", "rasterizers", "data")
-UPPER = ("engine", "eval", "export", "viewer", "commands")
-#: The packages that open a trained avatar; they use avatarkit.avatar, not the trainer's engine.
-AVATAR_USERS = ("eval", "export", "viewer")
-#: engine modules these may use: the photometric loss (pure functions) and its numba kernels,
-#: which eval's test-time pose refinement fits with, as training does.
-ENGINE_SHARED = ("avatarkit.engine.losses", "avatarkit.engine.ssim_kernel")
+DOC = ROOT.parent / "docs" / "architecture.md"
+#: Top-level modules and packages that make up the core (the table's first row).
+CORE_NAME = "core"
 
 
 def module_name(path: Path) -> str:
@@ -72,18 +69,49 @@ def imports() -> dict[str, frozenset[str]]:
 
 
 def package_of(module: str) -> str:
+    """The room of a module: its package below avatarkit, its own name for a top-level
+    module, "avatarkit" for the package root."""
     parts = module.split(".")
-    return parts[1] if len(parts) > 1 else ""
+    return parts[1] if len(parts) > 1 else parts[0]
 
 
-def offending(sources: tuple[str, ...], targets: tuple[str, ...]) -> list[str]:
-    return sorted(
-        f"{m} imports {t}"
-        for m, deps in imports().items()
-        if package_of(m) in sources
-        for t in deps
-        if package_of(t) in targets
-    )
+@lru_cache(maxsize=None)
+def table() -> dict[str, frozenset[str]]:
+    """docs/architecture.md's rooms table: room -> the rooms (or ``room.module``) it may import,
+    with the core's members spelled out."""
+    rows, core = {}, set()
+    text = DOC.read_text()
+    start = text.index("| room | may import |")
+    for line in text[start:].splitlines()[2:]:
+        if not line.startswith("|"):
+            break
+        room_cell, allowed_cell = line.strip("|").split("|")[:2]
+        rooms = re.findall(r"`([^`]+)`", room_cell)
+        if room_cell.strip().startswith(CORE_NAME + ":"):
+            core = set(rooms)
+            rooms = [CORE_NAME]
+        for room in rooms:
+            rows[room] = frozenset(re.findall(r"`([^`]+)`", allowed_cell))
+    expanded = {}
+    for room, allowed in rows.items():
+        names = set(allowed - {CORE_NAME}) | (core if CORE_NAME in allowed else set())
+        for member in core if room == CORE_NAME else [room]:
+            expanded[member] = frozenset(names)
+    return expanded
+
+
+def rooms_on_disk() -> set[str]:
+    return {package_of(m) for m in imports()}
+
+
+def allowed(source: str, target: str) -> bool:
+    """Whether module ``source`` may import module ``target`` under the table."""
+    room, other = package_of(source), package_of(target)
+    row = table()[room]
+    if room == other or "*" in row or other in row:
+        return True
+    module = ".".join(target.split(".")[1:3])  # room.module
+    return module in row
 
 
 def test_the_import_reader_sees_function_level_imports():
@@ -92,49 +120,36 @@ def test_the_import_reader_sees_function_level_imports():
     assert "avatarkit.engine.trainer" in imports()["avatarkit.commands.train"]
 
 
-def test_components_do_not_import_the_layers_above_them():
-    assert offending(COMPONENTS, UPPER) == []
+def test_the_table_has_a_row_for_every_room_and_no_other():
+    assert sorted(rooms_on_disk() - set(table())) == []
+    assert sorted(set(table()) - rooms_on_disk()) == []
 
 
-#: The rest of docs/architecture.md's table: package -> packages it never imports.
-#: "" is the core: the top-level modules (registry, gaussians, rotations, errors ...).
-NEVER = {
-    "body_models": ("deformers", "densifiers", "rasterizers", "data", "avatar"),
-    "rasterizers": ("body_models", "deformers", "densifiers", "data", "avatar"),
-    "avatar": UPPER,
-    "safe_io": (*COMPONENTS, "avatar", *UPPER),
-}
+def test_the_table_reader_reads_the_rows():
+    assert table()["numba_runtime"] >= {"paths", "errors"} and "rasterizers" not in table()["numba_runtime"]
+    assert "numba_runtime" in table()["deformers"] and "rasterizers" not in table()["deformers"]
+    assert "engine.losses" in table()["eval"] and "engine" not in table()["eval"]
 
 
-@pytest.mark.parametrize("package", sorted(NEVER))
-def test_layers_below_do_not_import_their_neighbours_or_above(package):
-    assert offending((package,), NEVER[package]) == []
-
-
-def test_core_modules_import_only_the_core():
-    packages = {p.name for p in ROOT.iterdir() if p.is_dir()} | {"cli", "__main__"}  # the command line is the top
-    core = [m for m in imports() if m.count(".") == 1 and package_of(m) not in packages]
-    assert [f"{m} imports {t}" for m in core for t in imports()[m] if package_of(t) in {*COMPONENTS, "avatar", *UPPER}] == []
-
-
-def test_eval_export_and_viewer_do_not_import_the_engine():
-    assert [line for line in offending(AVATAR_USERS, ("engine",)) if not line.endswith(ENGINE_SHARED)] == []
-
-
-def test_the_shared_engine_modules_import_no_other_engine_module():
-    shared = [t for m in ENGINE_SHARED for t in imports()[m] if package_of(t) == "engine"]
-    assert [t for t in shared if t not in ENGINE_SHARED] == []
-
-
-def test_no_two_modules_import_each_other():
+@pytest.mark.parametrize("room", sorted(rooms_on_disk()))
+def test_a_room_imports_only_what_its_row_allows(room):
     graph = imports()
-    pairs = sorted({tuple(sorted((a, b))) for a, deps in graph.items() for b in deps if a in graph.get(b, ())})
-    assert pairs == []
+    assert sorted(f"{m} imports {t}" for m in graph if package_of(m) == room
+                  for t in graph[m] if not allowed(m, t)) == []  # fmt: skip
 
 
-def cycles() -> list[list[str]]:
+def test_the_rule_sees_a_forbidden_import():
+    # The rooms that share the numba runtime may not import each other's kernels.
+    assert not allowed("avatarkit.deformers.voxel_kernel", "avatarkit.rasterizers.cpu_kernels")
+    assert not allowed("avatarkit.eval.evaluate", "avatarkit.engine.trainer")
+    assert allowed("avatarkit.eval.tto", "avatarkit.engine.losses")
+    assert not allowed("avatarkit.errors", "avatarkit.body_models.smpl")
+
+
+def cycles(graph: dict[str, frozenset[str]] | None = None) -> list[list[str]]:
     """Strongly connected groups of more than one module (Tarjan's algorithm)."""
-    graph, index, low, stack, on, out = imports(), {}, {}, [], set(), []
+    graph = imports() if graph is None else graph
+    index, low, stack, on, out = {}, {}, [], set(), []
 
     def visit(v: str) -> None:
         index[v] = low[v] = len(index)
@@ -163,7 +178,10 @@ def cycles() -> list[list[str]]:
     return out
 
 
-@pytest.mark.parametrize("package", COMPONENTS + ("avatar", "safe_io"))
-def test_no_longer_import_cycles_within_a_component(package):
-    inside = [c for c in cycles() if all(package_of(m) == package for m in c)]
-    assert inside == []
+def test_no_import_cycle_of_any_length():
+    assert cycles() == []
+
+
+def test_the_cycle_finder_sees_long_cycles():
+    ring = {f"m{i}": frozenset({f"m{(i + 1) % 5}"}) for i in range(5)} | {"x": frozenset({"m0"})}
+    assert cycles(ring) == [[f"m{i}" for i in range(5)]]

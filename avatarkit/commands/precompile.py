@@ -2,9 +2,9 @@
 training loss's (L1 + SSIM) and GART's voxel lookup.
 
 ``tools/install.sh`` runs it, so that the first training step of a new checkout does not
-wait for numba (see :mod:`avatarkit.rasterizers.kernel_cache`). It sits with the commands
-because it spans layers: the loss's kernels live in the engine and the voxel lookup's in the
-deformers, which the rasterizer package does not import.
+wait for numba (see :mod:`avatarkit.numba_runtime.cache`). It sits with the commands
+because it spans rooms: each kernel module registers itself with the numba runtime when
+imported, and only the commands import all three.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ import numba
 
 import avatarkit.deformers.voxel_kernel  # noqa: F401  (registers GART's voxel lookup)
 import avatarkit.engine.ssim_kernel  # noqa: F401  (registers the training loss's kernels)
-from avatarkit.rasterizers import kernel_cache
+import avatarkit.rasterizers.cpu_backend  # noqa: F401  (registers the rasterizer's kernels)
+from avatarkit.numba_runtime import cache as kernel_cache
 
 
 def main() -> None:

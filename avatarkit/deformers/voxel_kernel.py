@@ -30,9 +30,9 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from avatarkit.rasterizers import kernel_cache
-from avatarkit.rasterizers.cpu_kernels import JIT, next_item  # the project's numba cache and settings
-from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
+from avatarkit.numba_runtime import cache as kernel_cache
+from avatarkit.numba_runtime.jit import JIT, next_item  # the project's numba cache and settings
+from avatarkit.numba_runtime.pool import run_workers, usable_cores
 
 #: Points per work item of the lookup and of the position gradient.
 CHUNK = 1024
@@ -242,4 +242,4 @@ def _warm_up() -> None:
     VoxelLookup.apply(u, base, corr, extra).sum().backward()
 
 
-kernel_cache.register(sys.modules[__name__], _warm_up)
+kernel_cache.register("voxel lookup", (sys.modules[__name__],), _warm_up)

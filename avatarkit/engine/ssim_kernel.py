@@ -38,9 +38,9 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from avatarkit.rasterizers import kernel_cache
-from avatarkit.rasterizers.cpu_kernels import JIT, next_item  # the project's numba cache and settings
-from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
+from avatarkit.numba_runtime import cache as kernel_cache
+from avatarkit.numba_runtime.jit import JIT, next_item  # the project's numba cache and settings
+from avatarkit.numba_runtime.pool import run_workers, usable_cores
 
 #: Rows per work item: enough that the halo's extra horizontal filtering stays small,
 #: few enough that a 128² image gives both cores several items per channel.
@@ -272,4 +272,4 @@ def _warm_up() -> None:
     l1_and_ssim_grad(x, x[::-1].copy(), taps, partials, 1.0, 1.0, 1)
 
 
-kernel_cache.register(sys.modules[__name__], _warm_up)
+kernel_cache.register("SSIM loss", (sys.modules[__name__],), _warm_up)

@@ -19,12 +19,12 @@ import torch
 from torch import Tensor
 
 from avatarkit.errors import AvatarkitError
+from avatarkit.numba_runtime import cache as kernel_cache
+from avatarkit.numba_runtime.pool import run_workers, usable_cores
 from avatarkit.rasterizers import cpu_kernels as K
 from avatarkit.rasterizers import cpu_projection as P
-from avatarkit.rasterizers import kernel_cache
 from avatarkit.rasterizers.base import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderOutput, build_meta
 from avatarkit.rasterizers.binning import TileBins, tile_grid, tile_ranges
-from avatarkit.rasterizers.cpu_pool import run_workers, usable_cores
 from avatarkit.rasterizers.projection import Projection, campos_from_viewmats
 from avatarkit.stage_timer import timed
 
@@ -371,3 +371,34 @@ class PixelStage(torch.autograd.Function):
         out = [torch.from_numpy(g).reshape(shape).to(device=device, dtype=dtype)
                for g, (shape, device, dtype) in zip((*grads, g_bg), ctx.shapes)]  # fmt: skip
         return (*out, None)
+
+
+def _warm_up() -> None:
+    """Renders tiny scenes forward and backward through every path the commands use."""
+    from avatarkit.rasterizers.base import rasterize
+
+    gen = torch.Generator().manual_seed(0)
+    n = 64
+    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 3.0])
+    quats = torch.randn(n, 4, generator=gen)
+    scales = torch.rand(n, 3, generator=gen) * 0.1 + 0.02
+    opacities = torch.rand(n, generator=gen)
+    viewmats, Ks = torch.eye(4)[None], torch.tensor([[[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]])
+    covars = torch.diag_embed(scales**2)
+    sh = torch.randn(n, 16, 3, generator=gen)
+    cases = [
+        dict(quats=quats, scales=scales, colors=sh, sh_degree=3, render_mode="RGB"),  # the 3DGS layout
+        dict(quats=None, scales=None, covars=covars, colors=torch.rand(n, 3, generator=gen)),  # Σ = TΣTᵀ
+        dict(quats=quats, scales=scales, colors=sh[:, :1].clone(), sh_degree=0, render_mode="RGB+ED"),  # render command
+    ]
+    # float32 only: what the commands run; the float64 variants serve gradient checks.
+    for mode in ("classic", "antialiased"):
+        for case in cases:
+            inputs = {k: v.requires_grad_() if torch.is_tensor(v) else v for k, v in case.items()}
+            render, alpha, _ = rasterize(means.requires_grad_(), opacities=opacities, viewmats=viewmats, Ks=Ks,
+                                         width=32, height=32, backgrounds=torch.ones(1, 3), rasterize_mode=mode,
+                                         backend="cpu", **inputs)  # fmt: skip
+            (render.sum() + alpha.sum()).backward()
+
+
+kernel_cache.register("rasterizer", (K, P), _warm_up)

@@ -15,28 +15,15 @@ threads that run them are ``cpu_pool``'s, not numba's (OpenMP) thread pool.
 from __future__ import annotations
 
 import math
-import os
 
-from avatarkit.paths import cache_dir
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic, overload
 
-# The JIT cache must outlive fresh clones and wheel installs, so it goes to the user
-# cache unless the user chose a folder; set before numba reads its configuration.
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
-
-import numba  # noqa: E402
-import numpy as np  # noqa: E402
-from llvmlite import ir  # noqa: E402
-from numba import types  # noqa: E402
-from numba.core import cgutils  # noqa: E402
-from numba.extending import intrinsic, overload  # noqa: E402
-
-if not numba.config.CACHE_DIR:  # numba was imported by someone else before the line above
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
-
-# No nnan/ninf: the compositing rules compare against thresholds and must see NaN as NaN.
-FASTMATH = {"contract", "nsz", "arcp", "reassoc"}
-JIT = dict(cache=True, error_model="numpy", fastmath=FASTMATH, nogil=True)
+from avatarkit.numba_runtime.jit import FASTMATH, JIT, next_item
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -144,19 +131,6 @@ def f32_bits(typingctx, value):
 
 
 @intrinsic
-def _fetch_add(typingctx, counter, value):
-    """Atomically adds ``value`` to ``counter[0]`` (int64) and returns the old value."""
-    if not (isinstance(counter, types.Array) and counter.dtype == types.int64 and value == types.int64):
-        return None
-
-    def codegen(context, builder, signature, args):
-        ary = context.make_array(signature.args[0])(context, builder, args[0])
-        return builder.atomic_rmw("add", ary.data, args[1], "monotonic")
-
-    return types.int64(counter, types.int64), codegen
-
-
-@intrinsic
 def _prefetch_row(typingctx, table, row):
     """Asks the cache for row ``row`` of a 2D array (a hint: never faults, no effect on results)."""
     if not (isinstance(table, types.Array) and table.ndim == 2 and isinstance(row, types.Integer)):
@@ -173,17 +147,6 @@ def _prefetch_row(typingctx, table, row):
         return context.get_dummy_value()
 
     return types.none(table, types.intp), codegen
-
-
-@numba.njit(inline="always", **JIT)
-def next_item(counter, n_items):
-    """Claims the next of ``n_items`` work items from a counter shared by all workers; -1 when done.
-
-    Workers that each pull the next item (heaviest first) finish together however the
-    operating system schedules them: a static split waits for the slowest worker.
-    """
-    i = _fetch_add(counter, np.int64(1))
-    return i if i < n_items else -1
 
 
 # ---------------------------------------------------------------------------- binning

@@ -9,7 +9,7 @@ mode, to every Gaussian input and to the camera's world-to-camera matrix.
 
 Arithmetic is float64 whatever the storage type: scalar code costs the same in either,
 and float32 results are then the correctly rounded float64 ones. Workers take chunks
-of Gaussians from a shared counter (``cpu_kernels.next_item``), so a worker that the
+of Gaussians from a shared counter (``numba_runtime.jit.next_item``), so a worker that the
 operating system parks does not hold the others up.
 """
 

@@ -8,7 +8,7 @@ import torch
 
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers import voxel_kernel
-from avatarkit.rasterizers import kernel_cache
+from avatarkit.numba_runtime import cache as kernel_cache
 
 
 def volumes(J, K, shape, dtype, seed=0):

@@ -8,7 +8,7 @@ import torch
 
 from avatarkit.engine import losses, ssim_kernel
 from avatarkit.engine.losses import _window, ssim, ssim_torch
-from avatarkit.rasterizers import kernel_cache
+from avatarkit.numba_runtime import cache as kernel_cache
 
 
 def pair(H, W, C=3, dtype=torch.float64, seed=0):

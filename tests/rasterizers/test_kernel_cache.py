@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from avatarkit.rasterizers import kernel_cache, rasterize
+from avatarkit.numba_runtime import cache as kernel_cache
+from avatarkit.rasterizers import rasterize
 
 
 def test_kernel_list_holds_the_called_kernels_only():

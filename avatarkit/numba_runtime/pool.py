@@ -1,4 +1,4 @@
-"""Worker threads for the ``cpu`` backend's kernels, independent of OpenMP.
+"""Worker threads for the numba kernels (rasterizer, training loss, voxel lookup), independent of OpenMP.
 
 The kernels are plain ``nogil`` numba functions that pull work items from a shared
 counter until none is left; this module runs one copy on the calling thread and one on
@@ -45,7 +45,7 @@ def _get_pool(size: int) -> ThreadPoolExecutor:
         if _pool is None or _pool_size < size:
             if _pool is not None:
                 _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="avatarkit-cpu-raster")
+            _pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="avatarkit-numba")
             _pool_size = size
         return _pool
 
@@ -64,7 +64,7 @@ def run_workers(kernel: Callable[..., Any], args: tuple, n_workers: int) -> None
     """Runs ``kernel(counter, *args)`` on ``n_workers`` threads, the caller's included.
 
     ``counter`` is a fresh shared [1] int64 array the copies claim work items from
-    (``cpu_kernels.next_item``); the call returns once every item is done.
+    (``jit.next_item``); the call returns once every item is done.
 
     Args:
         kernel: a ``nogil`` numba worker.
