@@ -9,7 +9,7 @@ One pass per Gaussian composites up to 4 channels (``blend_rows``, ``backward_ro
 more channels take separate passes. The packed row of the Gaussian a few places ahead
 in the tile's list is prefetched, since rows are read in depth order, i.e. at random.
 Workers pull tiles, heaviest first, from a shared atomic counter (``next_item``); the
-threads that run them are ``cpu_pool``'s, not numba's (OpenMP) thread pool.
+threads that run them are ``numba_runtime.pool``'s, not numba's (OpenMP) thread pool.
 """
 
 from __future__ import annotations
