@@ -2,21 +2,42 @@
 the one-line message for running out of its memory.
 
 ``auto`` is CUDA when PyTorch sees a device, else the CPU; ``cpu``, ``cuda`` and
-``cuda:N`` name one. Everything a run touches lives on that device; files (checkpoints,
+``cuda:N`` name one. Where PyTorch sees several GPUs, ``auto`` claims one that no other
+avatarkit process on this host holds (:func:`claim_gpu`), so the parallel jobs of a sweep
+spread over the GPUs. Everything a run touches lives on that device; files (checkpoints,
 avatar files) hold CPU tensors only, so a run trained on one device is read on any other.
 """
 
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Iterator
+import fcntl
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import IO, Any, Iterator, NamedTuple
 
 import torch
 
 from avatarkit.errors import AvatarkitError
+from avatarkit.paths import cache_dir
 
 #: What ``device=`` takes, for messages.
 CHOICES = "'auto', 'cpu', 'cuda' or 'cuda:N'"
+
+
+class GpuClaim(NamedTuple):
+    """A GPU this process holds: its index and the open lock file whose flock holds it."""
+
+    index: int
+    lock: IO[str]
+
+
+#: This process's claim, kept open for the life of the process: the kernel releases the
+#: flock when the process exits or dies, so no claim outlives its holder.
+_claim: GpuClaim | None = None
 
 
 def resolve_device(spec: str | torch.device) -> torch.device:
@@ -32,7 +53,7 @@ def resolve_device(spec: str | torch.device) -> torch.device:
         return spec
     text = str(spec).strip()
     if text == "auto":
-        return torch.device("cuda", torch.cuda.current_device()) if torch.cuda.is_available() else torch.device("cpu")
+        return _auto_device()
     try:
         device = torch.device(text)
     except (RuntimeError, ValueError):
@@ -49,6 +70,92 @@ def resolve_device(spec: str | torch.device) -> torch.device:
     if index >= count:
         raise AvatarkitError(f"device={text}: PyTorch sees {count} CUDA device(s) (cuda:0 to cuda:{count - 1})")
     return torch.device("cuda", index)
+
+
+def _auto_device() -> torch.device:
+    """``auto``: the CPU, the one GPU, or of several the one this process claims."""
+    if not torch.cuda.is_available():
+        return torch.device("cpu")
+    count = torch.cuda.device_count()
+    if count == 1:
+        return torch.device("cuda", torch.cuda.current_device())
+    global _claim
+    if _claim is None:  # later calls (eval after train, a reused joblib worker) keep the same GPU
+        _claim = claim_gpu(count, gpu_lock_dir())
+    # Calls that take no device (torch.cuda.manual_seed, extensions launching on the current
+    # device) then act on the claimed GPU rather than cuda:0.
+    torch.cuda.set_device(_claim.index)
+    return torch.device("cuda", _claim.index)
+
+
+def gpu_lock_dir() -> Path:
+    """The folder of this host's GPU claims, one ``<index>.lock`` per GPU.
+
+    The host name keeps hosts apart where the cache is on a shared home folder: NFS passes
+    flock on to the server, so without it the nodes of a cluster would claim each other's GPUs.
+    """
+    return cache_dir("gpu-locks", socket.gethostname())
+
+
+def claim_gpu(count: int, folder: Path, *, poll_s: float = 5.0, timeout_s: float | None = None) -> GpuClaim:
+    """The first of ``count`` GPUs that no other process holds, held until the claim's file closes.
+
+    A GPU is held through an exclusive flock on ``folder/<index>.lock``; the lock file holds
+    the holder's pid, for the message. When all are held it polls every ``poll_s`` seconds,
+    saying so once on stderr.
+
+    Args:
+        count: how many GPUs PyTorch sees (indices are PyTorch's, after CUDA_VISIBLE_DEVICES).
+        folder: where the lock files are.
+        poll_s: seconds between tries while every GPU is held.
+        timeout_s: give up after this many seconds of waiting (None: wait for as long as it takes).
+
+    Raises:
+        AvatarkitError: every GPU was still held after ``timeout_s``.
+    """
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    said = False
+    while True:
+        claim = _try_claim(count, folder)
+        if claim is not None:
+            return claim
+        busy = _holders(count, folder)
+        if deadline is not None and time.monotonic() >= deadline:
+            raise AvatarkitError(f"device=auto: every GPU ({busy}) was still claimed after {timeout_s:g} s "
+                                 f"(locks in {folder})")  # fmt: skip
+        if not said:
+            print(f"avatarkit: device=auto: every GPU is claimed by another avatarkit process on this host "
+                  f"({busy}; locks in {folder}); waiting for one to be freed", file=sys.stderr, flush=True)  # fmt: skip
+            said = True
+        time.sleep(poll_s)
+
+
+def _try_claim(count: int, folder: Path) -> GpuClaim | None:
+    """The first GPU whose lock this call takes, or None when all are held."""
+    for index in range(count):
+        # "a" creates the file without truncating the pid of a process that holds it.
+        lock = open(folder / f"{index}.lock", "a", encoding="utf-8")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            continue
+        lock.truncate(0)
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        return GpuClaim(index, lock)
+    return None
+
+
+def _holders(count: int, folder: Path) -> str:
+    """``cuda:0 (pid 123), ...``: who holds each GPU, as their lock files say."""
+    def pid(index: int) -> str:
+        try:
+            return (folder / f"{index}.lock").read_text(encoding="utf-8").strip() or "?"
+        except OSError:
+            return "?"
+
+    return ", ".join(f"cuda:{i} (pid {pid(i)})" for i in range(count))
 
 
 def to_device(value: Any, device: torch.device) -> Any:

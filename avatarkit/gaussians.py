@@ -115,7 +115,9 @@ def fused_adam(groups: list[dict], eps: float) -> torch.optim.Adam:
     (docs/benchmarks.md), or the per-op path where this torch or device has none. Both
     compute the same elementwise update up to float rounding; groups added later (the
     deformer's networks) take the fused kernel too."""
-    if hasattr(torch.autograd.graph, "increment_version"):  # torch >= 2.1
+    devices = {p.device.type for group in groups for p in group["params"]}
+    # PyTorch's fused kernels exist for these devices; elsewhere its check comes only at the first step.
+    if hasattr(torch.autograd.graph, "increment_version") and devices <= {"cpu", "cuda"}:  # torch >= 2.1
         try:
             return _FusedAdam(groups, lr=0.0, eps=eps, fused=True)
         except (RuntimeError, TypeError):  # torch < 2.4 on CPU, or a device without the kernel
@@ -160,6 +162,12 @@ class GaussianSet(nn.Module):
         if len(set(sizes.values())) > 1:
             raise ValueError(f"per-Gaussian tensors disagree on N: {sizes}")
         self.optimizer: torch.optim.Adam | None = None
+
+    def _apply(self, fn, recurse=True):
+        """``.to(device)`` and the like move the attributes with the parameters."""
+        super()._apply(fn, recurse)
+        self.attrs = {k: fn(v) for k, v in self.attrs.items()}
+        return self
 
     def __len__(self) -> int:
         return next(iter(self.params.values())).shape[0]

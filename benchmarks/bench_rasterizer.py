@@ -2,6 +2,8 @@
 
     python benchmarks/bench_rasterizer.py            # CPU backends, writes docs
     python benchmarks/bench_rasterizer.py --device cuda --backends gsplat torch --no-write
+    python benchmarks/bench_rasterizer.py --device cuda --backends gsplat --forward-only \
+        --sizes 100000x1080 --width 1920          # frames per second at 1080p
 
 Times forward (inference, no autograd) and forward+backward (a random-weighted sum of
 the image and alpha, gradients to every input) on ``rasterizer_scenes.avatar_scene``.
@@ -130,6 +132,18 @@ def peak_rss_mb(fn) -> float | None:
     return (rss("VmHWM") - before) / 1024
 
 
+def forward_call(backend: str, scene: dict, device: str):
+    """One inference render of ``scene``, waited for on a GPU, as a function of no arguments."""
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+
+    def forward():
+        with torch.no_grad():
+            render(backend, scene)
+        sync()
+
+    return forward
+
+
 def bench_one(backend: str, scene: dict, repeats: int, device: str) -> dict:
     """Forward and forward+backward timings and peak memory of one backend on one scene."""
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
@@ -139,11 +153,7 @@ def bench_one(backend: str, scene: dict, repeats: int, device: str) -> dict:
         img, alpha = render(backend, scene)
     w_img = torch.rand(img.shape, generator=g, device=device)
     w_alpha = torch.rand(alpha.shape, generator=g, device=device)
-
-    def forward():
-        with torch.no_grad():
-            render(backend, scene)
-        sync()
+    forward = forward_call(backend, scene, device)
 
     def forward_backward():
         c, a = render(backend, dict(scene, **leaves))
@@ -153,6 +163,32 @@ def bench_one(backend: str, scene: dict, repeats: int, device: str) -> dict:
     fwd = timed(forward, repeats)
     fb = timed(forward_backward, repeats)
     return {"fwd": fwd, "fb": fb, "mem": peak_rss_mb(forward_backward) if device == "cpu" else None}
+
+
+def wide_scene(n: int, height: int, width: int | None) -> dict:
+    """``avatar_scene(n, height)`` on a ``width`` × ``height`` image (None: square): the body
+    keeps its share of the image height and the principal point moves to the new centre."""
+    scene = avatar_scene(n, height)
+    if width is not None:
+        Ks = scene["Ks"].clone()  # [1, 3, 3]
+        Ks[:, 0, 2] = width / 2
+        scene.update(Ks=Ks, width=width)
+    return scene
+
+
+def forward_rates(backends: list[str], sizes, width: int | None, repeats: int, device: str) -> list[dict]:
+    """Forward (inference) time of every backend at every size, and the frames per second
+    it allows (1 / fastest call): rows of n, width, height, backend, fwd (fastest, median ms), fps."""
+    rows = []
+    for n, res in sizes:
+        scene = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in wide_scene(n, res, width).items()}
+        for backend in backends:
+            fastest, median = timed(forward_call(backend, scene, device), repeats)
+            rows.append({"n": n, "width": scene["width"], "height": res, "backend": backend,
+                         "fwd": [fastest, median], "fps": 1e3 / fastest})  # fmt: skip
+            print(f"N={n:>6} {scene['width']}×{res} {backend:>6}: fwd {fastest:8.2f} ms (median {median:.2f})  "
+                  f"{1e3 / fastest:8.1f} FPS", flush=True)  # fmt: skip
+    return rows
 
 
 def stage_profile(n: int, res: int, repeats: int) -> dict[str, float]:
@@ -469,8 +505,18 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also dump the measured rows here")
     parser.add_argument("--compare-policy", default="ACTIVE", help="OpenMP wait policy of the cpu rerun ('' to skip)")
     parser.add_argument("--train-steps", type=int, default=100, help="time the demo's training step too (0: skip)")
+    parser.add_argument("--forward-only", action="store_true",
+                        help="time inference renders only and print frames per second (docs left alone)")  # fmt: skip
+    parser.add_argument("--width", type=int, help="with --forward-only: image width, the resolution being the height")
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    if args.width is not None and not args.forward_only:
+        parser.error("--width needs --forward-only")
+    if args.forward_only:
+        rows = forward_rates(args.backends, sizes, args.width, args.repeats, args.device)
+        if args.json:
+            args.json.write_text(json.dumps(rows))
+        return
     before = load_average()
     extra = []
     if not args.no_write and args.compare_policy and "cpu" in args.backends:

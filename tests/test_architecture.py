@@ -8,7 +8,9 @@ modules lies inside its row, and no import cycle of any length exists.
 from __future__ import annotations
 
 import ast
+import io
 import re
+import tokenize
 from functools import lru_cache
 from pathlib import Path
 
@@ -185,3 +187,79 @@ def test_no_import_cycle_of_any_length():
 def test_the_cycle_finder_sees_long_cycles():
     ring = {f"m{i}": frozenset({f"m{(i + 1) % 5}"}) for i in range(5)} | {"x": frozenset({"m0"})}
     assert cycles(ring) == [[f"m{i}" for i in range(5)]]
+
+
+#: Tensor factories that make a tensor on the default device unless told otherwise
+#: (``*_like`` functions inherit their argument's device and are fine).
+FACTORIES = frozenset({
+    "zeros", "ones", "empty", "full", "arange", "linspace", "logspace", "eye", "tensor",
+    "as_tensor", "rand", "randn", "randint", "randperm", "from_numpy",
+})  # fmt: skip
+#: Method calls that move their receiver to a device.
+MOVES = frozenset({"to", "cuda"})
+CPU_COMMENT = "cpu:"
+
+
+def _moved(node: ast.AST, parents: dict[ast.AST, ast.AST]) -> bool:
+    """Whether ``node`` is, directly or through a chain of method calls and subscripts,
+    the receiver of a ``.to(...)`` or ``.cuda(...)`` call."""
+    while True:
+        parent = parents.get(node)
+        if isinstance(parent, ast.Subscript) and parent.value is node:
+            node = parent
+            continue
+        if not (isinstance(parent, ast.Attribute) and parent.value is node):
+            return False
+        call = parents.get(parent)
+        if not (isinstance(call, ast.Call) and call.func is parent):
+            return False
+        if parent.attr in MOVES:
+            return True
+        node = call
+
+
+def device_violations(source: str, path: str = "<string>") -> list[str]:
+    """``path:line: source`` for every ``torch.<factory>(...)`` call in ``source`` that names no
+    device, is not moved by ``.to``/``.cuda`` and has no ``# cpu: <reason>`` comment on its lines."""
+    tree = ast.parse(source, path)
+    lines = source.splitlines()
+    comments: dict[int, str] = {}
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            comments[tok.start[0]] = comments.get(tok.start[0], "") + tok.string
+    parents = {child: node for node in ast.walk(tree) for child in ast.iter_child_nodes(node)}
+    out = []
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                and isinstance(node.func.value, ast.Name) and node.func.value.id == "torch"
+                and node.func.attr in FACTORIES):  # fmt: skip
+            continue
+        if any(k.arg == "device" for k in node.keywords) or _moved(node, parents):
+            continue
+        span = range(node.lineno, (node.end_lineno or node.lineno) + 1)
+        if any(CPU_COMMENT in comments.get(n, "") for n in span):
+            continue
+        out.append(f"{path}:{node.lineno}: {lines[node.lineno - 1].strip()}")
+    return sorted(out, key=lambda s: (s.split(":")[0], int(s.split(":")[1])))
+
+
+def test_tensor_factories_name_their_device():
+    found = []
+    for path in sorted(ROOT.rglob("*.py")):
+        found += device_violations(path.read_text(), str(path.relative_to(ROOT.parent)))
+    assert found == []
+
+
+def test_the_device_rule_sees_a_factory_without_a_device():
+    assert device_violations("torch.zeros(3)\n") == ["<string>:1: torch.zeros(3)"]
+    assert device_violations("torch.zeros(3, device=d)\n") == []
+    assert device_violations("torch.as_tensor(x).float().to(d)\n") == []
+    assert device_violations("torch.as_tensor(x)[0].reshape(-1).cuda()\n") == []
+    assert device_violations("torch.zeros(3)  # cpu: why\n") == []
+    assert device_violations("torch.zeros(\n    3,  # cpu: why\n)\n") == []
+    assert device_violations("torch.zeros_like(x)\n") == []
+    assert device_violations("y = 1\ntorch.from_numpy(a)\n") == ["<string>:2: torch.from_numpy(a)"]
+    # A comment that does not say why the CPU is meant does not count.
+    assert device_violations("torch.from_numpy(a)  # numba\n") == ["<string>:1: torch.from_numpy(a)  # numba"]
+    # Moving something the factory is only an argument of does not count.
+    assert device_violations("f(torch.ones(2)).to(d)\n") == ["<string>:1: f(torch.ones(2)).to(d)"]

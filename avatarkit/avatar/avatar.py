@@ -37,7 +37,8 @@ class Render:
 
 def body_args(params: dict[str, np.ndarray], dtype: torch.dtype) -> dict[str, Tensor]:
     """Unbatched per-timestep body parameters to batch-1 tensors."""
-    return {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(1, -1) for k, v in params.items()}
+    return {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(1, -1)  # cpu: callers move them to the run's device
+            for k, v in params.items()}  # fmt: skip
 
 
 def raster_settings(render: Mapping[str, Any]) -> RasterSettings:
@@ -67,6 +68,11 @@ class Avatar(nn.Module):
         self.body, self.deformer, self.gaussians = body, deformer, gaussians
         self.sh_degree = sh_degree
         self.rasterizer, self.settings = rasterizer, settings
+
+    @property
+    def device(self) -> torch.device:
+        """Where the Gaussians (and everything that renders them) live."""
+        return next(iter(self.gaussians.params.values())).device
 
     def pose(self, params: dict[str, Tensor]) -> Gaussians:
         """World-space Gaussians for batch-1 body parameters."""

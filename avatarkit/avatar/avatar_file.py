@@ -67,18 +67,20 @@ def pack_params(params: dict[int, dict[str, np.ndarray]]) -> tuple[torch.Tensor,
     for t in timesteps:
         if sorted(params[t]) != names:
             raise AvatarkitError(f"timestep {t} has body parameters {sorted(params[t])}, timestep {timesteps[0]} {names}")
-    stacked = {k: torch.as_tensor(np.stack([np.asarray(params[t][k]).reshape(-1) for t in timesteps])) for k in names}
-    return torch.tensor(timesteps, dtype=torch.long), stacked
+    # cpu: what the file holds (device-free)
+    stacked = {k: torch.as_tensor(np.stack([np.asarray(params[t][k]).reshape(-1) for t in timesteps])) for k in names}  # cpu: file contents
+    return torch.tensor(timesteps, dtype=torch.long), stacked  # cpu: file contents
 
 
 def pack_cameras(frames: list[Any]) -> dict[str, torch.Tensor]:
-    """A split's frames as tensors: K [C,3,3], w2c [C,4,4], size [C,2] (w, h), timestep, camera [C]."""
+    """A split's frames as tensors: K [C,3,3], w2c [C,4,4], size [C,2] (w, h), timestep, camera [C],
+    on the CPU: what the file holds."""
     return {
-        "K": torch.as_tensor(np.stack([f.K for f in frames]) if frames else np.zeros((0, 3, 3)), dtype=torch.float64),
-        "w2c": torch.as_tensor(np.stack([f.w2c for f in frames]) if frames else np.zeros((0, 4, 4)), dtype=torch.float64),
-        "size": torch.tensor([[f.width, f.height] for f in frames], dtype=torch.long).reshape(-1, 2),
-        "timestep": torch.tensor([f.timestep for f in frames], dtype=torch.long),
-        "camera": torch.tensor([f.camera for f in frames], dtype=torch.long),
+        "K": torch.as_tensor(np.stack([f.K for f in frames]) if frames else np.zeros((0, 3, 3)), dtype=torch.float64),  # cpu: file contents
+        "w2c": torch.as_tensor(np.stack([f.w2c for f in frames]) if frames else np.zeros((0, 4, 4)), dtype=torch.float64),  # cpu: file contents
+        "size": torch.tensor([[f.width, f.height] for f in frames], dtype=torch.long).reshape(-1, 2),  # cpu: file contents
+        "timestep": torch.tensor([f.timestep for f in frames], dtype=torch.long),  # cpu: file contents
+        "camera": torch.tensor([f.camera for f in frames], dtype=torch.long),  # cpu: file contents
     }
 
 

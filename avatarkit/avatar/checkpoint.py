@@ -13,6 +13,7 @@ import torch
 from avatarkit.atomic import replacing
 from avatarkit.digest import file_digest
 from avatarkit.avatar import run_config
+from avatarkit.devices import to_host
 from avatarkit.errors import AvatarkitError
 from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
@@ -26,7 +27,7 @@ def save(path: Path, state: dict[str, Any]) -> None:
     A crash at any moment leaves either the previous file or the new one, never a torn one.
     """
     with replacing(Path(path), fsync=True) as tmp:
-        torch.save(state, tmp)
+        torch.save(to_host(state), tmp)  # device-free: opens on any device
 
 
 def load(path: Path) -> dict[str, Any]:

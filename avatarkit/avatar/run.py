@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.avatar import Avatar, build_components, raster_settings, training_shape
 from avatarkit.data.base import DatasetFormat
@@ -38,8 +40,9 @@ def find_run(run: str, outputs: str = "outputs") -> Path:
     return path
 
 
-def load_run(run_dir: Path) -> LoadedRun:
-    """Rebuilds a trained avatar from a run folder's config and newest checkpoint."""
+def load_run(run_dir: Path, device: torch.device | None = None) -> LoadedRun:
+    """Rebuilds a trained avatar from a run folder's config and newest checkpoint, on
+    ``device`` (the CPU when None), wherever it was trained."""
     cfg = run_config.read(run_dir)
     data, body, deformer = build_components(cfg)
     state = checkpoint.load(checkpoint.latest(run_dir))
@@ -48,4 +51,6 @@ def load_run(run_dir: Path) -> LoadedRun:
     deformer.load_state_dict(state["deformer"])
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"], RASTERIZERS.build(cfg["rasterizer"]),
                     raster_settings(cfg["render"]))  # fmt: skip
+    if device is not None:
+        avatar.to(device)
     return LoadedRun(cfg, data, avatar, state["step"], state["loaded_from"])

@@ -19,9 +19,10 @@ from torch import Tensor
 from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
 from avatarkit.deformers import DEFORMERS
 from avatarkit.avatar import avatar_file
-from avatarkit.avatar.avatar import Avatar, raster_settings, subject_shape
+from avatarkit.avatar.avatar import Avatar, body_args, raster_settings, subject_shape
 from avatarkit.avatar.run import find_run, load_run
 from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput
+from avatarkit.devices import to_device
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
@@ -99,12 +100,13 @@ class AvatarSource:
     def posed(self, pose: Pose) -> tuple[BodyModelOutput, Gaussians]:
         """The body model's output and the world-space Gaussians for ``pose``."""
         with torch.no_grad():
-            body_out = self.avatar.body(**pose.args)
+            body_out = self.avatar.body(**to_device(pose.args, self.avatar.device))
             return body_out, self.avatar.deform(body_out)
 
 
 def open_source(
-    run: str, outputs: str = "outputs", rasterizer: str | None = None, body_model_path: str | None = None
+    run: str, outputs: str = "outputs", rasterizer: str | None = None, body_model_path: str | None = None,
+    device: torch.device | None = None,
 ) -> AvatarSource:
     """Opens a run folder (or ``last``) or an avatar file.
 
@@ -113,6 +115,7 @@ def open_source(
         outputs: where ``last`` looks.
         rasterizer: a registered backend name instead of the run's.
         body_model_path: the body-model file for an avatar file, instead of the one it names.
+        device: where the avatar is rebuilt (the CPU when None), wherever it was trained.
     """
     if Path(run).is_file():
         source = from_avatar_file(Path(run), body_model_path)
@@ -125,6 +128,8 @@ def open_source(
                               {s: data.frames(s) for s in SPLITS}, params, run_dir, data)  # fmt: skip
     if rasterizer:
         source.avatar.rasterizer = RASTERIZERS.build({"name": rasterizer})
+    if device is not None:
+        source.avatar.to(device)
     source.avatar.eval()
     return source
 
@@ -158,9 +163,9 @@ def save_avatar(path: Path, source: AvatarSource) -> Path:
         "config": yaml.safe_dump(cfg, sort_keys=False),
         "step": int(source.step),
         "sh_degree": int(source.sh_degree),
-        "gaussians": {"params": {k: v.detach().clone() for k, v in g.params.items()},
-                      "attrs": {k: v.clone() for k, v in g.attrs.items()}},
-        "deformer": {k: v.detach().clone() for k, v in source.avatar.deformer.state_dict().items()},
+        "gaussians": {"params": {k: v.detach().cpu().clone() for k, v in g.params.items()},
+                      "attrs": {k: v.cpu().clone() for k, v in g.attrs.items()}},
+        "deformer": {k: v.detach().cpu().clone() for k, v in source.avatar.deformer.state_dict().items()},
         "body_model": {"name": cfg["body_model"]["name"], "path": str(model or cfg["body_model"]["model_path"]),
                        "sha256": avatar_file.sha256(model) if model else ""},
         "background": [float(c) for c in source.background],
@@ -187,7 +192,13 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
         raise AvatarkitError(f"{path}: body model {model} is not the file the avatar was trained with "
                              f"(sha256 differs from {want[:12]}…); give that file with body_model_path=FILE")  # fmt: skip
     deformer = DEFORMERS.build(cfg["deformer"], body=body)
+    timesteps = [int(t) for t in state["timesteps"]]
+    params = {t: {k: v[i].numpy() for k, v in state["body_params"].items()} for i, t in enumerate(timesteps)}
+    cameras = {s: unpack_cameras(state["cameras"].get(s), s) for s in SPLITS}
+    first = cameras["train"][0].timestep if cameras["train"] else (timesteps[0] if timesteps else None)
     try:
+        if first in params:  # the deformer's own modules (weight grids, networks) are built for the subject's shape
+            deformer.prepare(body_args(subject_shape(params[first], body), torch.float32))
         deformer.load_state_dict(state["deformer"])
         gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     except Exception as exc:  # shape or key mismatches in the stored state
@@ -195,9 +206,6 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
         raise AvatarkitError(f"{path}: stored deformer or Gaussians do not fit '{cfg['deformer']['name']}': {detail}") from exc
     avatar = Avatar(body, deformer, gaussians, state["sh_degree"], RASTERIZERS.build(cfg["rasterizer"]),
                     raster_settings(cfg.get("render", {})))  # fmt: skip
-    timesteps = [int(t) for t in state["timesteps"]]
-    params = {t: {k: v[i].numpy() for k, v in state["body_params"].items()} for i, t in enumerate(timesteps)}
-    cameras = {s: unpack_cameras(state["cameras"].get(s), s) for s in SPLITS}
     return AvatarSource(cfg, avatar, state["step"], tuple(state["background"]), cameras, params, path)
 
 

@@ -125,23 +125,23 @@ class Anny(BodyModel):
         self.phenotype_labels = list(self.model.phenotype_labels)
         self.local_change_labels = list(self.model.local_change_labels or [])
         self.expression_labels = list(self.model.facial_action_labels or [])
-        frame = torch.as_tensor(anny_files.FRAME, dtype=torch.float32)
+        frame = torch.as_tensor(anny_files.FRAME, dtype=torch.float32)  # cpu: load-time buffer, moved by .to(device)
         self.register_buffer("frame", frame, persistent=False)
         self.register_buffer("faces", self.model.faces.long(), persistent=False)
         with torch.no_grad():  # the default person (all phenotypes 0.5), not Anny's raw template
-            rest = self.model(phenotype_kwargs=torch.full((1, len(self.phenotype_labels)), 0.5))
+            rest = self.model(phenotype_kwargs=torch.full((1, len(self.phenotype_labels)), 0.5))  # cpu: the default person, built at load on the CPU model
         rest_smpl = rest["rest_vertices"][0] @ frame.T  # [V, 3]
         if params == "native":
             self.joint_names = list(self.model.bone_labels)
-            self.register_buffer("parents", torch.as_tensor(list(self.model.bone_parents), dtype=torch.long), persistent=False)
+            self.register_buffer("parents", torch.as_tensor(list(self.model.bone_parents), dtype=torch.long), persistent=False)  # cpu: load-time buffer, moved by .to(device)
             self.register_buffer("v_template", rest_smpl, persistent=False)
-            weights = torch.as_tensor(anny_files.dense_weights(self.model), dtype=torch.float32)
+            weights = torch.as_tensor(anny_files.dense_weights(self.model), dtype=torch.float32)  # cpu: load-time buffer, moved by .to(device)
             self.register_buffer("lbs_weights", weights, persistent=False)  # [V, J]
         else:
             self._map_layout(params, rest, rest_smpl, cfg.model_path or "")
         regions = anny_files.head_labels(self.model, rest_smpl.double().numpy()) if topology == "head" else (
             anny_files.body_regions(self.model, anny_files.smpl_weights(self.model)))  # fmt: skip
-        self.register_buffer("vertex_regions", torch.as_tensor(regions, dtype=torch.long), persistent=False)  # [V]
+        self.register_buffer("vertex_regions", torch.as_tensor(regions, dtype=torch.long), persistent=False)  # [V]; cpu: load-time buffer, moved by .to(device)
 
     # -- the SMPL/FLAME layout ----------------------------------------------------------------
 
@@ -158,7 +158,7 @@ class Anny(BodyModel):
         else:
             groups, rest_group, parents, names = anny_files.SMPL_GROUPS, 15, SMPL_PARENTS, smpl.JOINT_NAMES
             weights = anny_files.smpl_weights(m)
-            origin = torch.zeros(3)
+            origin = torch.zeros(3)  # cpu: load-time buffer, moved by .to(device)
         owner = anny_files.bone_owners(m, groups, rest_group)  # [K]
         bone_parents = list(m.bone_parents)
         starts = np.array([b == 0 or owner[bone_parents[b]] != owner[b] for b in range(m.bone_count)])  # [K]
@@ -174,19 +174,19 @@ class Anny(BodyModel):
         for g, (_, named) in enumerate(groups):
             heads[g, [m.bone_labels.index(b) for b in named]] = 1.0 / len(named)
         self.joint_names = list(names)
-        self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long), persistent=False)
-        self.register_buffer("bone_group", torch.as_tensor(owner, dtype=torch.long), persistent=False)  # [K]
-        self.register_buffer("bone_starts", torch.as_tensor(starts), persistent=False)  # [K]
+        self.register_buffer("parents", torch.as_tensor(parents, dtype=torch.long), persistent=False)  # cpu: load-time buffer, moved by .to(device)
+        self.register_buffer("bone_group", torch.as_tensor(owner, dtype=torch.long), persistent=False)  # [K]; cpu: load-time buffer, moved by .to(device)
+        self.register_buffer("bone_starts", torch.as_tensor(starts), persistent=False)  # [K]; cpu: load-time buffer, moved by .to(device)
         rep = [int(np.flatnonzero(starts & (owner == g))[0]) for g in range(G)]  # one bone per group
-        self.register_buffer("group_bone", torch.as_tensor(rep, dtype=torch.long), persistent=False)  # [G]
-        self.register_buffer("group_heads", torch.as_tensor(heads, dtype=torch.float32), persistent=False)  # [G, K]
+        self.register_buffer("group_bone", torch.as_tensor(rep, dtype=torch.long), persistent=False)  # [G]; cpu: load-time buffer, moved by .to(device)
+        self.register_buffer("group_heads", torch.as_tensor(heads, dtype=torch.float32), persistent=False)  # [G, K]; cpu: load-time buffer, moved by .to(device)
         self.register_buffer("origin", origin.float(), persistent=False)  # [3]
         self.register_buffer("v_template", rest_smpl - origin, persistent=False)
-        self.register_buffer("lbs_weights", torch.as_tensor(weights, dtype=torch.float32), persistent=False)  # [V, G]
+        self.register_buffer("lbs_weights", torch.as_tensor(weights, dtype=torch.float32), persistent=False)  # [V, G]; cpu: load-time buffer, moved by .to(device)
         self.num_expression = 0  # FLAME-layout expression components (``params=flame``)
         if self.expression_labels:
             ids = [self.expression_labels.index(a) for a in anny_files.expression_actions(m)]
-            self.register_buffer("expression_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)
+            self.register_buffer("expression_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)  # cpu: load-time buffer, moved by .to(device)
             self.num_expression = len(ids)
         self._file_blendshapes(params, model_path, G)
 
@@ -207,8 +207,8 @@ class Anny(BodyModel):
             return  # not made on Anny's vertices: its shape space means nothing here
         dirs = data["shapedirs"][..., : shape_split(data, path)] if params == "flame" else data["shapedirs"]  # [V, 3, C]
         self.model_file = path
-        self.shapedirs = torch.as_tensor(dirs.reshape(-1, dirs.shape[-1]).T.copy(), dtype=torch.float32)
-        self.J_regressor = torch.as_tensor(data["J_regressor"], dtype=torch.float32)
+        self.shapedirs = torch.as_tensor(dirs.reshape(-1, dirs.shape[-1]).T.copy(), dtype=torch.float32)  # cpu: load-time buffer, moved by .to(device)
+        self.J_regressor = torch.as_tensor(data["J_regressor"], dtype=torch.float32)  # cpu: load-time buffer, moved by .to(device)
         self.num_betas = int(dirs.shape[-1])
 
     # -- posing ---------------------------------------------------------------------------------

@@ -188,19 +188,19 @@ class LinearBlendModel(BodyModel):
 
     def __init__(self, data: dict[str, np.ndarray], shapedirs: np.ndarray, joint_names: Sequence[str]):
         super().__init__()
-        v_template = torch.as_tensor(data["v_template"], dtype=torch.float64)  # [V, 3]
-        dirs = torch.as_tensor(shapedirs, dtype=torch.float64)  # [V, 3, C]
-        regressor = torch.as_tensor(data["J_regressor"], dtype=torch.float64)  # [J, V]
-        posedirs = torch.as_tensor(data["posedirs"], dtype=torch.float64)  # [V, 3, P]
+        v_template = torch.as_tensor(data["v_template"], dtype=torch.float64)  # [V, 3]; cpu: load-time buffer, moved by .to(device)
+        dirs = torch.as_tensor(shapedirs, dtype=torch.float64)  # [V, 3, C]; cpu: load-time buffer, moved by .to(device)
+        regressor = torch.as_tensor(data["J_regressor"], dtype=torch.float64)  # [J, V]; cpu: load-time buffer, moved by .to(device)
+        posedirs = torch.as_tensor(data["posedirs"], dtype=torch.float64)  # [V, 3, P]; cpu: load-time buffer, moved by .to(device)
         V = v_template.shape[0]
-        parents = torch.as_tensor(data["kintree_table"][0].astype(np.int64))
+        parents = torch.as_tensor(data["kintree_table"][0].astype(np.int64))  # cpu: load-time buffer, moved by .to(device)
         parents[0] = -1
         self.joint_names = list(joint_names)
-        self.register_buffer("faces", torch.as_tensor(data["f"].astype(np.int64)), persistent=False)
+        self.register_buffer("faces", torch.as_tensor(data["f"].astype(np.int64)), persistent=False)  # cpu: load-time buffer, moved by .to(device)
         self.register_buffer("parents", parents, persistent=False)
         self.set_data(
             v_template=v_template,
-            lbs_weights=torch.as_tensor(data["weights"], dtype=torch.float64),  # [V, J]
+            lbs_weights=torch.as_tensor(data["weights"], dtype=torch.float64),  # [V, J]; cpu: load-time buffer, moved by .to(device)
             shapedirs=dirs.reshape(V * 3, -1).T.contiguous(),  # [C, V*3]
             posedirs=posedirs.reshape(V * 3, -1).T.contiguous(),  # [P, V*3]
             J_template=regressor @ v_template,  # [J, 3]
@@ -210,7 +210,7 @@ class LinearBlendModel(BodyModel):
         self._levels = lbs.tree_levels(parents)
         self._order = lbs.level_order(self._levels)
         regions = data.get(REGIONS_KEY)  # optional; its shape is checked where the file is loaded
-        regions = None if regions is None else torch.as_tensor(np.asarray(regions).astype(np.int64))
+        regions = None if regions is None else torch.as_tensor(np.asarray(regions).astype(np.int64))  # cpu: load-time buffer, moved by .to(device)
         self.register_buffer("vertex_regions", regions, persistent=False)  # [V] or None
         # Files without pose correctives (zeros) skip the largest matmul of the forward pass.
         self.has_pose_correctives = bool(posedirs.abs().max() > 0)

@@ -66,7 +66,7 @@ def majority(labels: Optional[Tensor], ids: np.ndarray, count: int) -> Optional[
         return None
     votes = np.zeros((count, int(labels.max()) + 1), dtype=np.int64)
     np.add.at(votes, (ids, labels.cpu().numpy()), 1)
-    return torch.as_tensor(votes.argmax(1), dtype=torch.long)
+    return torch.as_tensor(votes.argmax(1), dtype=torch.long, device=labels.device)
 
 
 @BODY_MODELS.register("cage")
@@ -120,15 +120,15 @@ class Cage(BodyModel):
         self.joint_names = self.source.joint_names
         v = self.source.v_template.detach().double().cpu().numpy()
         ids, faces = cluster(v, self.source.faces.cpu().numpy(), cfg.num_vertices)
-        self.register_buffer("cluster_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)  # [V]
-        counts = torch.as_tensor(np.bincount(ids), dtype=torch.float32)
+        self.register_buffer("cluster_ids", torch.as_tensor(ids, dtype=torch.long), persistent=False)  # [V]; cpu: load-time buffer, moved by .to(device)
+        counts = torch.as_tensor(np.bincount(ids), dtype=torch.float32)  # cpu: load-time buffer, moved by .to(device)
         self.register_buffer("cluster_counts", counts, persistent=False)  # [Vc]
-        self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.long), persistent=False)
+        self.register_buffer("faces", torch.as_tensor(faces, dtype=torch.long), persistent=False)  # cpu: load-time buffer, moved by .to(device)
         self.register_buffer("parents", self.source.parents.clone(), persistent=False)
         self.register_buffer("v_template", self.cluster_mean(self.source.v_template[None])[0], persistent=False)
         self.register_buffer("lbs_weights", self.cluster_mean(self.source.lbs_weights[None])[0], persistent=False)
         self.register_buffer("vertex_regions", majority(self.source.vertex_regions, ids, len(counts)), persistent=False)
-        self.offsets = nn.Parameter(torch.zeros(len(counts), 3))  # learned rest-shape correction [Vc, 3]
+        self.offsets = nn.Parameter(torch.zeros(len(counts), 3))  # learned rest-shape correction [Vc, 3]; cpu: load-time parameter, moved by .to(device)
 
     def cluster_mean(self, values: Tensor) -> Tensor:
         """Mean of per-source-vertex values over each cage vertex's cluster.

@@ -98,8 +98,8 @@ class Flame(LinearBlendModel):
         for key in ("lmk_face_idx", "lmk_b_coords"):
             if key not in emb:
                 raise AvatarkitError(f"{landmark_path}: missing key '{key}'; found {sorted(emb)}")
-        self.lmk_faces = torch.as_tensor(np.asarray(emb["lmk_face_idx"]).astype(np.int64))  # [L]
-        self.set_data(lmk_bary=torch.as_tensor(np.asarray(emb["lmk_b_coords"]), dtype=torch.float64))  # [L, 3]
+        self.lmk_faces = torch.as_tensor(np.asarray(emb["lmk_face_idx"]).astype(np.int64))  # [L]; cpu: load-time buffer, moved by .to(device)
+        self.set_data(lmk_bary=torch.as_tensor(np.asarray(emb["lmk_b_coords"]), dtype=torch.float64))  # [L, 3]; cpu: load-time buffer, moved by .to(device)
 
     def parameters_spec(self) -> tuple[BodyParameter, ...]:
         return flame_parameters(self.num_betas, self.num_expression, self.num_vertices)

@@ -58,7 +58,8 @@ def tree_levels(parents: Tensor) -> list[tuple[Tensor, Tensor]]:
     for d in range(max(depth) + 1):
         ids = [j for j in range(len(depth)) if depth[j] == d]
         pos = [previous.index(parents_list[j]) for j in ids] if d else []
-        levels.append((torch.tensor(ids, dtype=torch.long), torch.tensor(pos, dtype=torch.long)))
+        levels.append((torch.tensor(ids, dtype=torch.long, device=parents.device),
+                       torch.tensor(pos, dtype=torch.long, device=parents.device)))
         previous = ids
     return levels
 

@@ -22,6 +22,7 @@ from rich.table import Table
 from avatarkit.cli import check_settings, reports_errors
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.run import find_run, load_run
+from avatarkit.devices import resolve_device
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import table as tables
 from avatarkit.eval.evaluate import eval_scale, evaluate, results_path
@@ -40,7 +41,7 @@ def main(cfg: DictConfig) -> None:
         aggregate(plain, protocol)
         return
     run_dir = find_run(cfg.run, cfg.outputs)
-    results = evaluate(load_run(run_dir), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol,
+    results = evaluate(load_run(run_dir, resolve_device(cfg.device)), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol,
                        plain["lpips"], plain["image_scale"])  # fmt: skip
     print_results(results)
     print(f"results: {results_path(run_dir, protocol.name)}")
@@ -94,7 +95,7 @@ def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
             current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
             if not (cfg["reuse"] and current):
                 print(f"evaluating {run_dir} (protocol {protocol.name})")
-                evaluate(load_run(run_dir), run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"],
+                evaluate(load_run(run_dir, resolve_device(cfg["device"])), run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"],
                          protocol, cfg["lpips"], cfg["image_scale"])  # fmt: skip
             usable.append(run_dir)
         except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others

@@ -16,6 +16,7 @@ from avatarkit.export.bake import bake
 from avatarkit.export.ply import write_ply
 from avatarkit.avatar.poses import select_pose
 from avatarkit.avatar.source import open_source, save_avatar
+from avatarkit.devices import resolve_device
 from avatarkit.export.splat import write_splat
 
 FORMATS = ("ply", "splat", "mesh", "avatar")
@@ -58,7 +59,8 @@ def main(cfg: DictConfig) -> None:
     formats = formats_of(cfg.format)
     if cfg.mesh_format not in MESH_FORMATS:
         raise AvatarkitError(f"mesh_format must be one of {list(MESH_FORMATS)}, got {cfg.mesh_format!r}")
-    source = open_source(str(cfg.run), cfg.outputs, body_model_path=cfg.body_model_path)
+    source = open_source(str(cfg.run), cfg.outputs, body_model_path=cfg.body_model_path,
+                         device=resolve_device(cfg.device))  # fmt: skip
     # Names from inside the avatar's config are names, never paths.
     name = f"{plain_name(source.cfg.get('method_name'), 'avatar')}_{plain_name(source.cfg.get('subject'), 'subject')}"
     default_dir = source.out_dir("export")

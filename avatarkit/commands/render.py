@@ -20,6 +20,7 @@ from avatarkit.export.exr import write_depth_exr
 from avatarkit.export.render import VideoWriter, render_view, straight_rgba, turntable, world_up
 from avatarkit.avatar.poses import dataset_pose, select_pose, sequence
 from avatarkit.avatar.source import AvatarSource, Pose, open_source
+from avatarkit.devices import resolve_device
 
 MODES = ("motion", "turntable", "compare")
 
@@ -49,8 +50,8 @@ def shots(source: AvatarSource, cfg: DictConfig) -> tuple[str, list[tuple[Pose |
         pose, notes = select_pose(source, cfg.split, cfg.timestep, cfg.pose_file, int(cfg.pose_index), cfg.canonical)
         frame = camera_frame(source, cfg.split if cfg.split != "all" else "train", cfg.camera)
         _, gs = source.posed(pose)
-        weights = gs.opacities.detach().double().numpy()
-        centre = (gs.means.detach().double().numpy() * weights[:, None]).sum(0) / max(weights.sum(), 1e-12)
+        weights = gs.opacities.detach().double().cpu().numpy()
+        centre = (gs.means.detach().double().cpu().numpy() * weights[:, None]).sum(0) / max(weights.sum(), 1e-12)
         if int(cfg.frames) < 1:
             raise AvatarkitError(f"frames must be ≥ 1, got {cfg.frames}")
         cams = turntable(frame, centre, world_up(source.frames("all")), int(cfg.frames))
@@ -115,7 +116,7 @@ def main(cfg: DictConfig) -> None:
         raise AvatarkitError("nothing to write: set at least one of video, png, exr to true")
     if not float(cfg.scale) > 0 or not float(cfg.fps) > 0:
         raise AvatarkitError(f"scale and fps must be > 0, got scale={cfg.scale} fps={cfg.fps}")
-    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
+    source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path, resolve_device(cfg.device))
     name, todo, notes = shots(source, cfg)
     if cfg.mode == "compare":
         source.data()  # fail before rendering when the ground truth is not there

@@ -67,7 +67,7 @@ def _same(a: Path, b: Path) -> bool:
 
 #: Top-level keys of a run config besides the sections checked against their dataclasses.
 _TOP_KEYS = {"data", "body_model", "deformer", "densifier", "rasterizer", "render", "method_name", "subject",
-             "seed", "resume", "outputs", "init_from"}  # fmt: skip
+             "seed", "device", "resume", "outputs", "init_from"}  # fmt: skip
 
 
 def check_config(cfg: dict[str, Any]) -> None:

@@ -13,8 +13,8 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.export.ply import read_ply
 from avatarkit.avatar.poses import sequence
 from avatarkit.avatar.source import open_source
+from avatarkit.devices import resolve_device
 from avatarkit.rasterizers import RASTERIZERS
-from avatarkit.rasterizers.base import default_backend
 
 
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="view")
@@ -33,11 +33,11 @@ def main(cfg: DictConfig) -> None:
         raise AvatarkitError(f"port must be 1..65535, got {settings.port}")
     if str(cfg.run).endswith(".ply"):
         gs, degree = read_ply(Path(str(cfg.run)))
-        backend = RASTERIZERS.build({"name": cfg.backend or default_backend()})
+        backend = RASTERIZERS.build({"name": cfg.backend or "auto"})
         viewer = AvatarViewer(None, [], settings, static=(gs, degree), static_rasterizer=backend)
         what = f"{cfg.run} ({len(gs.means)} Gaussians, static)"
     else:
-        source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path)
+        source = open_source(str(cfg.run), cfg.outputs, cfg.backend, cfg.body_model_path, resolve_device(cfg.device))
         poses, notes = sequence(source, cfg.split, cfg.pose_file)
         for note in notes:
             print(f"note: {note}")

@@ -9,6 +9,7 @@ defaults:
 
 run: last
 outputs: outputs
+device: auto           # auto (CUDA when PyTorch sees one, else the CPU), cpu, cuda, cuda:N
 runs: null             # glob(s) of folders holding runs ('outputs/**', 'outputs/multirun/<date>/*')
 table: null            # with runs=: folder for table.{md,csv,json,tex} and plots (null: print only)
 metrics: null          # with runs=: metrics to tabulate (null: psnr, ssim, lpips and region variants)

@@ -2,6 +2,7 @@
 # the posed body mesh, or the whole avatar as an avatarkit avatar file.
 run: last              # a run folder, last (the newest run under outputs) or an avatar file
 outputs: outputs
+device: auto           # auto (CUDA when PyTorch sees one, else the CPU), cpu, cuda, cuda:N
 format: ply            # ply | splat | mesh | avatar, or a list such as [ply,splat,mesh]
 mesh_format: obj       # obj | ply | glb
 # The pose: a timestep of a split, a frame of a pose file, or the canonical pose.

@@ -1,6 +1,7 @@
 # avatarkit render run=DIR|FILE: an MP4 video (and PNG frames, EXR depth + alpha) of an avatar.
 run: last              # a run folder, last (the newest run under outputs) or an avatar file
 outputs: outputs
+device: auto           # auto (CUDA when PyTorch sees one, else the CPU), cpu, cuda, cuda:N
 mode: motion           # motion: a sequence through one camera
                        # turntable: one pose, the camera orbiting about the vertical axis
                        # compare: every frame of a split beside its ground-truth image

@@ -13,13 +13,14 @@ defaults:
   - body_model: auto
   - deformer: triangle_binding
   - densifier: adc
-  - rasterizer: cpu
+  - rasterizer: auto
   - method: gaussianavatars
   - debug: null
 
 method_name: ${hydra:runtime.choices.method}
 subject: ${hydra:runtime.choices.data}
 seed: 0
+device: auto            # auto (CUDA when PyTorch sees one, else the CPU), cpu, cuda, cuda:N
 resume: null            # a run folder (or "last") to continue from its newest checkpoint
 init_from: null         # an avatar file (avatarkit export format=avatar) to start a new run from
 outputs: outputs

@@ -1,6 +1,7 @@
 # avatarkit view run=DIR|FILE: a web viewer (viser) that renders the avatar on this machine.
 run: last              # a run folder, last, an avatar file, or a 3DGS .ply (shown static)
 outputs: outputs
+device: auto           # auto (CUDA when PyTorch sees one, else the CPU), cpu, cuda, cuda:N
 split: all             # the sequence the frame slider plays: a split, or all timesteps
 pose_file: null        # ... or an npz of body-model arguments (smplx names, [T, D])
 camera: null           # the dataset camera the view starts from (null: the first)

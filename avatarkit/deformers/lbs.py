@@ -41,7 +41,7 @@ from avatarkit.rotations import quat_to_rotmat, rotmat_to_quat
 log = logging.getLogger(__name__)
 
 
-def canonical_body_pose(name: str, joints: int) -> Tensor | None:
+def canonical_body_pose(name: str, joints: int, device: torch.device | str | None = None) -> Tensor | None:
     """The ``body_pose`` of a named canonical pose for a J-joint SMPL-style body, or None for rest.
 
     Angles (z axis, legs apart), as the official codes set them: GART's Da-pose ±30° at the
@@ -62,7 +62,7 @@ def canonical_body_pose(name: str, joints: int) -> Tensor | None:
     if joints != 24:
         log.info("deformer.canonical_pose=%r is an SMPL pose; this body has %d joints and keeps its rest pose", name, joints)
         return None
-    pose = torch.zeros(1, 23, 3)
+    pose = torch.zeros(1, 23, 3, device=device)
     for (joint, axis), angle in presets[name].items():
         pose[0, joint - 1, axis] = angle
     return pose.reshape(1, -1)
@@ -215,7 +215,7 @@ class LBS(Deformer):
         """Poses the subject's body in the canonical pose and builds the weight source."""
         cfg = self.cfg
         with torch.no_grad():
-            pose = canonical_body_pose(cfg.canonical_pose, self.body.num_joints)
+            pose = canonical_body_pose(cfg.canonical_pose, self.body.num_joints, self.body.v_template.device)
             canon = self.body(**shape, **({} if pose is None else {"body_pose": pose}))
             rest = self.body(**shape)
         verts = canon.vertices[0].detach().float()  # [V, 3]
@@ -223,7 +223,7 @@ class LBS(Deformer):
         self.register_buffer("canon_inverse", torch.linalg.inv(canon.joint_transforms[0].detach().float()),
                              persistent=False)  # [J, 4, 4]  fmt: skip
         self.register_buffer("rest_root", rest.joints[0, 0].detach().float(), persistent=False)  # [3]
-        self.tree = cKDTree(verts.double().numpy())
+        self.tree = cKDTree(verts.double().cpu().numpy())
         W = self.body.lbs_weights.detach().float()
         J = W.shape[1]
         self.weight_source = self.source_cls(self.source_cfg, verts, W)
@@ -238,14 +238,15 @@ class LBS(Deformer):
 
     def anchors(self, gaussians: GaussianSet) -> Tensor:
         _, idx = self.tree.query(gaussians["means"].detach().double().cpu().numpy())
-        return torch.as_tensor(idx, dtype=torch.long)
+        return torch.as_tensor(idx, dtype=torch.long, device=gaussians["means"].device)
 
     # -- Gaussians -------------------------------------------------------------------------
 
     def initial(self, rest: BodyModelOutput, sh_degree: int) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         del rest  # the canonical pose, not the rest pose, is where Gaussians start
         cfg = self.cfg
-        v = self.canon_vertices.double().numpy()
+        device = self.canon_vertices.device
+        v = self.canon_vertices.double().cpu().numpy()
         f = self.body.faces.cpu().numpy()
         for _ in range(cfg.subdivisions):
             v, f = trimesh.remesh.subdivide(v, f)
@@ -273,14 +274,17 @@ class LBS(Deformer):
         g = torch.Generator().manual_seed(0)
         dtype = torch.float32
         color = cfg.init_color
-        colors = torch.rand(n, 1, 3, generator=g) if color == "random" else torch.full((n, 1, 3), float(color))
+        if color == "random":
+            colors = torch.rand(n, 1, 3, generator=g).to(device)  # cpu: drawn with the CPU generator, as on every device
+        else:
+            colors = torch.full((n, 1, 3), float(color), device=device)
         params = {
-            "means": torch.as_tensor(v, dtype=dtype),
-            "quats": rotmat_to_quat(torch.as_tensor(rot, dtype=dtype)),
-            "scales": torch.as_tensor(s, dtype=dtype).log(),
-            "opacities": inverse_sigmoid(torch.full((n, 1), cfg.init_opacity, dtype=dtype)),
+            "means": torch.as_tensor(v, dtype=dtype, device=device),
+            "quats": rotmat_to_quat(torch.as_tensor(rot, dtype=dtype, device=device)),
+            "scales": torch.as_tensor(s, dtype=dtype, device=device).log(),
+            "opacities": inverse_sigmoid(torch.full((n, 1), cfg.init_opacity, dtype=dtype, device=device)),
             "sh_dc": (colors - 0.5) / SH_C0,
-            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
+            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype, device=device),
         }
         return params, {}
 
@@ -374,7 +378,7 @@ class LBS(Deformer):
         if k < 2:  # a std needs two samples
             return {}
         _, idx = cKDTree(x).query(x, k=k, workers=torch.get_num_threads())  # each query as on one thread
-        idx = torch.as_tensor(np.asarray(idx).reshape(len(x), k))
+        idx = torch.as_tensor(np.asarray(idx).reshape(len(x), k), device=gaussians["means"].device)
         # One gather for all attributes: no higher SH at degree 0 means no term, as GART sets it to zero.
         values = {name: get() for name, (_, get) in attrs.items()}
         values = {name: v for name, v in values.items() if v.shape[1]}  # [N, C] each

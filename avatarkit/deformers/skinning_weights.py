@@ -108,7 +108,7 @@ class Bounds(nn.Module):
     def cube(cls, vertices: Tensor, half: float) -> Bounds:
         """A cube of the given half size about the body's box centre, grown to 1.1× the body if it is larger."""
         lo, hi = vertices.min(0).values, vertices.max(0).values
-        return cls((lo + hi) / 2, torch.full((3,), max(half, 1.1 * float((hi - lo).max()) / 2)))
+        return cls((lo + hi) / 2, torch.full((3,), max(half, 1.1 * float((hi - lo).max()) / 2), device=vertices.device))
 
     def normalise(self, x: Tensor) -> Tensor:
         """Points to [-1, 1] box coordinates (grid_sample's convention). [N, 3]"""
@@ -118,7 +118,7 @@ class Bounds(nn.Module):
         """Nodes of a [D, H, W] grid whose corner nodes lie on the box's corners (D along z,
         H along y, W along x; grid_sample with ``align_corners=True``). [D·H·W, 3] z-major"""
         D, H, W = shape
-        z, y, x = torch.meshgrid(*[torch.linspace(-1, 1, n) for n in (D, H, W)], indexing="ij")
+        z, y, x = torch.meshgrid(*[torch.linspace(-1, 1, n, device=self.half_size.device) for n in (D, H, W)], indexing="ij")
         return torch.stack([x, y, z], -1).reshape(-1, 3) * self.half_size + self.centre
 
 
@@ -213,12 +213,12 @@ def diffused_weight_grid(bounds: Bounds, shape: tuple[int, int, int], vertices: 
     Returns:
         Weights per node. [J, D, H, W]
     """
-    nodes = bounds.nodes(shape).double().numpy()  # [D·H·W, 3]
+    nodes = bounds.nodes(shape).double().cpu().numpy()  # [D·H·W, 3]
     dist, idx = cKDTree(vertices.detach().double().cpu().numpy()).query(nodes, k=k)  # [M, k]
     inv = 1.0 / np.clip(dist, 1e-4, 1.0).reshape(len(nodes), -1)
     idx = idx.reshape(len(nodes), -1)
     w = (weights.double().cpu().numpy()[idx] * (inv / inv.sum(1, keepdims=True))[..., None]).sum(1)  # [M, J]
-    grid = torch.as_tensor(w, dtype=torch.float32).T.reshape(-1, *shape)  # [J, D, H, W]
+    grid = torch.as_tensor(w, dtype=torch.float32, device=vertices.device).T.reshape(-1, *shape)  # [J, D, H, W]
     for _ in range(passes):
         grid = diffusion_pass(grid)
     return grid
@@ -317,8 +317,8 @@ class VoxelWeights(WeightSource):
         base = diffused_weight_grid(self.bounds, shape, vertices, weights, cfg.knn, cfg.smoothing)  # [J, D, H, W]
         self.register_buffer("base", base, persistent=False)
         J, K = weights.shape[1], cfg.latent_bones
-        self.correction = nn.Parameter(torch.zeros(J, *shape))
-        self.extra = nn.Parameter(torch.full((K, *shape), self.extra_init)) if K else None
+        self.correction = nn.Parameter(base.new_zeros(J, *shape))
+        self.extra = nn.Parameter(base.new_full((K, *shape), self.extra_init)) if K else None
 
     @property
     def extra_bones(self) -> int:
@@ -390,7 +390,8 @@ class TriplaneWeights(WeightSource):
         super().__init__(cfg, vertices, weights)
         self.bounds = Bounds.cube(vertices, 1.0)
         g = torch.Generator().manual_seed(0)
-        self.planes = nn.Parameter(torch.randn(3, cfg.channels, cfg.resolution, cfg.resolution, generator=g))
+        planes = torch.randn(3, cfg.channels, cfg.resolution, cfg.resolution, generator=g)  # cpu: the CPU generator, at load; moved by .to(device)
+        self.planes = nn.Parameter(planes)
         self.decoder = SkinningDecoder(3 * cfg.channels, weights.shape[1], self.width)
         self.prefit(vertices.detach().float(), weights.detach().float(), cfg.prefit_steps)
 

@@ -61,7 +61,8 @@ class TetCage(LBS):
         super().prepare(shape)
         if self.cfg.drive not in ("lbs", "vertices"):
             raise AvatarkitError(f"deformer.drive must be 'lbs' or 'vertices', got {self.cfg.drive!r}")
-        body = self.canon_vertices.double().numpy()
+        device = self.canon_vertices.device
+        body = self.canon_vertices.double().cpu().numpy()
         if len(body) > self.cfg.cage_vertices:
             ids, _ = cluster(body, self.body.faces.cpu().numpy(), self.cfg.cage_vertices)
             counts = np.bincount(ids)
@@ -71,10 +72,10 @@ class TetCage(LBS):
         else:
             cage = body
         _, nearest = cKDTree(body).query(cage)  # body vertex that drives each cage vertex
-        self.register_buffer("cage_source", torch.as_tensor(nearest, dtype=torch.long), persistent=False)
-        self.register_buffer("cage_rest", torch.as_tensor(cage, dtype=torch.float32), persistent=False)
+        self.register_buffer("cage_source", torch.as_tensor(nearest, dtype=torch.long, device=device), persistent=False)
+        self.register_buffer("cage_rest", torch.as_tensor(cage, dtype=torch.float32, device=device), persistent=False)
         tets = tetrahedralise(cage, self.cfg.max_edge_factor)
-        self.register_buffer("tets", torch.as_tensor(tets, dtype=torch.long), persistent=False)
+        self.register_buffer("tets", torch.as_tensor(tets, dtype=torch.long, device=device), persistent=False)
         centroids = cage[tets].mean(1)
         self.centroid_tree = cKDTree(centroids)
         self.cage_delaunay = Delaunay(cage)
@@ -94,7 +95,7 @@ class TetCage(LBS):
         outside = tet < 0
         if outside.any():
             tet[outside] = self.centroid_tree.query(pts[outside])[1]
-        return torch.as_tensor(tet, dtype=torch.long)
+        return torch.as_tensor(tet, dtype=torch.long, device=x.device)
 
     def posed_cage(self, posed) -> Tensor:
         """Cage vertices in the frame's pose. [Vc, 3]"""

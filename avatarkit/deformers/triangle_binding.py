@@ -78,19 +78,19 @@ class TriangleBinding(Deformer):
             raise AvatarkitError(f"deformer.gaussians_per_face must be ≥ 1, got {self.cfg.gaussians_per_face}")
         memory.require(memory.gaussian_state_bytes(n, sh_degree), f"{n} Gaussians ({F} faces)", "deformer.gaussians_per_face")
         g = torch.Generator().manual_seed(0)
-        dtype = rest.vertices.dtype
+        dtype, device = rest.vertices.dtype, rest.vertices.device
         start = [1 / 3, 1 / 3, 0.0] if self.cfg.parameterisation == "barycentric" else [0.0, 0.0, 0.0]  # centroid
         params = {
-            "means": torch.tensor(start, dtype=dtype).repeat(n, 1),
-            "quats": torch.tensor([1.0, 0, 0, 0], dtype=dtype).repeat(n, 1),
-            "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype),
-            "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype)),
+            "means": torch.tensor(start, dtype=dtype, device=device).repeat(n, 1),
+            "quats": torch.tensor([1.0, 0, 0, 0], dtype=dtype, device=device).repeat(n, 1),
+            "scales": torch.full((n, 3), math.log(self.cfg.init_scale), dtype=dtype, device=device),
+            "opacities": inverse_sigmoid(torch.full((n, 1), self.cfg.init_opacity, dtype=dtype, device=device)),
             # The official code stores U(0, 1)/255 as the SH DC coefficient (not as a colour):
             # colours start at 0.5 + SH_C0·U(0, 1/255), a grey within 0.0012 of 0.5.
-            "sh_dc": torch.rand(n, 1, 3, generator=g, dtype=dtype) / 255,
-            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype),
+            "sh_dc": torch.rand(n, 1, 3, generator=g, dtype=dtype).to(device) / 255,  # cpu: drawn with the CPU generator, as on every device
+            "sh_rest": torch.zeros(n, (sh_degree + 1) ** 2 - 1, 3, dtype=dtype, device=device),
         }
-        binding = torch.arange(F).repeat_interleave(self.cfg.gaussians_per_face)  # [N]
+        binding = torch.arange(F, device=self.body.faces.device).repeat_interleave(self.cfg.gaussians_per_face)  # [N]
         return params, {"binding": binding}
 
     def anchors(self, gaussians: GaussianSet) -> Tensor:

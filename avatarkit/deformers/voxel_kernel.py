@@ -208,9 +208,9 @@ class VoxelLookup(torch.autograd.Function):
         shape = np.array([D, H, W], np.int64)
         out = np.empty((N, C), packed.dtype)
         run_workers(lookup_worker, (u_np, packed, shape, out), _threads(N * C))
-        ctx.save_for_backward(torch.from_numpy(u_np), torch.from_numpy(packed))
+        ctx.save_for_backward(torch.from_numpy(u_np), torch.from_numpy(packed))  # cpu: numba kernel, CPU tensors only
         ctx.dims, ctx.dtype, ctx.u_dtype = (J, K, D, H, W), dtype, u.dtype
-        return torch.from_numpy(out)
+        return torch.from_numpy(out)  # cpu: numba kernel, CPU tensors only
 
     @staticmethod
     @once_differentiable
@@ -229,16 +229,16 @@ class VoxelLookup(torch.autograd.Function):
             gc = np.empty((J if want_corr else 0, D * H * W), packed.dtype)
             ge = np.empty((K if want_extra else 0, D * H * W), packed.dtype)
             run_workers(unpack_worker, (grad_packed, J, gc, ge), _threads(grad_packed.size))
-            grad_corr = torch.from_numpy(gc).view(J, D, H, W) if want_corr else None
-            grad_extra = torch.from_numpy(ge).view(K, D, H, W) if want_extra else None
+            grad_corr = torch.from_numpy(gc).view(J, D, H, W) if want_corr else None  # cpu: numba kernel, CPU tensors only
+            grad_extra = torch.from_numpy(ge).view(K, D, H, W) if want_extra else None  # cpu: numba kernel, CPU tensors only
         return (torch.from_numpy(grad_u).to(ctx.u_dtype) if want_u else None), None, grad_corr, grad_extra
 
 
 def _warm_up() -> None:
     """Compiles the float32 variants that training calls (float64 serves gradient checks)."""
-    base = torch.rand(3, 2, 3, 4)
-    u = (torch.rand(5, 3) * 2.4 - 1.2).requires_grad_(True)
-    corr, extra = torch.zeros(3, 2, 3, 4, requires_grad=True), torch.zeros(1, 2, 3, 4, requires_grad=True)
+    base = torch.rand(3, 2, 3, 4)  # cpu: warms up the numba kernel, CPU only
+    u = (torch.rand(5, 3) * 2.4 - 1.2).requires_grad_(True)  # cpu: warms up the numba kernel, CPU only
+    corr, extra = torch.zeros(3, 2, 3, 4, requires_grad=True), torch.zeros(1, 2, 3, 4, requires_grad=True)  # cpu: warms up the numba kernel, CPU only
     VoxelLookup.apply(u, base, corr, extra).sum().backward()
 
 

@@ -82,7 +82,7 @@ class ADC(Densifier):
             self._densify_and_prune(ctx, grow, prune)
         if s.resets_opacity(step) and self.cfg.reset_opacity > 0:
             g = ctx.gaussians
-            cap = inverse_sigmoid(torch.tensor(self.cfg.reset_opacity)).to(g["opacities"])
+            cap = inverse_sigmoid(torch.tensor(self.cfg.reset_opacity, device=g["opacities"].device)).to(g["opacities"])
             g.reset("opacities", torch.minimum(g["opacities"].detach(), cap))
 
     def _accumulate(self, ctx: StepContext) -> None:

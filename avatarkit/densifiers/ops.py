@@ -95,8 +95,8 @@ def nearest_other(points: Tensor, groups: Tensor | None = None) -> tuple[Tensor,
         (index, distance); index -1 and distance inf where a point has no other point. [N]
     """
     n = points.shape[0]
-    index = torch.full((n,), -1, dtype=torch.long)
-    dist = torch.full((n,), math.inf, dtype=points.dtype)
+    index = torch.full((n,), -1, dtype=torch.long)  # cpu: filled from the k-d tree's numpy results, moved once at the end
+    dist = torch.full((n,), math.inf, dtype=points.dtype)  # cpu: filled from the k-d tree's numpy results, moved once at the end
     if n < 2:
         return index.to(points.device), dist.to(points.device)
     p = points.detach().cpu().double().numpy()
@@ -108,8 +108,8 @@ def nearest_other(points: Tensor, groups: Tensor | None = None) -> tuple[Tensor,
     d = np.where(first_is_self, d[:, 1], d[:, 0])  # an exact duplicate may come before self
     i = np.where(first_is_self, i[:, 1], i[:, 0])
     found = np.isfinite(d)
-    index[torch.from_numpy(found)] = torch.from_numpy(i[found]).long()
-    dist[torch.from_numpy(found)] = torch.from_numpy(d[found]).to(points.dtype)
+    index[torch.from_numpy(found)] = torch.from_numpy(i[found]).long()  # cpu: the k-d tree's numpy results, into the CPU tensors above
+    dist[torch.from_numpy(found)] = torch.from_numpy(d[found]).to(points.dtype)  # cpu: the k-d tree's numpy results, into the CPU tensors above
     return index.to(points.device), dist.to(points.device)
 
 
@@ -175,7 +175,7 @@ def allot(budget: int, scores: list[float], capacity: list[int]) -> list[int]:
 
 def binomials(n_max: int) -> Tensor:
     """Pascal's triangle: C(n, k) at [n, k] for 0 ≤ k ≤ n < n_max, zero above. [n_max, n_max] float64"""
-    table = torch.zeros(n_max, n_max, dtype=torch.float64)
+    table = torch.zeros(n_max, n_max, dtype=torch.float64)  # cpu: a small table built once; relocated() moves it with .to(o)
     for n in range(n_max):
         for k in range(n + 1):
             table[n, k] = math.comb(n, k)

@@ -30,7 +30,7 @@ class LossConfig:
 @functools.lru_cache(maxsize=8)
 def _window(size: int, sigma: float, dtype: torch.dtype) -> Tensor:
     """The normalised 1-D Gaussian window, computed in float64 whatever ``dtype``. [size]"""
-    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2  # cpu: built once, moved by the caller
     taps = torch.exp(-(x**2) / (2 * sigma**2))
     return (taps / taps.sum()).to(dtype)
 
@@ -39,7 +39,7 @@ def _window(size: int, sigma: float, dtype: torch.dtype) -> Tensor:
 def _blur_matrix(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
     """1-D Gaussian filtering of length-``n`` signals with zero padding, as a banded matrix. [n, n]"""
     taps = _window(size, sigma, torch.float64)
-    i = torch.arange(n)
+    i = torch.arange(n)  # cpu: built once in float64, moved to ``device`` below
     offset = i[None, :] - i[:, None] + size // 2  # [n, n] tap index of input j for output i
     inside = (offset >= 0) & (offset < size)
     return torch.where(inside, taps[offset.clamp(0, size - 1)], 0.0).to(dtype=dtype, device=device)

@@ -253,15 +253,15 @@ class FusedL1SSIM(torch.autograd.Function):
         ctx.threads = usable_cores() if a.numel() >= MIN_PARALLEL_VALUES else 1
         l1, ssim, partials = l1_and_ssim(a.numpy(), b.numpy(), taps.numpy(), want_grad, ctx.threads)
         if partials is not None:
-            ctx.save_for_backward(a, b, taps, torch.from_numpy(partials))
-        return torch.tensor(l1, dtype=a.dtype), torch.tensor(ssim, dtype=a.dtype)
+            ctx.save_for_backward(a, b, taps, torch.from_numpy(partials))  # cpu: numba kernel, CPU tensors only
+        return torch.tensor(l1, dtype=a.dtype), torch.tensor(ssim, dtype=a.dtype)  # cpu: numba kernel, CPU tensors only
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_l1: Tensor, d_ssim: Tensor) -> tuple[Tensor, None, None, None]:  # noqa: D102
         a, b, taps, partials = (t.numpy() for t in ctx.saved_tensors)
         grad = l1_and_ssim_grad(a, b, taps, partials, float(d_l1), float(d_ssim), ctx.threads)
-        return torch.from_numpy(grad), None, None, None
+        return torch.from_numpy(grad), None, None, None  # cpu: numba kernel, CPU tensors only
 
 
 def _warm_up() -> None:

@@ -21,6 +21,7 @@ import yaml
 from tqdm import tqdm
 
 from avatarkit import atomic, memory
+from avatarkit.devices import out_of_memory_names, peak_memory_mb, resolve_device, to_device, to_host
 from avatarkit.checks import check_range
 from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
@@ -28,7 +29,8 @@ from avatarkit.data.images import write_rgba
 from avatarkit.deformers import DEFORMERS
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
-from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, resize_image, training_shape
+from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, training_shape
+from avatarkit.engine.images import TrainingImages
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
@@ -48,6 +50,7 @@ class TrainSettings:
     on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
     random_background: bool = False  # GART/HUGS: a random background colour every step (needs masks)
+    device_images_mb: float = 2048.0  # off the CPU: training images kept on the device up to this size
 
     def __post_init__(self) -> None:
         """Refuses settings of the wrong type or range before any data or model is built."""
@@ -61,6 +64,7 @@ class TrainSettings:
         if self.on_nonfinite not in ("stop", "rollback"):
             raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got {self.on_nonfinite!r}")
         check_range("train.rollback_lr_factor", self.rollback_lr_factor, 0, 1, open_low=True, open_high=True)
+        check_range("train.device_images_mb", self.device_images_mb, 0)
 
 
 class NonFiniteError(AvatarkitError):
@@ -106,18 +110,22 @@ class Trainer:
 
     Args:
         cfg: the run config: ``data``, ``body_model``, ``deformer``, ``densifier``,
-            ``rasterizer``, ``train``, ``schedule``, ``lr``, ``loss``, ``render``, ``seed``.
+            ``rasterizer``, ``train``, ``schedule``, ``lr``, ``loss``, ``render``, ``seed`` and
+            ``device`` (``auto``, ``cpu``, ``cuda``, ``cuda:N``; see :mod:`avatarkit.devices`).
         run_dir: where checkpoints, the metrics log and previews go.
     """
 
     def __init__(self, cfg: dict[str, Any], run_dir: Path):
         self.cfg, self.run_dir = cfg, run_dir
+        self.device = resolve_device(cfg.get("device", "auto"))
         self.settings = TrainSettings(**cfg["train"])
         self.lrs = LearningRates(**cfg["lr"])
         self.loss_cfg = LossConfig(**cfg["loss"])
         paper_schedule = PaperSchedule(**cfg["schedule"])
         self.schedule = paper_schedule.scaled(self.settings.iterations)
         torch.manual_seed(cfg["seed"])
+        # The frame sampler and the random backgrounds draw on the CPU on every device, so a
+        # run samples the same frames wherever it trains, and its state is device-free.
         self.rng = torch.Generator().manual_seed(cfg["seed"])
 
         self.data, body, deformer = build_components(cfg)
@@ -134,7 +142,7 @@ class Trainer:
         memory.require(cache_mb * 2**20, f"an image cache of {cache_mb:g} MB", "data.cache_mb")
         self.densifier = DENSIFIERS.build(cfg["densifier"])
         rasterizer, raster = RASTERIZERS.build(cfg["rasterizer"]), raster_settings(cfg["render"])
-        self.background = torch.tensor(self.data.background, dtype=torch.float32)
+        self.background = torch.tensor(self.data.background, dtype=torch.float32, device=self.device)
 
         shape = training_shape(self.data, body)
         deformer.prepare(shape)
@@ -142,11 +150,16 @@ class Trainer:
         params, attrs = deformer.initial(rest, self.settings.sh_degree)
         n = next(iter(params.values())).shape[0]
         memory.require(memory.rasterizer_bytes(n, W, H), f"rendering {n} Gaussians at {W}×{H}", "train.image_scale")
-        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree, rasterizer, raster)
+        # Built on the CPU (the same start on every device), then moved with everything it holds.
+        self.avatar = Avatar(body, deformer, GaussianSet(params, attrs), self.settings.sh_degree, rasterizer,
+                             raster).to(self.device)  # fmt: skip
+        self.images = TrainingImages(self.data, self.frames, self.settings.image_scale, self.device,
+                                     self.settings.device_images_mb)  # fmt: skip
         self.densifier.check(self.avatar.gaussians)
         self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
-        self.body_params = {t: body_args(self.data.body_params(t), torch.float32) for t in self.data.timesteps("train")}
+        self.body_params = {t: to_device(body_args(self.data.body_params(t), torch.float32), self.device)
+                            for t in self.data.timesteps("train")}  # fmt: skip
         # A body model without trainable parts (all but the cage) poses each timestep's mesh once.
         self.body_out: dict[int, Any] = {}
         if not any(p.requires_grad for p in body.parameters()):
@@ -247,18 +260,14 @@ class Trainer:
 
     def _step(self) -> dict[str, float]:
         timer = self.stage_timer
-        frame = self.frames[int(torch.randint(len(self.frames), (1,), generator=self.rng))]
-        rgb, mask = self.data.load(frame)
-        gt = torch.from_numpy(np.array(rgb))  # the cached array is read-only
-        fg = None if mask is None else torch.from_numpy(np.array(mask))[..., None]  # [H, W, 1]
-        if self.settings.image_scale != 1.0:
-            gt = resize_image(gt, self.settings.image_scale)
-            fg = None if fg is None else resize_image(fg, self.settings.image_scale)
+        index = int(torch.randint(len(self.frames), (1,), generator=self.rng))  # cpu: the sampler's generator
+        frame = self.frames[index]
+        gt, fg = self.images.get(index)  # [H, W, 3], [H, W, 1] or None
         background = self.background
         if self.settings.random_background:
             if fg is None:
                 raise AvatarkitError(f"{frame.image_path}: train.random_background needs a mask or an RGBA image")
-            background = torch.rand(3, generator=self.rng)
+            background = torch.rand(3, generator=self.rng).to(self.device)  # drawn on the CPU, as on every device
             gt = gt + (background - self.background) * (1 - fg)  # recomposite onto the new colour
         self._update_lr()
         sh_degree = self.schedule.sh_degree(self.step, self.settings.sh_degree)
@@ -329,7 +338,8 @@ class Trainer:
         start = time.perf_counter() - self.elapsed
         last: dict[str, float] = {}
         window: list[dict[str, float]] = []
-        with _stop_requests() as stop, tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar:
+        with (out_of_memory_names("training", "densifier.max_gaussians, train.image_scale or train.device_images_mb"),
+              _stop_requests() as stop, tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar):  # fmt: skip
             while self.step < total:
                 if stop:
                     self.elapsed = time.perf_counter() - start
@@ -354,6 +364,9 @@ class Trainer:
                     last = {k: float(np.mean([w[k] for w in window])) for k in stats}
                     last |= {"step": self.step, "n": len(self.avatar.gaussians),
                              "elapsed_s": time.perf_counter() - start, "peak_memory_mb": _peak_rss_mb()}  # fmt: skip
+                    device_peak = peak_memory_mb(self.device)
+                    if device_peak is not None:
+                        last["peak_device_memory_mb"] = device_peak
                     window.clear()
                     log.write(json.dumps(last) + "\n")
                     log.flush()
@@ -372,16 +385,18 @@ class Trainer:
         with torch.no_grad():
             _, gs = self._posed(frame.timestep)
             out = self.avatar.render(gs, frame, self.background, self.settings.image_scale)
-        gt = torch.from_numpy(np.array(self.data.load(frame)[0]))
-        if self.settings.image_scale != 1.0:
-            gt = resize_image(gt, self.settings.image_scale)
+        gt = self.images.get(0)[0]
         path = self.run_dir / "previews" / f"step-{self.step:07d}.png"
-        side = torch.cat([gt, out.rgb.clamp(0, 1)], dim=1)  # [H, 2W, 3]
+        side = torch.cat([gt, out.rgb.clamp(0, 1)], dim=1).cpu()  # [H, 2W, 3]
         write_rgba(path, torch.cat([side, torch.ones_like(side[..., :1])], -1).numpy())
         return path
 
     def state(self) -> dict[str, Any]:
-        return {
+        """Everything a resume needs, as CPU tensors: a checkpoint opens on any device."""
+        rng = {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()}
+        if self.device.type == "cuda":  # the device's own stream (densifiers draw there)
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return to_host({
             "format": "avatarkit-checkpoint-1",
             "step": self.step,
             "config_hash": config_hash(self.cfg),
@@ -392,23 +407,27 @@ class Trainer:
             "deformer": self.avatar.deformer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "densifier": self.densifier.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()},
+            "rng": rng,
             "sh_degree": self.settings.sh_degree,
             "elapsed_s": self.elapsed,
             "lr_scale": self.lr_scale,
-        }
+        })
 
     def load_state(self, state: dict[str, Any]) -> None:
-        """Continues from a checkpoint of this run: the same steps follow as if uninterrupted."""
+        """Continues from a checkpoint of this run: the same steps follow as if uninterrupted
+        (on another device than the one that wrote it, the same schedule with that device's rounding
+        and random stream)."""
         if state.get("config_hash") != config_hash(self.cfg):
             raise AvatarkitError(f"{self.run_dir}: the checkpoint was written with another config; cannot resume")
-        self.avatar.gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
+        self.avatar.gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"]).to(self.device)
         self.avatar.deformer.load_state_dict(state["deformer"])
         self.optimizer = self._make_optimizer()
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.densifier.load_state_dict(state["densifier"])
+        self.optimizer.load_state_dict(state["optimizer"])  # moves the moments to their parameters' device
+        self.densifier.load_state_dict(to_device(state["densifier"], self.device))
         torch.set_rng_state(state["rng"]["torch"])
         self.rng.set_state(state["rng"]["sampler"])
+        if self.device.type == "cuda" and "cuda" in state["rng"]:
+            torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
         self.step, self.elapsed, self.lr_scale = state["step"], state["elapsed_s"], state["lr_scale"]
 
     def start_from(self, gaussians: dict[str, dict[str, torch.Tensor]], deformer_state: dict[str, Any]) -> None:
@@ -418,7 +437,7 @@ class Trainer:
             gaussians: ``params`` and ``attrs`` of a :class:`GaussianSet`, by name.
             deformer_state: the deformer's ``state_dict``.
         """
-        self.avatar.gaussians = GaussianSet(gaussians["params"], gaussians["attrs"])
+        self.avatar.gaussians = GaussianSet(gaussians["params"], gaussians["attrs"]).to(self.device)
         self.densifier.check(self.avatar.gaussians)
         self.avatar.deformer.load_state_dict(deformer_state)
         self.optimizer = self._make_optimizer()

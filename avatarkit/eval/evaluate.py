@@ -19,6 +19,7 @@ from avatarkit.data.images import read_rgb, write_mask, write_rgba
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.avatar import body_args, resize_image, scaled_camera
 from avatarkit.avatar.run import LoadedRun
+from avatarkit.devices import peak_memory_mb, to_device
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
 from avatarkit.eval.lpips import LPIPS, load_lpips
@@ -113,7 +114,8 @@ def measure(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None, protocol:
 def lpips_value(model: LPIPS, pred: np.ndarray, gt: np.ndarray, rescale: bool) -> float | None:
     if min(pred.shape[:2]) < model.min_side:
         return None
-    x, y = (torch.as_tensor(a, dtype=torch.float32).permute(2, 0, 1)[None] for a in (pred, gt))  # [1, 3, H, W]
+    # cpu: metrics are computed from the host's float64 images, whatever device rendered them
+    x, y = (torch.as_tensor(a, dtype=torch.float32).permute(2, 0, 1)[None] for a in (pred, gt))  # [1, 3, H, W] cpu: metrics
     if rescale:
         x, y = x * 2 - 1, y * 2 - 1
     with torch.no_grad():
@@ -129,7 +131,8 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
     (and its mask) area-resized as training resizes it.
     """
     background = protocol_background(run, protocol)
-    bg_t = torch.tensor(background, dtype=torch.float32)
+    device = run.avatar.device
+    bg_t = torch.tensor(background, dtype=torch.float32, device=device)
     label = split + (TTO_SUFFIX if tto else "")
     per_image: list[dict[str, Any]] = []
     seconds = 0.0
@@ -137,12 +140,12 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
         name = f"{frame.timestep:05d}_{frame.camera:02d}"
         gt, mask = ground_truth(run, frame, background)
         if image_scale != 1.0:
-            gt = resize_image(torch.from_numpy(gt), image_scale).numpy()
-            mask = None if mask is None else resize_image(torch.from_numpy(mask)[..., None], image_scale)[..., 0].numpy()
-        params = body_args(run.data.body_params(frame.timestep), torch.float32)
+            gt = resize_image(torch.from_numpy(gt), image_scale).numpy()  # cpu: the host's ground truth
+            mask = None if mask is None else resize_image(torch.from_numpy(mask)[..., None], image_scale)[..., 0].numpy()  # cpu: the host's mask
+        params = to_device(body_args(run.data.body_params(frame.timestep), torch.float32), device)
         entry: dict[str, Any] = {"image": name, "timestep": frame.timestep, "camera": frame.camera}
         if tto:
-            params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32), bg_t, protocol.tto,
+            params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32, device=device), bg_t, protocol.tto,
                                         image_scale)  # fmt: skip
             entry["tto_loss"] = [curve[0], curve[-1]] if curve else []
         with torch.no_grad():
@@ -152,10 +155,10 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
             seconds += time.perf_counter() - t0
         if memory is not None:
             memory.sample()
-        pred = out.rgb.clamp(0, 1).double().numpy()
+        pred = out.rgb.clamp(0, 1).double().cpu().numpy()
         if protocol.fill_outside_box:
             K = scaled_camera(frame, image_scale)[0].astype(np.float64)
-            box = metrics.box_mask(body_out.vertices[0].double().numpy(), K, frame.w2c, pred.shape[1],
+            box = metrics.box_mask(body_out.vertices[0].double().cpu().numpy(), K, frame.w2c, pred.shape[1],
                                    pred.shape[0], protocol.box_margin)  # fmt: skip
             pred[~box] = background
         if protocol.quantize:
@@ -215,7 +218,7 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
         if lpips is None:
             print(lpips_record["skipped"])
     pred_dir = predictions_dir(run_dir, protocol.name) if write_images else None
-    memory = _MemoryPeak()
+    memory = _MemoryPeak(run.avatar.device)
     _warm_up(run, splits)
     results_splits: dict[str, Any] = {}
     for split in splits:
@@ -244,7 +247,7 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
             **_train_stats(run_dir),
             "render_fps": sum(s["frames"] for s in timed) / sum(s["render_s"] for s in timed) if timed else None,
             "eval_peak_memory_mb": memory.peak_mb(),
-            "device": str(next(run.avatar.gaussians.parameters()).device),
+            "device": str(run.avatar.device),
         },
         "created": datetime.datetime.now().isoformat(timespec="seconds"),
         "versions": _versions(),
@@ -284,8 +287,8 @@ def _warm_up(run: LoadedRun, splits: list[str]) -> None:
     frames = next((run.data.frames(s) for s in splits if run.data.frames(s)), [])
     if frames:
         with torch.no_grad():
-            params = body_args(run.data.body_params(frames[0].timestep), torch.float32)
-            bg = torch.tensor(run.data.background, dtype=torch.float32)
+            params = to_device(body_args(run.data.body_params(frames[0].timestep), torch.float32), run.avatar.device)
+            bg = torch.tensor(run.data.background, dtype=torch.float32, device=run.avatar.device)
             run.avatar.render(run.avatar.pose(params), frames[0], bg)
 
 
@@ -306,7 +309,8 @@ def _train_stats(run_dir: Path) -> dict[str, float | None]:
         if isinstance(entry, dict):
             last = entry
             break
-    return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": last.get("peak_memory_mb")}
+    return {"train_time_s": last.get("elapsed_s"), "train_peak_memory_mb": last.get("peak_memory_mb"),
+            "train_peak_device_memory_mb": last.get("peak_device_memory_mb")}  # fmt: skip
 
 
 class _MemoryPeak:
@@ -314,10 +318,10 @@ class _MemoryPeak:
     resident set sampled after each frame (the process-wide maximum would carry over from
     earlier runs evaluated by the same command)."""
 
-    def __init__(self) -> None:
-        self.cuda = torch.cuda.is_available()
-        if self.cuda:
-            torch.cuda.reset_peak_memory_stats()
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
         self.rss = self.sample()
 
     @staticmethod
@@ -333,9 +337,7 @@ class _MemoryPeak:
         return self.rss
 
     def peak_mb(self) -> float:
-        if self.cuda and torch.cuda.max_memory_allocated() > 0:
-            return torch.cuda.max_memory_allocated() / 2**20
-        return self.sample()
+        return peak_memory_mb(self.device) or self.sample()
 
 
 def _versions() -> dict[str, str]:

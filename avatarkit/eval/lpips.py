@@ -83,9 +83,9 @@ class LPIPS(nn.Module):
             else:
                 mods.append(nn.MaxPool2d(layer[1], layer[2]))
         self.features = nn.Sequential(*mods)
-        self.heads = nn.ParameterList([nn.Parameter(torch.zeros(c)) for c in spec.channels])
-        self.register_buffer("shift", torch.tensor(_SHIFT).view(1, 3, 1, 1))
-        self.register_buffer("scale", torch.tensor(_SCALE).view(1, 3, 1, 1))
+        self.heads = nn.ParameterList([nn.Parameter(torch.zeros(c)) for c in spec.channels])  # cpu: load-time parameter, moved by .to(device)
+        self.register_buffer("shift", torch.tensor(_SHIFT).view(1, 3, 1, 1))  # cpu: load-time buffer, moved by .to(device)
+        self.register_buffer("scale", torch.tensor(_SCALE).view(1, 3, 1, 1))  # cpu: load-time buffer, moved by .to(device)
         self.requires_grad_(False)
         self.eval()
 

@@ -43,7 +43,7 @@ def quantize(img: np.ndarray) -> np.ndarray:
 
 
 def _as64(img) -> Tensor:
-    return torch.as_tensor(np.asarray(img), dtype=torch.float64)
+    return torch.as_tensor(np.asarray(img), dtype=torch.float64)  # cpu: metrics of numpy images, in float64 on the CPU
 
 
 def psnr(pred: np.ndarray, gt: np.ndarray, variant: str = "image") -> float:
@@ -74,18 +74,18 @@ def _filter_matrix(n: int, kind: str, mode: str) -> Tensor:
     signal; "zero" keeps all n, treating samples outside as zeros.
     """
     if kind == "gaussian":
-        x = torch.arange(-5, 6, dtype=torch.float64)
+        x = torch.arange(-5, 6, dtype=torch.float64)  # cpu: metrics of numpy images, in float64 on the CPU
         taps = torch.exp(-0.5 * (x / 1.5) ** 2)
         taps = taps / taps.sum()
     else:
-        taps = torch.full((7,), 1.0 / 7.0, dtype=torch.float64)
+        taps = torch.full((7,), 1.0 / 7.0, dtype=torch.float64)  # cpu: metrics of numpy images, in float64 on the CPU
     size, half = len(taps), len(taps) // 2
     if n < size:
         raise AvatarkitError(f"SSIM needs images at least {size} pixels wide and high, got a side of {n}")
-    centres = torch.arange(half, n - half) if mode == "valid" else torch.arange(n)  # [n_out]
-    offset = torch.arange(n)[None, :] - centres[:, None] + half  # [n_out, n] tap index
+    centres = torch.arange(half, n - half) if mode == "valid" else torch.arange(n)  # [n_out]; cpu: metrics of numpy images, in float64 on the CPU
+    offset = torch.arange(n)[None, :] - centres[:, None] + half  # [n_out, n] tap index; cpu: metrics of numpy images, in float64 on the CPU
     inside = (offset >= 0) & (offset < size)
-    return torch.where(inside, taps[offset.clamp(0, size - 1)], torch.zeros((), dtype=torch.float64))
+    return torch.where(inside, taps[offset.clamp(0, size - 1)], torch.zeros((), dtype=torch.float64))  # cpu: metrics of numpy images, in float64 on the CPU
 
 
 def ssim(pred: np.ndarray, gt: np.ndarray, variant: str = "skimage") -> float:

@@ -84,9 +84,9 @@ def bake(gs: Gaussians, sh_degree: int) -> Baked:
     return Baked(baked, sh_degree, notes)
 
 
-def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float64) -> Tensor:
+def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float64, device: torch.device | None = None) -> Tensor:
     """``n`` nearly uniform unit directions. [n, 3]"""
-    i = torch.arange(n, dtype=dtype) + 0.5
+    i = torch.arange(n, dtype=dtype, device=device) + 0.5
     z = 1 - 2 * i / n
     phi = math.pi * (3 - math.sqrt(5)) * i
     r = (1 - z * z).clamp_min(0).sqrt()
@@ -109,9 +109,9 @@ def world_sh(sh: Tensor, frames: Tensor, degree: int) -> tuple[Tensor, float, fl
         World coefficients [N, K, 3], the largest fitting residual of the colour, and the
         largest deviation of a frame from orthonormality.
     """
-    eye = torch.eye(3, dtype=frames.dtype)
+    eye = torch.eye(3, dtype=frames.dtype, device=frames.device)
     deviation = float((frames.transpose(-1, -2) @ frames - eye).abs().amax()) if len(frames) else 0.0
-    dirs = fibonacci_sphere(FIT_DIRECTIONS, sh.dtype)  # [S, 3]
+    dirs = fibonacci_sphere(FIT_DIRECTIONS, sh.dtype, sh.device)  # [S, 3]
     basis = sh_basis(degree, dirs)  # [S, K]
     solve = torch.linalg.pinv(basis)  # [K, S]
     out, residual = torch.empty_like(sh), 0.0

@@ -47,14 +47,14 @@ def write_ply(path: Path, gs: Gaussians, sh_degree: int) -> int:
     opac = gs.opacities.double().clamp(1e-6, 1 - 1e-6)
     cols = [
         gs.means.double(),
-        torch.zeros(n, 3, dtype=torch.float64),
+        torch.zeros(n, 3, dtype=torch.float64, device=sh.device),
         sh[:, 0],
         sh[:, 1:].transpose(1, 2).reshape(n, -1),  # [N, 3·(k-1)] channel-major
         inverse_sigmoid(opac)[:, None],
         gs.scales.double().clamp_min(1e-12).log(),
         gs.quats.double(),
     ]
-    values = torch.cat(cols, dim=1).numpy().astype(np.float32)  # [N, P]
+    values = torch.cat(cols, dim=1).cpu().numpy().astype(np.float32)  # [N, P]
     if not np.isfinite(values).all():
         bad = int((~np.isfinite(values).all(1)).sum())
         raise AvatarkitError(f"{path}: {bad} of {n} Gaussians have NaN/Inf attributes; nothing written")
@@ -123,11 +123,11 @@ def read_ply(path: Path) -> tuple[QuatScaleGaussians, int]:
         raise AvatarkitError(f"{path}: not a 3DGS PLY, missing properties {missing[:6]}")
 
     def cols(*keys: str) -> torch.Tensor:
-        return torch.from_numpy(np.stack([np.asarray(vertex[k], np.float32) for k in keys], -1))
+        return torch.from_numpy(np.stack([np.asarray(vertex[k], np.float32) for k in keys], -1))  # cpu: read from a file; the caller moves what it uses
 
     n, k = len(vertex.data), (degree + 1) ** 2
     dc = cols("f_dc_0", "f_dc_1", "f_dc_2")[:, None]  # [N, 1, 3]
-    rest_sh = torch.zeros(n, 0, 3)  # [N, k-1, 3]
+    rest_sh = torch.zeros(n, 0, 3)  # [N, k-1, 3]; cpu: read from a file; the caller moves what it uses
     if rest:
         rest_sh = cols(*[f"f_rest_{i}" for i in range(rest)]).reshape(n, 3, k - 1).transpose(1, 2)
     gs = QuatScaleGaussians(

@@ -40,7 +40,7 @@ class View:
 
 def render_view(source: AvatarSource, gs: Gaussians, frame: Frame, scale: float = 1.0) -> View:
     """Renders ``gs`` through ``frame``'s camera with colour, alpha and expected depth."""
-    background = torch.tensor(source.background, dtype=torch.float32)
+    background = torch.tensor(source.background, dtype=torch.float32, device=source.avatar.device)
     with torch.no_grad():
         out = source.avatar.render(gs, frame, background, scale, render_mode="RGB+ED")
     K, w2c, _, _ = scaled_camera(frame, scale)

@@ -34,11 +34,11 @@ def encode_splat(gs: Gaussians, sh_degree: int) -> np.ndarray:
         Records, sorted. [N] of :data:`RECORD`
     """
     baked = bake(gs, sh_degree).gaussians
-    means = baked.means.double().numpy()  # [N, 3]
-    scales = baked.scales.double().numpy()  # [N, 3]
-    opac = baked.opacities.double().numpy()  # [N]
-    rgb = 0.5 + SH_C0 * baked.sh[:, 0].double().numpy()  # [N, 3]
-    q = baked.quats.double().numpy()
+    means = baked.means.double().cpu().numpy()  # [N, 3]
+    scales = baked.scales.double().cpu().numpy()  # [N, 3]
+    opac = baked.opacities.double().cpu().numpy()  # [N]
+    rgb = 0.5 + SH_C0 * baked.sh[:, 0].double().cpu().numpy()  # [N, 3]
+    q = baked.quats.double().cpu().numpy()
     q = q / np.linalg.norm(q, axis=1, keepdims=True).clip(1e-12)  # [N, 4]
     for name, value in (("position", means), ("scale", scales), ("opacity", opac), ("colour", rgb), ("rotation", q)):
         if not np.isfinite(value).all():

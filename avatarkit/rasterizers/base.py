@@ -8,7 +8,6 @@ differentiable projection of ``projection.py`` with its own pixel stage
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass, fields
 from typing import Any, Optional
 
@@ -304,13 +303,6 @@ def build_meta(proj: Projection, bins: TileBins, width: int, height: int, tile_s
     )  # fmt: skip
 
 
-def default_backend() -> str:
-    """"gsplat" where CUDA and gsplat are both available, else the numba "cpu" backend."""
-    if torch.cuda.is_available() and importlib.util.find_spec("gsplat") is not None:
-        return "gsplat"
-    return "cpu"
-
-
 _instances: dict[str, Rasterizer] = {}
 
 
@@ -356,14 +348,14 @@ def rasterize(
         rasterize_mode: "classic", or "antialiased" for Mip-Splatting opacity compensation.
         covars: precomputed world-space covariances, used instead of quats and scales. [N, 3, 3]
         tile_size: tile side in pixels.
-        backend: a registered rasterizer name; None for :func:`default_backend`.
+        backend: a registered rasterizer name; None for ``auto`` (the fastest for the inputs' device).
 
     Returns:
         Colours [C, H, W, D], alphas [C, H, W, 1] and a gsplat-style ``meta`` dict whose
         ``means2d`` [C, N, 2] is a non-leaf tensor (call ``retain_grad()`` to read its
         gradient for densification).
     """
-    name = default_backend() if backend is None else backend
+    name = "auto" if backend is None else backend
     if name not in _instances:
         _instances[name] = RASTERIZERS.build({"name": name})
     settings = RasterSettings(near_plane, far_plane, eps2d, render_mode, rasterize_mode, tile_size)

@@ -148,7 +148,7 @@ def color_layout(colors: Tensor, sh_degree: Optional[int], C: int, N: int) -> Te
 def depth_backgrounds(render_mode: str, backgrounds: Optional[Tensor], D: int, C: int, dtype) -> Tensor:
     """Backgrounds for the blended features: black by default, depth channel 0, as gsplat."""
     if backgrounds is None:
-        return torch.zeros(C, D, dtype=dtype)
+        return torch.zeros(C, D, dtype=dtype)  # cpu: a numba kernel input (as_array), not moved to the device
     if render_mode == "RGB":
         return backgrounds
     zeros = backgrounds.new_zeros(C, 1)
@@ -257,10 +257,10 @@ def bin_projected(setup: Setup, C: int, N: int) -> tuple[Plan, TileBins]:
     rects = setup.rects
     counts = (rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])  # [C*N]
     bins = TileBins(
-        tiles_per_gauss=torch.from_numpy(counts).reshape(C, N),
-        isect_ids=torch.from_numpy(isect_ids),
-        flatten_ids=torch.from_numpy(flat_ids),
-        isect_offsets=torch.from_numpy(offsets[:-1].astype(np.int32)).reshape(C, th, tw),
+        tiles_per_gauss=torch.from_numpy(counts).reshape(C, N),  # cpu: numba kernel output; forward() moves it to the Gaussians' device
+        isect_ids=torch.from_numpy(isect_ids),  # cpu: numba kernel output; forward() moves it to the Gaussians' device
+        flatten_ids=torch.from_numpy(flat_ids),  # cpu: numba kernel output; forward() moves it to the Gaussians' device
+        isect_offsets=torch.from_numpy(offsets[:-1].astype(np.int32)).reshape(C, th, tw),  # cpu: numba kernel output; forward() moves it to the Gaussians' device
     )
     radii = setup.radii.reshape(C * N, 2)
     plan = Plan(setup.width, setup.height, setup.tile_size, tw, th, offsets, flat_ids, radii, setup.threads, setup.pack)
@@ -274,7 +274,7 @@ def bin_tiles(proj: Projection, width: int, height: int, tile_size: int, threads
     rects = tile_ranges(proj.means2d.detach(), proj.radii, tile_size, tw, th).reshape(C * N, 4).to(torch.int32)
     bits = proj.depths.detach().float().reshape(-1).view(torch.int32).long()  # [C*N]
     listed = (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
-    keys = torch.where(listed, bits, 0x7FFFFFFF) << 32 | torch.arange(C * N)
+    keys = torch.where(listed, bits, 0x7FFFFFFF) << 32 | torch.arange(C * N, device=bits.device)
     setup = Setup(width, height, 0.0, 0.0, 0.0, False, False, -1, tile_size, threads,
                   np.float64 if proj.means2d.dtype == torch.float64 else np.float32,
                   rects=rects.numpy(), keys=keys.numpy(), radii=proj.radii.cpu().numpy())  # fmt: skip
@@ -347,7 +347,7 @@ class PixelStage(torch.autograd.Function):
         ctx.plan, ctx.pack, ctx.bg, ctx.last, ctx.deepest, ctx.T = plan, pack, bg, out_last, deepest, out_T
         ctx.shapes = [(t.shape, t.device, t.dtype) for t in (means2d, conics, colors, opacities, backgrounds)]
         device = means2d.device
-        T = torch.from_numpy(out_T)
+        T = torch.from_numpy(out_T)  # cpu: numba kernel output, moved with the result below
         return torch.from_numpy(out_color).to(device), (1 - T[..., None]).to(device)
 
     @staticmethod
@@ -379,16 +379,16 @@ def _warm_up() -> None:
 
     gen = torch.Generator().manual_seed(0)
     n = 64
-    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 3.0])
-    quats = torch.randn(n, 4, generator=gen)
-    scales = torch.rand(n, 3, generator=gen) * 0.1 + 0.02
-    opacities = torch.rand(n, generator=gen)
-    viewmats, Ks = torch.eye(4)[None], torch.tensor([[[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]])
+    means = torch.randn(n, 3, generator=gen) * 0.3 + torch.tensor([0.0, 0.0, 3.0])  # cpu: warms up the numba kernels, CPU only
+    quats = torch.randn(n, 4, generator=gen)  # cpu: warms up the numba kernels, CPU only
+    scales = torch.rand(n, 3, generator=gen) * 0.1 + 0.02  # cpu: warms up the numba kernels, CPU only
+    opacities = torch.rand(n, generator=gen)  # cpu: warms up the numba kernels, CPU only
+    viewmats, Ks = torch.eye(4)[None], torch.tensor([[[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]])  # cpu: warms up the numba kernels, CPU only
     covars = torch.diag_embed(scales**2)
-    sh = torch.randn(n, 16, 3, generator=gen)
+    sh = torch.randn(n, 16, 3, generator=gen)  # cpu: warms up the numba kernels, CPU only
     cases = [
         dict(quats=quats, scales=scales, colors=sh, sh_degree=3, render_mode="RGB"),  # the 3DGS layout
-        dict(quats=None, scales=None, covars=covars, colors=torch.rand(n, 3, generator=gen)),  # Σ = TΣTᵀ
+        dict(quats=None, scales=None, covars=covars, colors=torch.rand(n, 3, generator=gen)),  # Σ = TΣTᵀ; cpu: warms up the numba kernels, CPU only
         dict(quats=quats, scales=scales, colors=sh[:, :1].clone(), sh_degree=0, render_mode="RGB+ED"),  # render command
     ]
     # float32 only: what the commands run; the float64 variants serve gradient checks.
@@ -396,7 +396,7 @@ def _warm_up() -> None:
         for case in cases:
             inputs = {k: v.requires_grad_() if torch.is_tensor(v) else v for k, v in case.items()}
             render, alpha, _ = rasterize(means.requires_grad_(), opacities=opacities, viewmats=viewmats, Ks=Ks,
-                                         width=32, height=32, backgrounds=torch.ones(1, 3), rasterize_mode=mode,
+                                         width=32, height=32, backgrounds=torch.ones(1, 3), rasterize_mode=mode,  # cpu: warms up the numba kernels, CPU only
                                          backend="cpu", **inputs)  # fmt: skip
             (render.sum() + alpha.sum()).backward()
 

@@ -57,7 +57,8 @@ def tile_pixels(tile_width: int, tile_height: int, tile_size: int, like: Tensor)
     r = torch.arange(tile_size, dtype=like.dtype, device=like.device) + 0.5
     py, px = torch.meshgrid(r, r, indexing="ij")  # [ts, ts]
     local = torch.stack([px, py], -1).reshape(1, -1, 2)  # [1, P, 2]
-    ty, tx = torch.meshgrid(torch.arange(tile_height), torch.arange(tile_width), indexing="ij")
+    ty, tx = torch.meshgrid(torch.arange(tile_height, device=like.device), torch.arange(tile_width, device=like.device),
+                            indexing="ij")
     origin = torch.stack([tx, ty], -1).reshape(-1, 1, 2).to(like) * tile_size  # [TH*TW, 1, 2]
     return origin + local
 

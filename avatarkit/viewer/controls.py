@@ -76,22 +76,23 @@ def apply_controls(
         New arguments; a touched pose argument becomes rotation matrices [1, n, 3, 3].
     """
     out = dict(args)
+    device = next((v.device for v in args.values() if torch.is_tensor(v)), None)  # the frame's
     for arg in sorted({c.arg for c in controls}):
         mine = [c for c in controls if c.arg == arg and any(rotations.get(c.label, (0.0, 0.0, 0.0)))]
         if not mine:
             continue
         count = mine[0].count
         base = args.get(arg)
-        aa = torch.zeros(1, count, 3) if base is None else base.reshape(1, count, 3).float()
+        aa = torch.zeros(1, count, 3, device=device) if base is None else base.reshape(1, count, 3).float()
         R = axis_angle_to_rotmat(aa)  # [1, n, 3, 3]
         for c in mine:
-            delta = torch.deg2rad(torch.tensor(rotations[c.label], dtype=torch.float32))
+            delta = torch.deg2rad(torch.tensor(rotations[c.label], dtype=torch.float32, device=R.device))
             R[:, c.index] = R[:, c.index] @ axis_angle_to_rotmat(delta)
         out[arg] = R
     if any(expression):
         base = args.get("expression")
-        offsets = torch.tensor(expression, dtype=torch.float32)[None]  # [1, E']
-        coeffs = torch.zeros(1, max(n_expression, offsets.shape[1])) if base is None else base.clone().float()
+        offsets = torch.tensor(expression, dtype=torch.float32, device=device)[None]  # [1, E']
+        coeffs = torch.zeros(1, max(n_expression, offsets.shape[1]), device=device) if base is None else base.clone().float()
         coeffs[:, : offsets.shape[1]] += offsets
         out["expression"] = coeffs
     return out

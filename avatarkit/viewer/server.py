@@ -174,8 +174,8 @@ class AvatarViewer:
             gs = self._gs
         if gs is None:
             return np.zeros(3)
-        w = gs.opacities.detach().double().numpy()
-        return (gs.means.detach().double().numpy() * w[:, None]).sum(0) / max(w.sum(), 1e-12)
+        w = gs.opacities.detach().double().cpu().numpy()
+        return (gs.means.detach().double().cpu().numpy() * w[:, None]).sum(0) / max(w.sum(), 1e-12)
 
     def _connect(self, client: viser.ClientHandle) -> None:
         centre = self._centre()
@@ -243,15 +243,16 @@ class AvatarViewer:
         """The avatar (or the static file) through ``frame``'s camera, 8-bit RGB. [H, W, 3]"""
         with torch.no_grad():
             if self.source is not None:
-                background = torch.tensor(self.source.background, dtype=torch.float32)
+                background = torch.tensor(self.source.background, dtype=torch.float32, device=gs.means.device)
                 rgb = self.source.avatar.render(gs, frame, background).rgb
             else:  # a static file: world-space SH, on white
                 assert self.static is not None and self.static_rasterizer is not None
                 K, w2c, W, H = scaled_camera(frame, 1.0)
                 inputs = RasterInputs(
                     means=gs.means, **gs.raster_shape(), opacities=gs.opacities, colors=gs.sh,
-                    viewmats=torch.as_tensor(w2c)[None], Ks=torch.as_tensor(K)[None], width=W, height=H,
-                    sh_degree=self.static[1], backgrounds=torch.ones(1, 3),
+                    viewmats=torch.as_tensor(w2c, device=gs.means.device)[None], Ks=torch.as_tensor(K, device=gs.means.device)[None],
+                    width=W, height=H,
+                    sh_degree=self.static[1], backgrounds=torch.ones(1, 3, device=gs.means.device),
                 )  # fmt: skip
                 out = self.static_rasterizer(inputs, STATIC_SETTINGS)
                 rgb = out.colors[0]

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from avatarkit.errors import AvatarkitError
-from avatarkit.rasterizers import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderMeta, RenderOutput, default_backend, rasterize
+from avatarkit.rasterizers import RASTERIZERS, RasterInputs, Rasterizer, RasterSettings, RenderMeta, RenderOutput, backend_for, rasterize
 from avatarkit.rasterizers.gsplat_backend import load_gsplat
 
 from .scenes import random_scene
@@ -23,8 +23,27 @@ def gsplat_available() -> bool:
 
 
 def test_builtin_backends_are_registered():
-    assert {"torch", "cpu", "gsplat"} <= set(RASTERIZERS.names())
-    assert default_backend() == ("gsplat" if gsplat_available() else "cpu")
+    assert {"torch", "cpu", "gsplat", "auto"} <= set(RASTERIZERS.names())
+
+
+def test_auto_picks_the_backend_of_the_device(monkeypatch):
+    import importlib.util
+
+    assert backend_for(torch.device("cpu")) == "cpu"
+    assert backend_for(torch.device("meta")) == "torch"  # any other device: pure PyTorch
+    found = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gsplat" else found(name, *a))
+    assert backend_for(torch.device("cuda", 0)) == "torch"  # CUDA without gsplat
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object() if name == "gsplat" else found(name, *a))
+    assert backend_for(torch.device("cuda", 0)) == "gsplat"
+
+
+def test_auto_renders_cpu_tensors_as_the_cpu_backend():
+    scene = random_scene(seed=0)
+    inputs = RasterInputs(**scene, backgrounds=torch.ones(2, 3))
+    auto = RASTERIZERS.build({"name": "auto"})(inputs, RasterSettings())
+    cpu = RASTERIZERS.build({"name": "cpu"})(inputs, RasterSettings())
+    assert torch.equal(auto.colors, cpu.colors) and torch.equal(auto.alphas, cpu.alphas)
 
 
 @pytest.mark.parametrize("name", RASTERIZERS.names())

@@ -166,7 +166,7 @@ def shape_samples(model: Any, rng: np.random.Generator, gender: float | None) ->
     verts, heads = [], []
     with torch.no_grad():
         for chunk in np.array_split(np.arange(SHAPE_SAMPLES), SHAPE_SAMPLES // 64):
-            out = model(phenotype_kwargs=torch.as_tensor(pheno[chunk]), local_changes_kwargs=torch.as_tensor(local[chunk]))
+            out = model(phenotype_kwargs=torch.as_tensor(pheno[chunk]), local_changes_kwargs=torch.as_tensor(local[chunk]))  # cpu: file building runs Anny's model on the CPU
             verts.append(out["rest_vertices"].cpu().numpy() @ FRAME.T)
             heads.append(out["rest_bone_heads"].cpu().numpy() @ FRAME.T)
     return np.concatenate(verts), np.concatenate(heads)
@@ -376,7 +376,7 @@ def _gendered_rest(model: Any, gender: float) -> tuple[np.ndarray, np.ndarray]:
     import torch
 
     with torch.no_grad():
-        out = model(phenotype_kwargs={"gender": torch.tensor([gender], dtype=torch.float64)})
+        out = model(phenotype_kwargs={"gender": torch.tensor([gender], dtype=torch.float64)})  # cpu: file building runs Anny's model on the CPU
     return out["rest_vertices"][0].cpu().numpy() @ FRAME.T, out["rest_bone_heads"][0].cpu().numpy() @ FRAME.T
 
 

@@ -82,8 +82,8 @@ def pose_sequence(model: BodyModel, kind: str, n_frames: int, seed: int) -> Pose
         params = motion.body_sequence(n_frames, model.num_betas, seed, rest_joints)
     params = {k: v.astype(np.float32) for k, v in params.items()}
     with torch.no_grad():
-        out = model(**{k: torch.from_numpy(v) for k, v in params.items()})
-        rest = model(betas=torch.from_numpy(params["betas"][:1]))
+        out = model(**{k: torch.from_numpy(v) for k, v in params.items()})  # cpu: synthetic data generation runs the body model on the CPU
+        rest = model(betas=torch.from_numpy(params["betas"][:1]))  # cpu: synthetic data generation runs the body model on the CPU
     return Posed(
         params=params,
         vertices=out.vertices.double().numpy(),
