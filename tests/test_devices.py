@@ -191,3 +191,12 @@ def test_train_on_cuda_without_a_cuda_device_says_so_in_one_line(tmp_path):
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and "no CUDA device is visible" in lines[0], done.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_gsplat_on_the_cpu_is_refused_before_the_data_is_read(tmp_path, monkeypatch):
+    import builders
+    from avatarkit.engine.trainer import Trainer
+
+    cfg = builders.compose_run([*builders.FAST, "device=cpu", "rasterizer=gsplat"])
+    with pytest.raises(AvatarkitError, match="rasterizer=gsplat renders CUDA tensors.*device=cpu"):
+        Trainer(cfg, tmp_path)

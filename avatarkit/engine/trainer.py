@@ -118,6 +118,9 @@ class Trainer:
     def __init__(self, cfg: dict[str, Any], run_dir: Path):
         self.cfg, self.run_dir = cfg, run_dir
         self.device = resolve_device(cfg.get("device", "auto"))
+        if cfg["rasterizer"]["name"] == "gsplat" and self.device.type != "cuda":  # before any data is read
+            raise AvatarkitError(f"rasterizer=gsplat renders CUDA tensors and this run is on device={self.device}; "
+                                 "use device=cuda, or rasterizer=auto (the fastest for the device)")  # fmt: skip
         self.settings = TrainSettings(**cfg["train"])
         self.lrs = LearningRates(**cfg["lr"])
         self.loss_cfg = LossConfig(**cfg["loss"])
