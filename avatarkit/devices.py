@@ -197,6 +197,8 @@ def out_of_memory_names(what: str, settings: str) -> Iterator[None]:
     """
     try:
         yield
-    except torch.OutOfMemoryError as exc:
+    except torch.cuda.OutOfMemoryError as exc:  # torch.OutOfMemoryError since torch 2.5, the same class
+        # PyTorch's message runs on with allocator advice: keep what failed and what was free.
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else "out of memory"
-        raise AvatarkitError(f"{what} ran out of device memory ({first.split('. ')[0]}); lower {settings}") from None
+        detail = ". ".join(first.split(". ")[:3]).rstrip(".")
+        raise AvatarkitError(f"{what} ran out of device memory ({detail}); lower {settings}") from None

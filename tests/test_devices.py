@@ -200,3 +200,21 @@ def test_gsplat_on_the_cpu_is_refused_before_the_data_is_read(tmp_path, monkeypa
     cfg = builders.compose_run([*builders.FAST, "device=cpu", "rasterizer=gsplat"])
     with pytest.raises(AvatarkitError, match="rasterizer=gsplat renders CUDA tensors.*device=cpu"):
         Trainer(cfg, tmp_path)
+
+
+def test_running_out_of_device_memory_in_training_names_the_settings_to_lower(tmp_path, monkeypatch):
+    import builders
+    from avatarkit.engine.trainer import Trainer
+
+    trainer = Trainer(builders.compose_run([*builders.FAST, "train.iterations=2"]), tmp_path)
+
+    def out_of_memory():
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity "
+                                          "of 79.1 GiB of which 1.2 GiB is free.\nSee the documentation")  # fmt: skip
+
+    monkeypatch.setattr(trainer, "train_step", out_of_memory)
+    with pytest.raises(AvatarkitError) as caught:
+        trainer.fit()
+    message = str(caught.value)
+    assert "\n" not in message and "Tried to allocate 2.00 GiB" in message
+    assert "densifier.max_gaussians" in message and "train.image_scale" in message and "train.device_images_mb" in message
