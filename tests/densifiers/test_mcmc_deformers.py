@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from avatarkit.densifiers import DENSIFIERS
-from avatarkit.densifiers.ops import binomials, covariances, relocated
+from avatarkit.densifiers.ops import covariances
 from avatarkit.engine.trainer import Trainer
 from builders import compose_run, fast
 
@@ -27,6 +27,20 @@ STEPS, GROWN = 6, 7
 #: Relocate and grow at steps 2 and 4, whatever the method's paper schedule.
 SCHEDULE = [f"train.iterations={STEPS}", f"schedule.paper_iterations={STEPS}", "schedule.densify_from=1",
             f"schedule.densify_until={STEPS}", "schedule.densify_every=2", "++schedule.floors.densify_every=1"]  # fmt: skip
+
+
+def eq9_scale_factor(o, n, min_opacity=0.005, n_max=51):
+    """3DGS-MCMC's Eq. 9 (Kheradmand et al. 2024), written out: a Gaussian of opacity o split
+    into N copies gives each o' = 1 − (1 − o)^(1/N) and scales s' = λ·s with
+    λ = o / Σ_{i=1..N} Σ_{k=0..i−1} C(i−1, k)·(−1)^k·o'^(k+1)/√(k+1).
+    With gsplat's (and avatarkit's) guards: N within [1, n_max], o' within
+    [min_opacity, 1 − float32 ε] before the scale."""
+    n = min(max(n, 1), n_max)
+    new_o = 1.0 - (1.0 - o) ** (1.0 / n)
+    new_o = min(max(new_o, min_opacity), 1.0 - 2.0**-23)
+    denom = sum(math.comb(i - 1, k) * (-1) ** k * new_o ** (k + 1) / math.sqrt(k + 1)
+                for i in range(1, n + 1) for k in range(i))  # fmt: skip
+    return o / denom
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -72,6 +86,6 @@ def test_mcmc_trains_with_every_deformer_within_the_cap(case, tmp_path, monkeypa
     drawn = sources.unique()
     copies = torch.bincount(sources, minlength=len(g))[drawn] + 1
     o = torch.sigmoid(stored["opacities"][drawn]).flatten()
-    _, factor = relocated(o, torch.ones(len(drawn), 3), copies, binomials(51), 0.005)
-    expected = factor[:, :1, None] ** 2 * cov_before[drawn]
+    factor = torch.tensor([eq9_scale_factor(float(o_m), int(n_m)) for o_m, n_m in zip(o, copies)])
+    expected = factor[:, None, None].to(cov_before) ** 2 * cov_before[drawn]
     assert torch.allclose(cov_after[drawn], expected, rtol=1e-4, atol=1e-4 * float(expected.abs().max()))
