@@ -110,3 +110,23 @@ def test_an_avatar_file_from_the_device_opens_on_the_cpu_and_back(cpu_run, tmp_p
         moved = open_source(str(path), device=device)
         assert on_device(moved.avatar.gaussians["means"])
         assert math.isfinite(float(moved.posed(dataset_pose(moved, "test", None))[1].means.sum()))
+
+
+def test_the_viewer_poses_and_renders_on_the_device(cpu_run):
+    from avatarkit.avatar.poses import sequence
+    from avatarkit.viewer.server import AvatarViewer, ViewerSettings
+
+    def shown(source) -> np.ndarray:
+        poses, _ = sequence(source, "all", None)
+        viewer = AvatarViewer(source, poses, ViewerSettings(port=0))
+        try:
+            viewer.frame.value = 1  # poses the avatar on this thread
+            assert on_device(viewer._gs.means) == (source.avatar.device.type == "meta")
+            return viewer.render(viewer._gs, source.frames("all")[0]).astype(np.float64) / 255
+        finally:
+            viewer.stop()
+
+    cpu = shown(open_source(str(cpu_run)))
+    with host_backed_device() as device:
+        dev = shown(open_source(str(cpu_run), device=device))
+    assert np.abs(dev - cpu).max() <= 2 / 255  # the torch backend against the cpu one, 8-bit
