@@ -41,8 +41,9 @@ def main(cfg: DictConfig) -> None:
         aggregate(plain, protocol)
         return
     run_dir = find_run(cfg.run, cfg.outputs)
-    results = evaluate(load_run(run_dir, resolve_device(cfg.device)), run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol,
-                       plain["lpips"], plain["image_scale"])  # fmt: skip
+    run = load_run(run_dir, resolve_device(cfg.device))
+    results = evaluate(run, run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol, plain["lpips"],
+                       plain["image_scale"])  # fmt: skip
     print_results(results)
     print(f"results: {results_path(run_dir, protocol.name)}")
 
@@ -95,8 +96,9 @@ def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
             current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
             if not (cfg["reuse"] and current):
                 print(f"evaluating {run_dir} (protocol {protocol.name})")
-                evaluate(load_run(run_dir, resolve_device(cfg["device"])), run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"],
-                         protocol, cfg["lpips"], cfg["image_scale"])  # fmt: skip
+                run = load_run(run_dir, resolve_device(cfg["device"]))
+                evaluate(run, run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"], protocol,
+                         cfg["lpips"], cfg["image_scale"])  # fmt: skip
             usable.append(run_dir)
         except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
             print(f"skipped {run_dir}: {exc}")
