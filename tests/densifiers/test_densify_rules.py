@@ -2,13 +2,14 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from avatarkit.body_models.regions import REGIONS
 from avatarkit.densifiers.ops import allot, gaussian_kl, nearest_distance, nearest_other, within_budget
 from avatarkit.errors import AvatarkitError
-from densify_fixtures import EVEN, body, build, context, gaussian_set, iso
+from densify_fixtures import EVEN, HEIGHT, WIDTH, body, build, context, gaussian_set, iso
 
 # ---------------------------------------------------------------- shared ops
 
@@ -318,3 +319,14 @@ def test_region_error_refuses_unknown_regions_and_bad_weights():
         build("region_error", region_weights={"cheeks": 2.0})
     with pytest.raises(AvatarkitError, match="numbers >= 0"):
         build("region_error", region_weights={"eyes": -1.0})
+
+
+def test_adc_clones_a_gaussian_whose_gradient_equals_the_threshold():
+    """3DGS's rule is inclusive (``>=``); gsplat's ``>`` would leave this Gaussian alone."""
+    grad = 1e-5
+    # the statistic ADC keeps: the pixel gradient in NDC units, (W/2, H/2) per axis, in float32
+    stat = float((torch.full((2,), grad) * torch.tensor([WIDTH / 2, HEIGHT / 2])).norm())
+    for threshold, grown in ((stat, 2), (float(np.nextafter(np.float32(stat), np.float32(1))), 1)):
+        gs, _ = gaussian_set(spaced(1), iso(SMALL))
+        build("adc", grad_threshold=threshold).step_post_backward(context(gs, grad=grad))
+        assert len(gs) == grown, threshold

@@ -111,6 +111,13 @@ def test_scaled_keys_scale_and_unscaled_ones_do_not():
     assert run.lr_start == {"net": 150} and run.lr_end == {"net": 2000, "means": 30000}
 
 
+def test_scaled_steps_round_to_the_nearest_step():
+    # 500 · 1000 / 30000 = 16.7 → 17 and 2002 · 0.1 = 200.2 → 200: nearest, not floored or ceiled
+    paper = PaperSchedule(paper_iterations=30000, densify_from=500, opacity_reset_at=[2002], sh_up_at=[2000])
+    assert paper.scaled(1000).densify.densify_from == 17
+    assert PaperSchedule(paper_iterations=3000, opacity_reset_at=[2002]).scaled(300).densify.opacity_reset_at == (200,)
+
+
 def test_sh_degree_rises_at_listed_steps_or_periodically():
     gart, _ = run_schedule("gart", 3000)
     assert [gart.sh_degree(s, 1) for s in (0, 1999, 2000, 2999)] == [0, 0, 1, 1]

@@ -68,6 +68,14 @@ def test_dense_scene_terminates_early(backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_opaque_gaussians_are_clamped_at_alpha_0_99(backend):
+    """Opacity 1 at a Gaussian's centre: 3DGS composites at most alpha 0.99 a layer."""
+    scene = random_scene(n=40, width=24, height=20, n_cams=1, seed=6, scale=(0.2, 0.6))
+    scene["opacities"] = torch.ones_like(scene["opacities"])
+    check_against_dense(backend, scene)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_empty_scene_is_background(backend):
     scene = empty_scene()
     bg = torch.tensor([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
