@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from avatarkit.body_models.regions import REGIONS
+from avatarkit.densifiers import Schedule
 from avatarkit.densifiers.ops import allot, gaussian_kl, nearest_distance, nearest_other, within_budget
 from avatarkit.errors import AvatarkitError
 from densify_fixtures import EVEN, HEIGHT, WIDTH, body, build, context, gaussian_set, iso
@@ -330,3 +331,17 @@ def test_adc_clones_a_gaussian_whose_gradient_equals_the_threshold():
         gs, _ = gaussian_set(spaced(1), iso(SMALL))
         build("adc", grad_threshold=threshold).step_post_backward(context(gs, grad=grad))
         assert len(gs) == grown, threshold
+
+
+def test_adc_prunes_world_size_only_after_prune_big_after():
+    """A Gaussian over ``max_world_size`` survives a densification at exactly ``prune_big_after``
+    and is pruned at the next one."""
+    at = 4
+    schedule = Schedule(densify_from=1, densify_until=100, densify_every=2, opacity_reset_every=0, prune_big_after=at)
+    scales = torch.stack([iso(SMALL), iso(0.5)])  # 0.5 > max_world_size 0.1 × extent 1
+    kept = []
+    for step in (at, at + 2):
+        gs, _ = gaussian_set(spaced(2), scales)
+        build("adc", grad_threshold=1.0).step_post_backward(context(gs, step=step, grad=0.0, schedule=schedule))
+        kept.append(len(gs))
+    assert kept == [2, 1]

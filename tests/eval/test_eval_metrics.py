@@ -117,3 +117,15 @@ def test_box_mask_covers_the_projected_box_and_nothing_far_from_it():
     assert cols.min() >= np.floor(cuv[:, 0].min()) - 1 and cols.max() <= np.ceil(cuv[:, 0].max()) + 1
     assert rows.min() >= np.floor(cuv[:, 1].min()) - 1 and rows.max() <= np.ceil(cuv[:, 1].max()) + 1
     assert 0.05 < m.mean() < 0.5  # about 15 × 40 pixels of 64 × 80
+
+
+def test_box_mask_covers_exactly_the_pixels_its_projected_corners_fall_on():
+    # A flat box facing the camera: x in [-0.25, 0.25], y in [-0.15, 0.15] at z = 1, f = 10,
+    # principal point (8, 8): corners at pixel edges 5.5..10.5 and 6.5..9.5, i.e. on the
+    # centres of columns 5..10 and rows 6..9.
+    vertices = np.array([[x, y, 1.0] for x in (-0.25, 0.25) for y in (-0.15, 0.15)])
+    K = np.array([[10.0, 0, 8], [0, 10.0, 8], [0, 0, 1]])
+    mask = metrics.box_mask(vertices, K, np.eye(4), 16, 16, margin=0.0)
+    expected = np.zeros((16, 16), bool)
+    expected[6:10, 5:11] = True
+    np.testing.assert_array_equal(mask, expected)
