@@ -67,3 +67,18 @@ def test_gradients_reach_every_parameter_and_the_vertices():
     for name, p in gs.params.items():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
     assert torch.isfinite(verts.grad).all() and verts.grad.abs().sum() > 0
+
+
+def test_a_barycentric_gaussian_rises_along_its_face_normal():
+    """Barycentric binding: (a, b, h) sits at v0 + a(v1 − v0) + b(v2 − v0) + k·h·n, n the face's
+    unit normal (face 0 of the tiny mesh lies in z = 0 and faces +z, k = 1)."""
+    verts, faces = tiny_mesh()
+    body = torch.nn.Module()
+    body.register_buffer("faces", faces)
+    deformer = TriangleBinding(TriangleBinding.Config(parameterisation="barycentric"), body)
+    params, attrs = deformer.initial(SimpleNamespace(vertices=verts[None]), sh_degree=1)
+    gs = GaussianSet(params, attrs)
+    with torch.no_grad():
+        gs["means"].copy_(torch.tensor([1 / 3, 1 / 3, 1.0], dtype=torch.float64).expand(3, 3))
+    out = deformer(gs, SimpleNamespace(vertices=verts[None]))
+    assert torch.allclose(out.means[0], torch.tensor([1 / 3, 1 / 3, 1.0], dtype=torch.float64), atol=1e-12)

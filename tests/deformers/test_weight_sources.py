@@ -66,3 +66,21 @@ def test_a_config_with_the_flat_keys_of_an_earlier_version_is_migrated(body):
 def test_flat_keys_beside_a_weights_mapping_are_refused(body):
     with pytest.raises(AvatarkitError, match=r"\['voxel_resolution'\] moved under deformer.weights"):
         DEFORMERS.build({"name": "lbs", "weights": {"name": "voxel"}, "voxel_resolution": 16}, body=body)
+
+
+def test_gauhuman_weights_are_the_nearest_vertex_weights_corrected_in_log_space():
+    """GauHuman's correction: softmax(log(w_nearest + 1e-9) + offset(encoding(x))); on weights
+    that are zero on most joints the 1e-9 decides how little the offset can give them."""
+    g = torch.Generator().manual_seed(0)
+    vertices = torch.rand(50, 3, generator=g)
+    weights = torch.nn.functional.one_hot(torch.randint(6, (50,), generator=g), 6).float()  # [V, J] one-hot
+    source = sw.NearestWeights(sw.NearestWeights.Config(offsets=True), vertices, weights)
+    with torch.no_grad():  # an offset of order one (the default init's is tiny, a deep random one saturates)
+        torch.nn.init.normal_(source.offsets.out.weight, std=0.02, generator=g)
+        torch.nn.init.normal_(source.offsets.out.bias, std=1.0, generator=g)
+    x = torch.rand(20, 3, generator=g)
+    nearest = torch.cdist(x, vertices).argmin(1)  # brute force, independent of the k-d tree
+    with torch.no_grad():
+        delta = source.offsets(sw.positional_encoding(x, sw.NearestWeights.freqs))
+        expected = torch.softmax(torch.log(weights[nearest] + 1e-9) + delta, -1)
+        torch.testing.assert_close(source(x), expected, rtol=0, atol=1e-6)
