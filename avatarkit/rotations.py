@@ -96,3 +96,18 @@ def axis_angle_to_rotmat(v: Tensor) -> Tensor:
     K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*v.shape[:-1], 3, 3)
     eye = torch.eye(3, dtype=v.dtype, device=v.device).expand_as(K)
     return eye + a * K + b * (K @ K)
+
+
+def rotmat_to_6d(R: Tensor) -> Tensor:
+    """The continuous 6-d representation of Zhou et al. (as PyTorch3D and HUGS store it):
+    the first two rows of each matrix. [..., 3, 3] -> [..., 6]"""
+    return R[..., :2, :].reshape(*R.shape[:-2], 6)
+
+
+def rot6d_to_rotmat(d6: Tensor) -> Tensor:
+    """Rotation matrices from the 6-d representation by Gram-Schmidt, the rows b1, b2 and
+    b1 × b2 (PyTorch3D's ``rotation_6d_to_matrix``). [..., 6] -> [..., 3, 3]"""
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = torch.nn.functional.normalize(a1, dim=-1)
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    return torch.stack([b1, b2, torch.cross(b1, b2, dim=-1)], -2)

@@ -10,7 +10,8 @@ import torch
 from torch import Tensor, nn
 
 from avatarkit.body_models import BODY_MODELS, BodyModel, BodyModelOutput, resolve_body_config
-from avatarkit.data.base import DATASETS, DatasetFormat, Frame
+from avatarkit.data.base import DatasetFormat, Frame
+from avatarkit.data.perturbation import build_dataset
 from avatarkit.deformers import DEFORMERS, Deformer
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet
@@ -136,7 +137,7 @@ def resize_image(img: Tensor, scale: float) -> Tensor:
 
 def build_components(cfg: dict[str, Any]) -> tuple[DatasetFormat, BodyModel, Deformer]:
     """Dataset, body model and deformer of a run config (plain dicts)."""
-    data = DATASETS.build(cfg["data"])
+    data = build_dataset(cfg["data"])
     data.validate()
     body = BODY_MODELS.build(resolve_body_config(cfg["body_model"], data))
     deformer = DEFORMERS.build(cfg["deformer"], body=body)

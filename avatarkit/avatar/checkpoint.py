@@ -53,7 +53,8 @@ def load(path: Path) -> dict[str, Any]:
         if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 4:
             raise AvatarkitError(f"{path}: 'sh_degree' must be an integer 0..4, found {sh_degree!r}")
         check_gaussians(state["gaussians"], sh_degree, str(path), _max_gaussians(path))
-        check_tensors({"gaussians": state["gaussians"], "deformer": state.get("deformer", {})}, str(path))
+        check_tensors({"gaussians": state["gaussians"], "deformer": state.get("deformer", {}),
+                       "refinement": state.get("refinement", {})}, str(path))  # fmt: skip
     state["loaded_from"] = {"file": str(path), "sha256": hashlib.sha256(data).hexdigest()}
     return state
 

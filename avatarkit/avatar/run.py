@@ -3,15 +3,17 @@ config and newest checkpoint it holds."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.avatar import Avatar, build_components, raster_settings, training_shape
-from avatarkit.data.base import DatasetFormat
+from avatarkit.avatar.refinement import LearnedCapture, learned_capture
+from avatarkit.data.base import DatasetFormat, Frame
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
@@ -24,6 +26,15 @@ class LoadedRun:
     avatar: Avatar
     step: int
     checkpoint: dict[str, str] | None = None  # the file loaded and its SHA-256
+    learned: LearnedCapture = field(default_factory=LearnedCapture)  # refined poses and cameras
+
+    def body_params(self, timestep: int) -> dict[str, np.ndarray]:
+        """The timestep's body parameters: the refined ones where training learned them."""
+        return self.learned.params(timestep, self.data.body_params(timestep))
+
+    def frames(self, split: str) -> list[Frame]:
+        """The split's frames, through the corrected calibration of each refined camera."""
+        return [self.learned.frame(f) for f in self.data.frames(split)]
 
 
 def find_run(run: str, outputs: str = "outputs") -> Path:
@@ -53,4 +64,5 @@ def load_run(run_dir: Path, device: torch.device | None = None) -> LoadedRun:
                     raster_settings(cfg["render"]))  # fmt: skip
     if device is not None:
         avatar.to(device)
-    return LoadedRun(cfg, data, avatar, state["step"], state["loaded_from"])
+    learned = learned_capture(state.get("refinement", {}), state["loaded_from"]["file"])
+    return LoadedRun(cfg, data, avatar, state["step"], state["loaded_from"], learned)

@@ -16,7 +16,8 @@ import torch
 import yaml
 from torch import Tensor
 
-from avatarkit.data.base import DATASETS, SPLITS, DatasetFormat, Frame
+from avatarkit.data.base import SPLITS, DatasetFormat, Frame
+from avatarkit.data.perturbation import build_dataset
 from avatarkit.deformers import DEFORMERS
 from avatarkit.avatar import avatar_file
 from avatarkit.avatar.avatar import Avatar, body_args, raster_settings, subject_shape
@@ -84,7 +85,7 @@ class AvatarSource:
         """The dataset (for ground-truth images); built from the stored config for avatar files."""
         if self._data is None:
             try:
-                self._data = DATASETS.build(self.cfg["data"])
+                self._data = build_dataset(self.cfg["data"])
                 self._data.validate()
             except Exception as exc:
                 raise AvatarkitError(
@@ -123,9 +124,9 @@ def open_source(
         run_dir = find_run(run, outputs)
         loaded = load_run(run_dir)
         data = loaded.data
-        params = {t: data.body_params(t) for t in sorted({f.timestep for s in SPLITS for f in data.frames(s)})}
+        params = {t: loaded.body_params(t) for t in sorted({f.timestep for s in SPLITS for f in data.frames(s)})}
         source = AvatarSource(loaded.cfg, loaded.avatar, loaded.step, tuple(data.background),
-                              {s: data.frames(s) for s in SPLITS}, params, run_dir, data)  # fmt: skip
+                              {s: loaded.frames(s) for s in SPLITS}, params, run_dir, data)  # fmt: skip
     if rasterizer:
         source.avatar.rasterizer = RASTERIZERS.build({"name": rasterizer})
     if device is not None:

@@ -18,6 +18,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 
 from avatarkit import registry
+from avatarkit.data.perturbation import NOISE_KEYS
 
 #: Registry kind -> the config group its entries are nodes of.
 GROUPS = {
@@ -105,7 +106,10 @@ def register() -> None:
         reg = registry.ALL[kind]
         for name in reg.names():
             cls = reg.get(name)
-            store.store(group=group, name=name, node=node(cls.Config, name, parent_entry(reg, cls)))
+            entry = node(cls.Config, name, parent_entry(reg, cls))
+            if kind == "dataset":  # every format can be perturbed (avatarkit/data/perturbation.py)
+                entry |= {key: defaults(noise) for key, noise in NOISE_KEYS.items()}
+            store.store(group=group, name=name, node=entry)
     for section, cls in settings_classes().items():
         store.store(group="settings", name=section, package=section, node=defaults(cls))
     # The protocol presets (conf/protocol/) compose this node `@_here_` and hold what differs.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import os
@@ -29,6 +30,8 @@ from avatarkit.data.images import write_rgba
 from avatarkit.deformers import DEFORMERS
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
+from avatarkit.avatar.refinement import (CameraRefineSettings, CameraRefinement, PoseRefineSettings,
+                                         PoseRefinement, refinement_state, settings_of)
 from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, training_shape
 from avatarkit.engine.images import TrainingImages
 from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
@@ -51,6 +54,9 @@ class TrainSettings:
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
     random_background: bool = False  # GART/HUGS: a random background colour every step (needs masks)
     device_images_mb: float = 2048.0  # off the CPU: training images kept on the device up to this size
+    # per-timestep body parameters and per-camera calibration learned with the avatar (avatar/refinement.py)
+    refine_poses: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(PoseRefineSettings()))
+    refine_cameras: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(CameraRefineSettings()))
 
     def __post_init__(self) -> None:
         """Refuses settings of the wrong type or range before any data or model is built."""
@@ -65,6 +71,8 @@ class TrainSettings:
             raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got {self.on_nonfinite!r}")
         check_range("train.rollback_lr_factor", self.rollback_lr_factor, 0, 1, open_low=True, open_high=True)
         check_range("train.device_images_mb", self.device_images_mb, 0)
+        settings_of(PoseRefineSettings, "train.refine_poses", self.refine_poses)
+        settings_of(CameraRefineSettings, "train.refine_cameras", self.refine_cameras)
 
 
 class NonFiniteError(AvatarkitError):
@@ -163,9 +171,11 @@ class Trainer:
         self.optimizer = self._make_optimizer()
         self.body_params = {t: to_device(body_args(self.data.body_params(t), torch.float32), self.device)
                             for t in self.data.timesteps("train")}  # fmt: skip
-        # A body model without trainable parts (all but the cage) poses each timestep's mesh once.
+        self._make_refinement(paper_schedule.paper_iterations)
+        # A body model without trainable parts (all but the cage) poses each timestep's mesh
+        # once, unless its parameters are learned.
         self.body_out: dict[int, Any] = {}
-        if not any(p.requires_grad for p in body.parameters()):
+        if self.poses is None and not any(p.requires_grad for p in body.parameters()):
             with torch.no_grad():
                 self.body_out = {t: body(**p) for t, p in self.body_params.items()}
         self.step = 0
@@ -175,12 +185,48 @@ class Trainer:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic.write_text(run_dir / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
 
+    def _make_refinement(self, paper_iterations: int) -> None:
+        """The learned body parameters and camera corrections, and their own Adam.
+
+        Their steps start at ``from_step``, scaled to the run's length like the schedule;
+        one Adam apart from the avatar's, so no moments gather before the start (GART steps
+        a pose optimiser of its own from its start step on)."""
+        poses = settings_of(PoseRefineSettings, "train.refine_poses", self.settings.refine_poses)
+        cameras = settings_of(CameraRefineSettings, "train.refine_cameras", self.settings.refine_cameras)
+        scale = self.schedule.iterations / paper_iterations
+        self.poses = (PoseRefinement(self.body_params, list(poses.lr), poses.joint, poses.rotation).to(self.device)
+                      if poses.enabled else None)  # fmt: skip
+        self.cameras = CameraRefinement([f.camera for f in self.frames]).to(self.device) if cameras.enabled else None
+        groups = [*(self.poses.groups(poses.lr) if self.poses else []), *(self.cameras.groups(cameras.lr) if self.cameras else [])]
+        for group in groups:
+            group["from_step"] = round((poses if group["name"].startswith("poses.") else cameras).from_step * scale)
+        self.capture_optimizer = torch.optim.Adam(groups, eps=poses.eps) if groups else None
+
+    def _capture_step(self) -> None:
+        """Updates the learned capture parameters whose start has come (this step counted)."""
+        opt = self.capture_optimizer
+        if opt is None:
+            return
+        for group in opt.param_groups:
+            if self.step + 1 <= group["from_step"]:
+                for p in group["params"]:
+                    p.grad = None  # not started: Adam skips it and gathers no moments
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
     def _posed(self, timestep: int):
         """The body model's output and the world-space Gaussians of a training timestep."""
         body_out = self.body_out.get(timestep)
         if body_out is None:
-            body_out = self.avatar.body(**self.body_params[timestep])
+            params = self.body_params[timestep]
+            body_out = self.avatar.body(**(self.poses.params(timestep, params) if self.poses else params))
         return body_out, self.avatar.deform(body_out)
+
+    def _render(self, gs, frame: Frame, background: torch.Tensor, sh_degree: int | None = None):
+        """Renders a training frame, through its camera's learned correction where there is one."""
+        if self.cameras is not None:
+            gs = self.cameras.correct(gs, frame)
+        return self.avatar.render(gs, frame, background, self.settings.image_scale, sh_degree)
 
     def _check_finite(self, what: str, tensors: dict[str, torch.Tensor | None]) -> None:
         """Raises :class:`NonFiniteError` naming the step, the group and the count of bad values."""
@@ -277,7 +323,7 @@ class Trainer:
         with timer.stage("pose"):
             body_out, gs = self._posed(frame.timestep)
         with timer.stage("raster_forward"):
-            out = self.avatar.render(gs, frame, background, self.settings.image_scale, sh_degree)
+            out = self._render(gs, frame, background, sh_degree)
         out.meta.means2d.retain_grad()
         with timer.stage("loss"):
             terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
@@ -291,11 +337,12 @@ class Trainer:
             loss.backward()
         with timer.stage("finite_checks"):
             self._check_finite("loss", {"total": loss.detach()})
-            self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self.optimizer.param_groups})
+            self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self._groups()})
         with timer.stage("optimiser"):
             self.optimizer.step()
+            self._capture_step()
         with timer.stage("finite_checks"):
-            self._check_finite("parameter", {g["name"]: g["params"][0] for g in self.optimizer.param_groups})
+            self._check_finite("parameter", {g["name"]: g["params"][0] for g in self._groups()})
         with timer.stage("optimiser"):
             self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
@@ -311,6 +358,10 @@ class Trainer:
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
         stats |= {k: float(v.detach()) for k, v in terms.items()}
         return stats
+
+    def _groups(self) -> list[dict[str, Any]]:
+        """Every parameter group: the avatar's and the learned capture's."""
+        return [*self.optimizer.param_groups, *(self.capture_optimizer.param_groups if self.capture_optimizer else [])]
 
     def _image_terms(self, rgb: torch.Tensor, alpha: torch.Tensor, gt: torch.Tensor, fg: torch.Tensor | None,
                      frame: Frame | None) -> dict[str, torch.Tensor]:  # fmt: skip
@@ -387,7 +438,7 @@ class Trainer:
         frame = self.frames[0]
         with torch.no_grad():
             _, gs = self._posed(frame.timestep)
-            out = self.avatar.render(gs, frame, self.background, self.settings.image_scale)
+            out = self._render(gs, frame, self.background)
         gt = self.images.get(0)[0]
         path = self.run_dir / "previews" / f"step-{self.step:07d}.png"
         side = torch.cat([gt, out.rgb.clamp(0, 1)], dim=1).cpu()  # [H, 2W, 3]
@@ -410,6 +461,8 @@ class Trainer:
             "deformer": self.avatar.deformer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "densifier": self.densifier.state_dict(),
+            "refinement": refinement_state(self.poses, self.cameras),
+            "capture_optimizer": self.capture_optimizer.state_dict() if self.capture_optimizer else {},
             "rng": rng,
             "sh_degree": self.settings.sh_degree,
             "elapsed_s": self.elapsed,
@@ -427,11 +480,25 @@ class Trainer:
         self.optimizer = self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])  # moves the moments to their parameters' device
         self.densifier.load_state_dict(to_device(state["densifier"], self.device))
+        self._load_refinement(state)
         torch.set_rng_state(state["rng"]["torch"])
         self.rng.set_state(state["rng"]["sampler"])
         if self.device.type == "cuda" and "cuda" in state["rng"]:
             torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
         self.step, self.elapsed, self.lr_scale = state["step"], state["elapsed_s"], state["lr_scale"]
+
+    def _load_refinement(self, state: dict[str, Any]) -> None:
+        """Restores the learned capture parameters and their Adam from a checkpoint."""
+        saved = state.get("refinement", {})
+        with torch.no_grad():
+            if self.poses is not None:
+                for key, value in self.poses.values.items():
+                    value.copy_(saved["poses"]["stored"][key])
+            if self.cameras is not None:
+                for name, p in self.cameras.parts.items():
+                    p.copy_(saved["cameras"][name])
+        if self.capture_optimizer is not None:
+            self.capture_optimizer.load_state_dict(state["capture_optimizer"])
 
     def start_from(self, gaussians: dict[str, dict[str, torch.Tensor]], deformer_state: dict[str, Any]) -> None:
         """Starts from another avatar's Gaussians and deformer state (``train init_from=FILE``).

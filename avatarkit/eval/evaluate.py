@@ -142,7 +142,7 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
         if image_scale != 1.0:
             gt = resize_image(torch.from_numpy(gt), image_scale).numpy()  # cpu: the host's ground truth
             mask = None if mask is None else resize_image(torch.from_numpy(mask)[..., None], image_scale)[..., 0].numpy()  # cpu: the host's mask
-        params = to_device(body_args(run.data.body_params(frame.timestep), torch.float32), device)
+        params = to_device(body_args(run.body_params(frame.timestep), torch.float32), device)
         entry: dict[str, Any] = {"image": name, "timestep": frame.timestep, "camera": frame.camera}
         if tto:
             params, curve = refine_pose(run, frame, params, torch.as_tensor(gt, dtype=torch.float32, device=device), bg_t, protocol.tto,
@@ -222,7 +222,7 @@ def evaluate(run: LoadedRun, run_dir: Path, splits: list[str], max_frames: int, 
     _warm_up(run, splits)
     results_splits: dict[str, Any] = {}
     for split in splits:
-        frames = run.data.frames(split)
+        frames = run.frames(split)
         frames = frames[:max_frames] if max_frames > 0 else frames
         results_splits[split] = evaluate_split(run, split, frames, protocol, lpips, pred_dir, memory=memory,
                                                image_scale=scale)  # fmt: skip
@@ -284,10 +284,10 @@ def run_record(run: LoadedRun, run_dir: Path) -> dict[str, Any]:
 
 def _warm_up(run: LoadedRun, splits: list[str]) -> None:
     """Renders one frame untimed, so kernel compilation and caches stay out of the FPS."""
-    frames = next((run.data.frames(s) for s in splits if run.data.frames(s)), [])
+    frames = next((run.frames(s) for s in splits if run.frames(s)), [])
     if frames:
         with torch.no_grad():
-            params = to_device(body_args(run.data.body_params(frames[0].timestep), torch.float32), run.avatar.device)
+            params = to_device(body_args(run.body_params(frames[0].timestep), torch.float32), run.avatar.device)
             bg = torch.tensor(run.data.background, dtype=torch.float32, device=run.avatar.device)
             run.avatar.render(run.avatar.pose(params), frames[0], bg)
 

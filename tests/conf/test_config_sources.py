@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from avatarkit import registry
 from avatarkit.conf import store
+from avatarkit.data.perturbation import NOISE_KEYS
 from avatarkit.deformers import DEFORMERS
 from avatarkit.deformers import skinning_weights as sw
 
@@ -98,6 +99,8 @@ def test_a_bare_component_composes_to_its_dataclass_defaults(group, name):
         cfg = composed(CONF, ["+deformer=lbs", f"deformer/weights={name}"], None)["deformer"]["weights"]
     else:
         cfg = composed(CONF, [f"+{group}={name}"], None)[group]
+    if group == "dataset":  # every format's node carries the perturbation settings
+        expected |= {key: store.defaults(noise) for key, noise in NOISE_KEYS.items()}
     if "weights" in expected:  # the weight source's own node, with its defaults
         source = sw.WEIGHT_SOURCES.get(expected["weights"])
         expected["weights"] = {"name": expected["weights"], **store.defaults(source.Config)}

@@ -30,8 +30,14 @@ schedule:
 train:
   sh_degree: 1
   random_background: true  # RAND_BG_FLAG
+  refine_poses:            # solver.py _get_pose_optimizer: every training frame's root, body pose and translation
+    enabled: true          # (data_provider.py: one [T, ...] tensor each), in an Adam of their own
+    lr: {global_orient: 1.0e-4, body_pose: 1.0e-4, transl: 1.0e-4}  # POSE_R_BASE_LR, POSE_R_REST_LR, POSE_T_LR
+    from_step: 1501        # stepped when its 0-based step > POSE_OPTIMIZE_START_STEP 1500: from the 1502nd step;
+                           # eps: torch.optim.Adam's default 1e-8, the default here
 
 lr:
+  eps: 1.0e-8              # solver.py builds its Adam without eps: PyTorch's default
   # LR_P 1.6e-4 decaying to LR_P_FINAL 1.6e-6 over TOTAL_steps, LR_S 5e-3 and LR_O 0.05 are
   # the defaults (lr.means, means_final, scales, opacities); LR_P is not multiplied by a scene extent:
   means_scale_by_extent: false

@@ -15,6 +15,13 @@ schedule:
   prune_big_after: 60000   # SH +1 every 1000 steps: the default
   floors: {densify_every: 100, opacity_reset_every: 1000, sh_up_every: 100}
 
+train:
+  refine_poses:             # flame_gaussian_model.py training_setup: every timestep's FLAME parameters,
+    enabled: true           # one [T, k] tensor each, in the one Adam (eps 1e-15) from the first step
+    lr: {global_orient: 1.0e-5, neck_pose: 1.0e-5, jaw_pose: 1.0e-5, leye_pose: 1.0e-5, reye_pose: 1.0e-5,
+         transl: 1.0e-6, expression: 1.0e-3}  # flame_pose_lr (rotation, neck, jaw, eyes), flame_trans_lr, flame_expr_lr
+    eps: 1.0e-15
+
 lr:                         # quats 1e-3, opacities 0.05, SH 2.5e-3 and 1.25e-4: the defaults (3DGS's)
   means: 5.0e-3             # × camera extent, decaying over position_lr_max_steps 600,000 = the run's end
   means_final: 5.0e-5

@@ -20,6 +20,11 @@ schedule:
 train:
   sh_degree: 0
   random_background: true
+  refine_poses:            # hugs_trimlp.py create_body_pose / setup_optimizer: every training frame's
+    enabled: true          # global_orient and body_pose, one 6-d tensor each, lr smpl_pose, constant, every step,
+    lr: {global_orient: 1.0e-4, body_pose: 1.0e-4}  # in the one Adam (eps 1e-15); transl is never added
+    rotation: 6d           # (its requires_grad check reads betas), so it stays the dataset's
+    eps: 1.0e-15
 
 lr:
   means: 3.2e-4            # position_init 1.6e-4 × smpl_spatial 2.0, no scene extent
