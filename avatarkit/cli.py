@@ -40,8 +40,11 @@ def reports_errors(task: Callable[..., Any]) -> Callable[..., Any]:
 
     @functools.wraps(task)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from avatarkit import outputs
+
         try:
-            return task(*args, **kwargs)
+            with outputs.scope():  # the output folders a command claimed are its own until it ends
+                return task(*args, **kwargs)
         except Exception as exc:
             if os.environ.get("AVATARKIT_DEBUG") == "1":
                 raise
@@ -70,6 +73,25 @@ def check_settings(cfg: Any, integers: tuple[str, ...] = (), numbers: tuple[str,
         if isinstance(value, bool) or not isinstance(value, kinds) or (isinstance(value, float) and not math.isfinite(value)):
             what = "an integer" if key in integers else "a finite number"
             raise AvatarkitError(f"{key} must be {what}{' or null' if key in optional else ''}, got {value!r}")
+
+
+def refuse_added_keys(cfg: Any, command: str) -> None:
+    """Refuses ``+key=value`` overrides: Hydra adds any key so written, and nothing in
+    ``command`` would read it (a typo would pass in silence).
+
+    Args:
+        cfg: the command's config.
+        command: its name, for the message.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    from avatarkit.errors import AvatarkitError
+
+    added = [o for o in HydraConfig.get().overrides.task if o.startswith("+") and not o.startswith("++")]
+    if added:
+        keys = {o.lstrip("+").split("=")[0].split(".")[0] for o in added}
+        raise AvatarkitError(f"{added[0]}: avatarkit {command} has no such setting (a '+' adds a key no part of it "
+                             f"reads); its settings: {sorted(str(k) for k in cfg if k not in keys)}")  # fmt: skip
 
 
 def usage() -> str:

@@ -25,10 +25,12 @@ import torch
 import yaml
 
 from avatarkit.atomic import replacing
+from avatarkit.checks import check_intrinsics
 from avatarkit.data.base import check_rotation
 from avatarkit.digest import file_digest
 from avatarkit.errors import AvatarkitError
 from avatarkit.safe_io import yaml_text
+from avatarkit.safe_io.files import require_file
 from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
 FORMAT = "avatarkit-avatar-1"
@@ -88,8 +90,8 @@ def write(path: Path, state: dict[str, Any]) -> None:
     """Writes an avatar file atomically (temporary file, fsync, rename)."""
     missing = sorted(set(REQUIRED) - set(state))
     assert not missing, missing
-    with replacing(Path(path), fsync=True) as tmp:
-        torch.save(state, tmp)
+    with replacing(Path(path), fsync=True) as tmp, open(tmp, "wb") as f:
+        torch.save(state, f)  # a file object keeps the OSError of a full disk
 
 
 #: Largest image side a stored camera may ask to render.
@@ -103,9 +105,7 @@ def read(path: Path) -> dict[str, Any]:
     match the stored SH degree and stay within the run's ``densifier.max_gaussians``, and
     every float value must be finite.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise AvatarkitError(f"{path}: avatar file not found")
+    path = require_file(path, "avatar file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # refused globals, torn archives and foreign files alike
@@ -113,7 +113,8 @@ def read(path: Path) -> dict[str, Any]:
     if not isinstance(state, dict):
         raise AvatarkitError(f"{path}: an avatar file holds a dict, found {type(state).__name__}")
     if state.get("format") != FORMAT:
-        raise AvatarkitError(f"{path}: 'format' must be '{FORMAT}', found {state.get('format')!r}")
+        newer = " (written by another version of avatarkit?)" if str(state.get("format")).startswith("avatarkit-avatar-") else ""
+        raise AvatarkitError(f"{path}: 'format' must be '{FORMAT}', found {state.get('format')!r}{newer}")
     for key, kind in REQUIRED.items():
         if not isinstance(state.get(key), kind):
             article = "an" if kind.__name__[0] in "aeiou" else "a"
@@ -161,3 +162,5 @@ def _check_cameras(cams: Any, where: str) -> None:
     if C and not (1 <= int(cams["size"].min()) and int(cams["size"].max()) <= MAX_IMAGE_SIDE):
         raise AvatarkitError(f"{where}: image sizes must lie in 1..{MAX_IMAGE_SIDE}, found "
                              f"{int(cams['size'].min())}..{int(cams['size'].max())}")  # fmt: skip
+    for i, (K, (w, h)) in enumerate(zip(cams["K"], cams["size"].tolist())):
+        check_intrinsics(K.numpy(), w, h, f"{where} camera {i}")

@@ -15,8 +15,11 @@ from avatarkit.digest import file_digest
 from avatarkit.avatar import run_config
 from avatarkit.devices import to_host
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io.files import require_file
 from avatarkit.safe_io.stored_tensors import check_gaussians, check_tensors, load_failure
 
+#: What :func:`load` reads; the trainer writes it into every checkpoint.
+FORMAT = "avatarkit-checkpoint-1"
 #: ``step-<digits>.pt``: what :func:`latest` considers; other names in the folder are ignored.
 NAME = re.compile(r"step-(\d+)\.pt")
 
@@ -26,8 +29,8 @@ def save(path: Path, state: dict[str, Any]) -> None:
 
     A crash at any moment leaves either the previous file or the new one, never a torn one.
     """
-    with replacing(Path(path), fsync=True) as tmp:
-        torch.save(to_host(state), tmp)  # device-free: opens on any device
+    with replacing(Path(path), fsync=True) as tmp, open(tmp, "wb") as f:
+        torch.save(to_host(state), f)  # device-free; a file object keeps the OSError of a full disk
 
 
 def load(path: Path) -> dict[str, Any]:
@@ -37,9 +40,7 @@ def load(path: Path) -> dict[str, Any]:
     agree on their count and SH size, and the trained values (Gaussians, deformer) must
     be finite. The state gains ``loaded_from``: the file and the SHA-256 of the bytes read.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise AvatarkitError(f"{path}: checkpoint not found")
+    path = require_file(path, "checkpoint")
     data = path.read_bytes()
     try:
         state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
@@ -47,6 +48,9 @@ def load(path: Path) -> dict[str, Any]:
         raise AvatarkitError(f"{path}: not a loadable avatarkit checkpoint ({load_failure(exc)})") from exc
     if not isinstance(state, dict):
         raise AvatarkitError(f"{path}: a checkpoint holds a dict of training state, found {type(state).__name__}")
+    if state.get("format", FORMAT) != FORMAT:
+        raise AvatarkitError(f"{path}: checkpoint format {state['format']!r}, this avatarkit reads {FORMAT!r} "
+                             "(written by another version of avatarkit?)")  # fmt: skip
     check_tensors(state, str(path), finite=False)
     if "gaussians" in state:
         sh_degree = state.get("sh_degree", 3)

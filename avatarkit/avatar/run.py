@@ -57,6 +57,7 @@ def load_run(run_dir: Path, device: torch.device | None = None) -> LoadedRun:
     cfg = run_config.read(run_dir)
     data, body, deformer = build_components(cfg)
     state = checkpoint.load(checkpoint.latest(run_dir))
+    run_config.check_written_by(state, cfg, run_dir, state["loaded_from"]["file"])
     gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     deformer.prepare(training_shape(data, body))
     deformer.load_state_dict(state["deformer"])

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +12,7 @@ import yaml
 
 from avatarkit.errors import AvatarkitError
 from avatarkit.safe_io import yaml_text
+from avatarkit.safe_io.files import require_file
 
 
 def read(run_dir: Path) -> dict[str, Any]:
@@ -19,6 +22,8 @@ def read(run_dir: Path) -> dict[str, Any]:
         run_dir: the run folder.
     """
     path = Path(run_dir) / "config.yaml"
+    if os.path.lexists(path):
+        require_file(path, "run config")  # a FIFO or a link to /dev/zero would block or never end
     try:
         cfg = yaml_text.load(path.read_text(), str(path))
     except FileNotFoundError:
@@ -40,3 +45,23 @@ def read(run_dir: Path) -> dict[str, Any]:
 def sha256(run_dir: Path) -> str:
     """SHA-256 of the run folder's ``config.yaml`` bytes."""
     return hashlib.sha256((Path(run_dir) / "config.yaml").read_bytes()).hexdigest()
+
+
+def config_hash(cfg: dict[str, Any]) -> str:
+    """The hash a checkpoint records of the run config that trained it."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def check_written_by(state: dict[str, Any], cfg: dict[str, Any], run_dir: Path, where: str) -> None:
+    """Refuses a checkpoint that another run config wrote: it is not this run's avatar.
+
+    Args:
+        state: the loaded checkpoint.
+        cfg: the run folder's config.
+        run_dir: the run folder, for the message.
+        where: the checkpoint file.
+    """
+    if state.get("config_hash") != config_hash(cfg):
+        raise AvatarkitError(f"{where}: written with another config than {Path(run_dir) / 'config.yaml'} "
+                             f"(config hash {state.get('config_hash')!r}, the config's {config_hash(cfg)!r}); "
+                             "it is not this run's avatar, and resume refuses it too")  # fmt: skip

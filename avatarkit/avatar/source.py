@@ -189,6 +189,9 @@ def from_avatar_file(path: Path, body_model_path: str | None = None) -> AvatarSo
         raise AvatarkitError(f"{path}: the body model file {model_path} is missing; give it with body_model_path=FILE")
     body = BODY_MODELS.build(body_cfg)
     want, model = state["body_model"].get("sha256", ""), model_file_of(body)
+    if model is not None and not (isinstance(want, str) and len(want) == 64):
+        raise AvatarkitError(f"{path}: 'body_model.sha256' is {want!r}, but the body model reads {model}; the file "
+                             "cannot show which model it was trained with (damaged or edited)")  # fmt: skip
     if want and model is not None and avatar_file.sha256(model) != want:
         raise AvatarkitError(f"{path}: body model {model} is not the file the avatar was trained with "
                              f"(sha256 differs from {want[:12]}…); give that file with body_model_path=FILE")  # fmt: skip

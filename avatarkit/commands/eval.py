@@ -10,7 +10,7 @@
 
 from __future__ import annotations
 
-import json
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -19,13 +19,16 @@ from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
-from avatarkit.cli import check_settings, reports_errors
+from avatarkit import outputs
+from avatarkit.cli import check_settings, refuse_added_keys, reports_errors
+from avatarkit.commands.run_folder import RunLock
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.run import find_run, load_run
 from avatarkit.devices import resolve_device
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import json_text
 from avatarkit.eval import table as tables
-from avatarkit.eval.evaluate import eval_scale, evaluate, results_path
+from avatarkit.eval.evaluate import eval_scale, evaluate, predictions_dir, results_path
 from avatarkit.eval.protocol import Protocol
 
 SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "test_tto": "novel pose + TTO", "train": "train"}
@@ -34,6 +37,7 @@ SPLIT_NAMES = {"val": "novel view", "test": "novel pose", "test_tto": "novel pos
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="eval")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    refuse_added_keys(cfg, "eval")
     plain = OmegaConf.to_container(cfg, resolve=True)
     check_settings(plain, integers=("max_frames",))
     protocol = Protocol.from_dict(plain["protocol"])
@@ -41,11 +45,24 @@ def main(cfg: DictConfig) -> None:
         aggregate(plain, protocol)
         return
     run_dir = find_run(cfg.run, cfg.outputs)
-    run = load_run(run_dir, resolve_device(cfg.device))
-    results = evaluate(run, run_dir, list(cfg.splits), cfg.max_frames, cfg.write_images, protocol, plain["lpips"],
-                       plain["image_scale"])  # fmt: skip
+    results = evaluate_run(plain, protocol, run_dir)
     print_results(results)
     print(f"results: {results_path(run_dir, protocol.name)}")
+
+
+def evaluate_run(cfg: dict[str, Any], protocol: Protocol, run_dir: Path) -> dict[str, Any]:
+    """Evaluates one run while holding its ``eval.lock``, the predictions folder claimed first.
+
+    A second eval of the same run is refused rather than racing this one for the results
+    file, and the predictions folder must be new, empty or eval's own (never a link).
+    """
+    with RunLock(run_dir, "eval.lock", "eval"):
+        pred_dir = predictions_dir(run_dir, protocol.name)
+        claim = outputs.owning(pred_dir, "eval predictions", "predictions") if cfg["write_images"] else nullcontext()
+        with claim:
+            run = load_run(run_dir, resolve_device(cfg["device"]))
+            return evaluate(run, run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"], protocol,
+                            cfg["lpips"], cfg["image_scale"])  # fmt: skip
 
 
 def print_results(results: dict[str, Any]) -> None:
@@ -71,8 +88,8 @@ def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames:
     if not path.is_file():
         return False
     try:
-        saved = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
+        saved = json_text.load(path, "results file")
+    except AvatarkitError:
         return False  # a damaged results file is measured again
     if not isinstance(saved, dict):
         return False
@@ -90,21 +107,23 @@ def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
     run_dirs = tables.find_runs(cfg["runs"])
     if not run_dirs:
         raise AvatarkitError(f"runs={cfg['runs']}: no run folder (with config.yaml) below the matched paths")
+    table = outputs.claim(Path(cfg["table"]), "eval table", "table") if cfg.get("table") else None  # before any work
     usable = []
     for run_dir in run_dirs:
         try:
             current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
             if not (cfg["reuse"] and current):
                 print(f"evaluating {run_dir} (protocol {protocol.name})")
-                run = load_run(run_dir, resolve_device(cfg["device"]))
-                evaluate(run, run_dir, list(cfg["splits"]), cfg["max_frames"], cfg["write_images"], protocol,
-                         cfg["lpips"], cfg["image_scale"])  # fmt: skip
+                evaluate_run(cfg, protocol, run_dir)
             usable.append(run_dir)
         except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
             print(f"skipped {run_dir}: {exc}")
     results = tables.load_results(usable)
-    if cfg.get("table"):
-        files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
+    if table is not None:
+        try:
+            files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
+        finally:
+            outputs.release(table)
         print(files["md"].read_text())
         print("tables: " + ", ".join(str(p) for p in files.values()))
     else:

@@ -10,8 +10,8 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from avatarkit import memory
-from avatarkit.cli import check_settings, reports_errors
+from avatarkit import memory, outputs
+from avatarkit.cli import check_settings, refuse_added_keys, reports_errors
 from avatarkit.data.base import Frame
 from avatarkit.data.images import MAX_SIDE, write_rgba
 from avatarkit.avatar.avatar import scaled_camera
@@ -108,6 +108,7 @@ def render_frames(source: AvatarSource, todo: list[tuple[Pose | None, Frame]], c
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="render")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    refuse_added_keys(cfg, "render")
     check_settings(cfg, integers=("pose_index", "frames", "max_frames", "camera", "timestep"), numbers=("scale", "fps"),
                    optional=("camera", "timestep"))  # fmt: skip
     if cfg.mode not in MODES:
@@ -126,21 +127,32 @@ def main(cfg: DictConfig) -> None:
         todo = todo[: int(cfg.max_frames)]
     check_size(todo, len(source.avatar.gaussians), float(cfg.scale), cfg.mode == "compare")
     out = Path(cfg.out) if cfg.out else source.out_dir("render") / name
-    video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
-    try:
-        psnrs = render_frames(source, todo, cfg, out, video)
-    except BaseException:
+    with outputs.owning(out, "render", "out", planned(out, name, len(todo), cfg)):  # refused before rendering
+        video = VideoWriter(out / f"{name}.mp4", float(cfg.fps)) if cfg.video else None
+        try:
+            psnrs = render_frames(source, todo, cfg, out, video)
+        except BaseException:
+            if video is not None:
+                video.discard()  # no half-written video
+            raise
         if video is not None:
-            video.discard()  # no half-written video
-        raise
+            video.close()
     if video is not None:
-        video.close()
         print(f"wrote {video.frames} frames at {cfg.fps:g} fps to {video.path}")
     written = [kind for kind in ("png", "exr") if cfg[kind]]
     if written:
         print(f"wrote {len(todo)} frames as {' and '.join(written)} to {out}")
     if psnrs:
         print(f"PSNR against ground truth: {np.mean(psnrs):.2f} dB over {len(psnrs)} frames")
+
+
+def planned(out: Path, name: str, n: int, cfg: DictConfig) -> list[Path]:
+    """The files a render writes into ``out``: the video, and the PNG and EXR frames."""
+    files = [out / f"{name}.mp4"] if cfg.video else []
+    for kind in ("png", "exr"):
+        if cfg[kind]:
+            files += [out / kind / f"{i:05d}.{kind}" for i in range(n)]
+    return files
 
 
 def _ground_truth(source: AvatarSource, frame: Frame, size: tuple[int, int]) -> np.ndarray:

@@ -53,6 +53,7 @@ def main(cfg: DictConfig) -> float:
                 trainer = Trainer(plain, run_dir)
                 if cfg.init_from:
                     start_training_from(trainer, Path(str(cfg.init_from)))
+                check_cap(len(trainer.avatar.gaussians), plain["densifier"], str(cfg.init_from or ""))
             except Exception:
                 remove_refused(run_dir)
                 raise
@@ -68,6 +69,23 @@ def _same(a: Path, b: Path) -> bool:
 #: Top-level keys of a run config besides the sections checked against their dataclasses.
 _TOP_KEYS = {"data", "body_model", "deformer", "densifier", "rasterizer", "render", "method_name", "subject",
              "seed", "device", "resume", "outputs", "init_from"}  # fmt: skip
+
+
+def check_cap(n: int, densifier: dict[str, Any], init_from: str) -> None:
+    """Refuses a start with more Gaussians than ``densifier.max_gaussians`` allows: every
+    checkpoint of the run would hold more than its own config permits, and eval, export and
+    resume would refuse them after the whole training.
+
+    Args:
+        n: the Gaussians training starts from.
+        densifier: the run's densifier settings.
+        init_from: the avatar file they came from ('' for the deformer's initial ones).
+    """
+    cap = densifier.get("max_gaussians", 0)
+    if isinstance(cap, int) and not isinstance(cap, bool) and 0 < cap < n:
+        start = f"the avatar init_from={init_from} holds" if init_from else "the deformer starts from"
+        raise AvatarkitError(f"densifier.max_gaussians={cap} is below the {n} Gaussians {start}; the run's own "
+                             "checkpoints would be refused when read: raise it (0: no cap) or start from fewer")  # fmt: skip
 
 
 def check_config(cfg: dict[str, Any]) -> None:
@@ -94,3 +112,19 @@ def check_config(cfg: dict[str, Any]) -> None:
     seed = cfg.get("seed")
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise AvatarkitError(f"seed must be an integer, got {seed!r}")
+    for key, value in _integers(cfg, ("data", "deformer", "densifier", "schedule")):
+        if value < 0:
+            raise AvatarkitError(f"{key} must be ≥ 0 (a count, size, step or seed), got {value}")
+
+
+def _integers(cfg: dict[str, Any], sections: tuple[str, ...]) -> list[tuple[str, int]]:
+    """Every integer setting below ``sections``, by dotted key: each is a count, a size, a
+    step or a seed, none of which may be negative."""
+    found, todo = [], [(name, cfg.get(name)) for name in sections]
+    while todo:
+        key, value = todo.pop()
+        if isinstance(value, dict):
+            todo += [(f"{key}.{k}", v) for k, v in value.items()]
+        elif isinstance(value, int) and not isinstance(value, bool):
+            found.append((key, value))
+    return sorted(found)

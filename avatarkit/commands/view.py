@@ -8,7 +8,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from avatarkit.cli import check_settings, reports_errors
+from avatarkit.cli import check_settings, refuse_added_keys, reports_errors
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.ply import read_ply
 from avatarkit.avatar.poses import sequence
@@ -20,6 +20,7 @@ from avatarkit.rasterizers import RASTERIZERS
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="view")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    refuse_added_keys(cfg, "view")
     check_settings(cfg, integers=("port", "max_size", "expressions", "camera"), numbers=("fps",), optional=("camera",))
     try:
         from avatarkit.viewer.server import AvatarViewer, ViewerSettings

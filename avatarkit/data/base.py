@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from avatarkit.checks import check_intrinsics
 from avatarkit.data.images import image_size, read_mask, read_rgb
 from avatarkit.errors import AvatarkitError
 from avatarkit.registry import Registry
@@ -191,8 +192,9 @@ class DatasetFormat(ABC):
             mask = read_mask(frame.mask_path)
             if mask.shape != (h, w):
                 raise AvatarkitError(f"{frame.mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, its image {frame.image_path.name} is {w}x{h}")
-        if not (np.isfinite(frame.K).all() and np.isfinite(frame.w2c).all()):
-            raise AvatarkitError(f"{frame.image_path}: camera intrinsics or extrinsics are not finite")
+        if not np.isfinite(frame.w2c).all():
+            raise AvatarkitError(f"{frame.image_path}: camera extrinsics are not finite")
+        check_intrinsics(frame.K, frame.width, frame.height, f"{frame.image_path} ({frame.split} camera {frame.camera})")
 
     def _check_params(self, timestep: int) -> None:
         for key, value in self.body_params(timestep).items():

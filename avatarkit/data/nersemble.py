@@ -7,7 +7,6 @@ SMPL body use the same json with ``smpl_param_path`` instead (see docs/data.md).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -20,6 +19,7 @@ from avatarkit.data.images import image_size
 from avatarkit.data.listed_paths import listed_path
 from avatarkit.safe_io.npyfiles import load_npz
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import json_text
 
 # Flips the y and z camera axes: OpenGL/Blender (y up, z back) <-> OpenCV (y down, z forward).
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -264,9 +264,9 @@ class NersembleFormat(DatasetFormat):
         if not path.is_file():
             return []
         try:
-            top = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-            raise AvatarkitError(f"{path}: not valid json ({exc})") from exc
+            top = json_text.load(path, "transforms file")
+        except OSError as exc:
+            raise AvatarkitError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
         entries = top.get("frames") if isinstance(top, dict) else None
         if not isinstance(entries, list):
             raise AvatarkitError(f"{path}: expected a 'frames' list at the top level")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import json
 import os
 import resource
@@ -30,6 +29,7 @@ from avatarkit.data.images import write_rgba
 from avatarkit.deformers import DEFORMERS
 from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
+from avatarkit.avatar.run_config import config_hash
 from avatarkit.avatar.refinement import (CameraRefineSettings, CameraRefinement, PoseRefineSettings,
                                          PoseRefinement, refinement_state, settings_of)
 from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, training_shape
@@ -107,10 +107,6 @@ def _open_log(path: Path) -> TextIO:
     if torn:
         log.write("\n")
     return log
-
-
-def config_hash(cfg: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 class Trainer:

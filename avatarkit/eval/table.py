@@ -21,6 +21,7 @@ import numpy as np
 
 from avatarkit import atomic
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io import json_text
 
 #: Metric name → (label, +1 higher is better / -1 lower is better, digits).
 METRICS = {"psnr": ("PSNR", 1, 2), "ssim": ("SSIM", 1, 4), "lpips": ("LPIPS", -1, 4)}
@@ -57,10 +58,10 @@ def load_results(run_dirs: list[Path]) -> list[dict[str, Any]]:
     for run_dir in run_dirs:
         for path in sorted(run_dir.glob("results*.json")):
             try:
-                data = json.loads(path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise AvatarkitError(f"{path}: not valid JSON ({exc}); avatarkit writes results files whole, so this one "
-                                     "was written or edited elsewhere: move it out of the run folder") from None  # fmt: skip
+                data = json_text.load(path, "results file")
+            except AvatarkitError as exc:
+                raise AvatarkitError(f"{exc}; avatarkit writes results files whole, so this one was written or edited "
+                                     "elsewhere: move it out of the run folder") from None  # fmt: skip
             if not isinstance(data, dict) or data.get("format") != "avatarkit-results-1":
                 found = f"format {data.get('format')!r}" if isinstance(data, dict) else f"a JSON {type(data).__name__}"
                 raise AvatarkitError(f"{path}: not an avatarkit results file ({found})")

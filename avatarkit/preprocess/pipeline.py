@@ -10,7 +10,9 @@ Stages, each with a progress bar:
 3. **write**: the pinhole COLMAP model of the undistorted, resized frames and a report.
 
 Everything is written into a temporary sibling of ``out`` that is renamed into place
-at the end, so a failing stage leaves nothing behind. The body fit
+at the end, so a failing stage leaves nothing behind. ``overwrite=true`` on an earlier
+capture replaces only the files its manifest lists (:mod:`avatarkit.outputs`); files the
+user added (``smpl_params.npz``) stay. The body fit
 (``smpl_params.npz``) comes from the user's own tracker, in the world written here.
 """
 
@@ -28,6 +30,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from avatarkit import outputs
 from avatarkit.checks import check_range
 from avatarkit.data.base import check_rotation
 from avatarkit.data.captured import avatarkit_to_opencv_K
@@ -144,8 +147,13 @@ def preprocess(settings: PreprocessSettings) -> Path:
     return out
 
 
-#: The file every capture this command writes holds; ``overwrite=true`` replaces only such a folder.
+#: The report every capture this command writes holds.
 REPORT = "preprocess.json"
+
+
+#: What a capture holds at its top level; an unlisted file below these would be replaced.
+WRITES = ("images", "masks", "sparse", REPORT)
+PURPOSE = "preprocess"
 
 
 def _check_out(out: Path, settings: PreprocessSettings) -> None:
@@ -160,6 +168,9 @@ def _check_out(out: Path, settings: PreprocessSettings) -> None:
         if target == source or target in source.parents or source in target.parents:
             how = "is" if target == source else "lies above" if target in source.parents else "lies inside"
             raise AvatarkitError(f"out={out} {how} {key}={value}; write the capture to a folder apart from the inputs")
+    if out.is_symlink():
+        raise AvatarkitError(f"out={out}: is a symbolic link (to {os.path.realpath(out)}); preprocess writes only "
+                             "into a real folder: give the folder itself or a new one")  # fmt: skip
     if not out.exists():
         return
     if not out.is_dir():
@@ -168,23 +179,63 @@ def _check_out(out: Path, settings: PreprocessSettings) -> None:
         return
     if not settings.overwrite:
         raise AvatarkitError(f"out={out}: exists and is not empty; add overwrite=true to replace a capture written before")
-    if not (out / REPORT).is_file():
-        raise AvatarkitError(f"out={out}: overwrite=true replaces only a capture avatarkit wrote (with {REPORT}); "
-                             "this folder has none, so it is left alone")  # fmt: skip
+    manifest = outputs.Manifest.read(out)
+    if PURPOSE not in manifest.folders:
+        had = f"holds {REPORT} but no {outputs.MANIFEST} list of the files preprocess wrote" if (out / REPORT).is_file() \
+            else f"is not a capture avatarkit wrote (no {REPORT}, no {outputs.MANIFEST})"
+        raise AvatarkitError(f"out={out}: {had}, so overwrite=true cannot tell its files from yours and leaves it "
+                             "alone; give a new folder")  # fmt: skip
+    owned = {k for k, by in manifest.files.items() if by == PURPOSE}
+    for top in WRITES:
+        for path in [out / top] + (sorted((out / top).rglob("*")) if (out / top).is_dir() else []):
+            rel = path.relative_to(out).as_posix()
+            if os.path.lexists(path) and not path.is_dir() and rel not in owned:
+                raise AvatarkitError(f"{path}: was not written by avatarkit preprocess (its capture's "
+                                     f"{outputs.MANIFEST} does not list it) and overwrite=true would replace it; "
+                                     "move it out of the capture first")  # fmt: skip
+
+
+def _files(folder: Path) -> list[str]:
+    """Every file below ``folder``, relative, in POSIX spelling."""
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if not p.is_dir())
 
 
 def _replace(out: Path, tmp: Path) -> None:
-    """Renames the finished ``tmp`` to ``out``; an earlier capture there moves aside first and is removed last."""
-    old = None
-    if out.exists():
-        if any(out.iterdir()):
-            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.rename(out, old)
-        else:
+    """Puts the finished capture ``tmp`` at ``out``: renamed into place when ``out`` is new or
+    empty; over an earlier capture, its listed files are replaced one by one and every other
+    file (the user's ``smpl_params.npz``, notes) stays."""
+    new = _files(tmp)
+    if not out.exists() or not any(out.iterdir()):
+        outputs.write_manifest(tmp, PURPOSE, {f: PURPOSE for f in new})
+        if out.exists():
             out.rmdir()
-    os.rename(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        os.rename(tmp, out)
+        return
+    owned = {k for k, by in outputs.Manifest.read(out).files.items() if by == PURPOSE}
+    for rel in new:
+        if os.path.lexists(out / rel) and rel not in owned:
+            raise AvatarkitError(f"{out / rel}: was not written by avatarkit preprocess and the new capture holds a "
+                                 "file of that name; nothing was replaced: move it out of the capture")  # fmt: skip
+    outputs.write_manifest(out, PURPOSE, {f: PURPOSE for f in owned | set(new)})  # a kill leaves every file listed
+    for rel in sorted(owned - set(new)):
+        path = out / rel
+        if os.path.lexists(path) and not path.is_dir():
+            path.unlink()
+        _prune(path.parent, out)
+    for rel in new:
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp / rel, out / rel)
+    outputs.write_manifest(out, PURPOSE, {f: PURPOSE for f in new})
+
+
+def _prune(folder: Path, top: Path) -> None:
+    """Removes ``folder`` and its parents below ``top`` while they are empty."""
+    while folder != top and top in folder.parents:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
+        folder = folder.parent
 
 
 def _mask_sources(settings: PreprocessSettings, names: list[str]) -> dict[str, Source]:
