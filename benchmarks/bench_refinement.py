@@ -10,7 +10,7 @@ appends its row to ``<out>/rows.jsonl``, so a stopped sweep keeps what it measur
 ``--report`` prints the Markdown table of the rows gathered so far.
 
     python benchmarks/bench_refinement.py --methods gaussianavatars gart --cases clean fit3 fit3_refined
-    python benchmarks/bench_refinement.py --methods gauhuman --cases clean pp05 pp05_refined
+    python benchmarks/bench_refinement.py --methods gart --cases clean pp05 pp05_refined --set train.iterations=1000
     python benchmarks/bench_refinement.py --report --out outputs/bench_refinement
 """
 
@@ -60,9 +60,9 @@ def scores(results: Path) -> dict[str, float]:
     return {name: split["metrics"]["psnr"] for name, split in splits.items()}
 
 
-def run_case(method: str, case: str, out: Path, tto_frames: int, seed: int) -> dict:
+def run_case(method: str, case: str, out: Path, tto_frames: int, seed: int, extra: list[str]) -> dict:
     run_dir = out / f"{method}-{case}-s{seed}"
-    overrides, _ = CASES[case]
+    overrides = [*CASES[case][0], *extra]
     avatarkit = [sys.executable, "-m", "avatarkit"]
     subprocess.run([*avatarkit, "train", f"method={method}", f"hydra.run.dir={run_dir}", "train.preview_every=0",
                     f"seed={seed}", *overrides], check=True)  # fmt: skip
@@ -73,7 +73,7 @@ def run_case(method: str, case: str, out: Path, tto_frames: int, seed: int) -> d
     tto = scores(run_dir / "results-tto_bench.json")
     return {"method": method, "case": case, "seed": seed, "novel_view": full["val"], "novel_pose": full["test"],
             "tto_frames": tto_frames, "novel_pose_subset": tto["test"], "novel_pose_tto": tto["test_tto"],
-            "run": str(run_dir)}  # fmt: skip
+            "extra": extra, "run": str(run_dir)}  # fmt: skip
 
 
 def report(out: Path) -> str:
@@ -81,7 +81,8 @@ def report(out: Path) -> str:
     lines = ["| method | case | novel view PSNR | novel pose PSNR | novel pose, first N test frames: given / test-time fit |",
              "|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        lines.append(f"| `{r['method']}` | {r['case']} ({CASES[r['case']][1]}) | {r['novel_view']:.2f} | "
+        extra = f", {' '.join(r['extra'])}" if r.get("extra") else ""
+        lines.append(f"| `{r['method']}` | {r['case']} ({CASES[r['case']][1]}{extra}) | {r['novel_view']:.2f} | "
                      f"{r['novel_pose']:.2f} | {r['novel_pose_subset']:.2f} / {r['novel_pose_tto']:.2f} "
                      f"(N = {r['tto_frames']}) |")  # fmt: skip
     return "\n".join(lines)
@@ -94,13 +95,14 @@ def main() -> None:
     parser.add_argument("--tto-frames", type=int, default=16)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_refinement"))
+    parser.add_argument("--set", nargs="*", default=[], dest="extra", help="further train overrides for every run")
     parser.add_argument("--report", action="store_true", help="print the table of the rows gathered so far")
     args = parser.parse_args()
     if not args.report:
         args.out.mkdir(parents=True, exist_ok=True)
         for method in args.methods:
             for case in args.cases:
-                row = run_case(method, case, args.out, args.tto_frames, args.seed)
+                row = run_case(method, case, args.out, args.tto_frames, args.seed, args.extra)
                 with (args.out / "rows.jsonl").open("a") as f:
                     f.write(json.dumps(row) + "\n")
     print(report(args.out))

@@ -136,7 +136,7 @@ class PoseRefinement(nn.Module):
             self.values = nn.ParameterDict({n: nn.Parameter(torch.cat([start[t][n] for t in self.timesteps]))
                                             for n in names})  # [T, k] per name  fmt: skip
         else:
-            self.values = nn.ParameterDict({f"{n}.{t}": nn.Parameter(start[t][n])
+            self.values = nn.ParameterDict({f"{n}@{t}": nn.Parameter(start[t][n])
                                             for n in names for t in self.timesteps})  # [1, k]  fmt: skip
 
     def _stored(self, name: str, value: Tensor) -> Tensor:
@@ -151,7 +151,7 @@ class PoseRefinement(nn.Module):
 
     def groups(self, lr: dict[str, float]) -> list[dict[str, Any]]:
         """Adam parameter groups, one per body-parameter name."""
-        return [{"params": [p for key, p in self.values.items() if key.split(".")[0] == n], "lr": lr[n],
+        return [{"params": [p for key, p in self.values.items() if key.split("@")[0] == n], "lr": lr[n],
                  "name": f"poses.{n}"} for n in self.names]  # fmt: skip
 
     def params(self, timestep: int, given: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -164,7 +164,7 @@ class PoseRefinement(nn.Module):
         row = self.rows[timestep]
         if self.joint:
             return {n: self.values[n][row : row + 1] for n in self.names}
-        return {n: self.values[f"{n}.{timestep}"] for n in self.names}
+        return {n: self.values[f"{n}@{timestep}"] for n in self.names}
 
     def table(self) -> dict[int, dict[str, np.ndarray]]:
         """The learned parameters, unbatched, in the dataset's form (axis-angle rotations), per timestep."""
@@ -221,8 +221,8 @@ class CameraRefinement(nn.Module):
         if p is None:
             return gs
         like = gs.means
-        K = torch.as_tensor(frame.K, dtype=like.dtype, device=like.device)  # cpu: the frame's numpy camera, moved
-        w2c = torch.as_tensor(frame.w2c, dtype=like.dtype, device=like.device)
+        K = torch.tensor(frame.K, dtype=like.dtype, device=like.device)  # the frame's numpy camera, copied
+        w2c = torch.tensor(frame.w2c, dtype=like.dtype, device=like.device)
         R, t = w2c[:3, :3], w2c[:3, 3]
         scale = torch.exp(p["focal"][0])
         zero, one = like.new_zeros(()), like.new_ones(())

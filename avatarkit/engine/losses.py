@@ -25,6 +25,9 @@ class LossConfig:
     scale_local: float = 0.0  # GaussianAvatars: mean relu(exp(s_local) - threshold), visible only
     scale_local_threshold: float = 0.6
     mask: float = 0.0  # GauHuman: λ·mean((alpha - mask)²)
+    # GauHuman: > 0 takes L1 and the mask term inside the projected box of the posed body grown by
+    # this many metres, D-SSIM on that box's bounding rectangle
+    body_box_margin: float = 0.0
 
 
 @functools.lru_cache(maxsize=8)

@@ -32,9 +32,11 @@ from avatarkit.avatar import checkpoint
 from avatarkit.avatar.run_config import config_hash
 from avatarkit.avatar.refinement import (CameraRefineSettings, CameraRefinement, PoseRefineSettings,
                                          PoseRefinement, refinement_state, settings_of)
-from avatarkit.avatar.avatar import Avatar, body_args, build_components, camera_extent, raster_settings, training_shape
+from avatarkit.avatar.body_box import box_mask
+from avatarkit.avatar.avatar import (Avatar, body_args, build_components, camera_extent, raster_settings, scaled_camera,
+                                     training_shape)
 from avatarkit.engine.images import TrainingImages
-from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr
+from avatarkit.engine.losses import LossConfig, local_regularisers, mask_box, photometric, psnr, ssim
 from avatarkit.engine.schedule import PaperSchedule
 from avatarkit.gaussians import GaussianSet
 from avatarkit.rasterizers import RASTERIZERS
@@ -322,7 +324,7 @@ class Trainer:
             out = self._render(gs, frame, background, sh_degree)
         out.meta.means2d.retain_grad()
         with timer.stage("loss"):
-            terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame)
+            terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame, body_out)
             g = self.avatar.gaussians
             visible = (out.meta.radii > 0).all(-1).any(0)  # [N]
             terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
@@ -360,20 +362,45 @@ class Trainer:
         return [*self.optimizer.param_groups, *(self.capture_optimizer.param_groups if self.capture_optimizer else [])]
 
     def _image_terms(self, rgb: torch.Tensor, alpha: torch.Tensor, gt: torch.Tensor, fg: torch.Tensor | None,
-                     frame: Frame | None) -> dict[str, torch.Tensor]:  # fmt: skip
+                     frame: Frame | None, body_out=None) -> dict[str, torch.Tensor]:  # fmt: skip
         """The photometric and mask terms, on the mask's padded bounding box where the method
-        crops (GART). rgb, gt: [H, W, 3]; alpha, fg: [H, W, 1]"""
+        crops (GART), or in the posed body's projected box (GauHuman). rgb, gt: [H, W, 3];
+        alpha, fg: [H, W, 1]"""
         cfg = self.loss_cfg
         needs = [k for k, on in (("mask", cfg.mask), ("mask_normalised", cfg.mask_normalised),
                                  ("box_crop_pad", cfg.box_crop_pad > 0)) if on]  # fmt: skip
         if needs and fg is None:
             raise AvatarkitError(f"{frame.image_path}: loss.{needs[0]} needs a mask or an RGBA image")
+        if cfg.body_box_margin > 0:
+            return self._body_box_terms(rgb, alpha, gt, fg, frame, body_out)
         if cfg.box_crop_pad > 0:
             rows, cols = mask_box(fg[..., 0], cfg.box_crop_pad)
             rgb, alpha, gt, fg = rgb[rows, cols], alpha[rows, cols], gt[rows, cols], fg[rows, cols]
         terms = photometric(cfg, rgb, gt, fg)
         if cfg.mask:
             terms["mask"] = cfg.mask * (alpha - fg).pow(2).mean()
+        return terms
+
+    def _body_box_terms(self, rgb, alpha, gt, fg, frame: Frame, body_out) -> dict[str, torch.Tensor]:
+        """GauHuman's (train.py): L1 and the mask L2 over the pixels inside the projected box of
+        the posed body's vertices grown by ``loss.body_box_margin``, D-SSIM on that box's
+        bounding rectangle (``cv2.boundingRect``)."""
+        cfg = self.loss_cfg
+        K, w2c, W, H = scaled_camera(frame, self.settings.image_scale)
+        vertices = body_out.vertices[0].detach().double().cpu().numpy()  # the box is not differentiated
+        box = torch.from_numpy(box_mask(vertices, K, w2c, W, H, cfg.body_box_margin)).to(rgb.device)  # [H, W]
+        if not bool(box.any()):
+            raise AvatarkitError(f"{frame.image_path}: the posed body's box projects outside the image "
+                                 "(loss.body_box_margin needs the body in view)")  # fmt: skip
+        terms = {}
+        if cfg.l1:
+            terms["l1"] = cfg.l1 * (rgb[box] - gt[box]).abs().mean()
+        if cfg.mask:
+            terms["mask"] = cfg.mask * (alpha[box] - fg[box]).pow(2).mean()
+        if cfg.ssim:
+            rows, cols = torch.where(box.any(1))[0], torch.where(box.any(0))[0]
+            crop = slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+            terms["ssim"] = cfg.ssim * (1 - ssim(rgb[crop], gt[crop]))
         return terms
 
     def fit(self) -> dict[str, float]:

@@ -18,6 +18,7 @@ from avatarkit.data.base import Frame
 from avatarkit.data.images import read_rgb, write_mask, write_rgba
 from avatarkit.avatar import checkpoint, run_config
 from avatarkit.avatar.avatar import body_args, resize_image, scaled_camera
+from avatarkit.avatar.body_box import box_mask
 from avatarkit.avatar.run import LoadedRun
 from avatarkit.devices import peak_memory_mb, to_device
 from avatarkit.errors import AvatarkitError
@@ -158,7 +159,7 @@ def evaluate_split(run: LoadedRun, split: str, frames: list[Frame], protocol: Pr
         pred = out.rgb.clamp(0, 1).double().cpu().numpy()
         if protocol.fill_outside_box:
             K = scaled_camera(frame, image_scale)[0].astype(np.float64)
-            box = metrics.box_mask(body_out.vertices[0].double().cpu().numpy(), K, frame.w2c, pred.shape[1],
+            box = box_mask(body_out.vertices[0].double().cpu().numpy(), K, frame.w2c, pred.shape[1],
                                    pred.shape[0], protocol.box_margin)  # fmt: skip
             pred[~box] = background
         if protocol.quantize:

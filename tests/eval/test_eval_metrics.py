@@ -7,6 +7,7 @@ import pytest
 from scipy import ndimage
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+from avatarkit.avatar.body_box import box_mask
 from avatarkit.errors import AvatarkitError
 from avatarkit.eval import metrics
 
@@ -101,7 +102,7 @@ def test_box_mask_covers_the_projected_box_and_nothing_far_from_it():
     K = np.array([[60.0, 0, 32], [0, 60.0, 40], [0, 0, 1]])
     w2c = np.eye(4)
     w2c[:3, 3] = [0.05, 0.0, 3.0]
-    m = metrics.box_mask(verts, K, w2c, 64, 80, margin=0.05)
+    m = box_mask(verts, K, w2c, 64, 80, margin=0.05)
     lo, hi = verts.min(0) - 0.05, verts.max(0) + 0.05
     # Every pixel centre that a point inside the box projects to is covered.
     inside = rng.uniform(lo, hi, (2000, 3)) @ w2c[:3, :3].T + w2c[:3, 3]
@@ -125,7 +126,7 @@ def test_box_mask_covers_exactly_the_pixels_its_projected_corners_fall_on():
     # centres of columns 5..10 and rows 6..9.
     vertices = np.array([[x, y, 1.0] for x in (-0.25, 0.25) for y in (-0.15, 0.15)])
     K = np.array([[10.0, 0, 8], [0, 10.0, 8], [0, 0, 1]])
-    mask = metrics.box_mask(vertices, K, np.eye(4), 16, 16, margin=0.0)
+    mask = box_mask(vertices, K, np.eye(4), 16, 16, margin=0.0)
     expected = np.zeros((16, 16), bool)
     expected[6:10, 5:11] = True
     np.testing.assert_array_equal(mask, expected)

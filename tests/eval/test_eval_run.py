@@ -9,6 +9,7 @@ import pytest
 import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+from avatarkit.avatar.body_box import box_mask
 from avatarkit.data.images import read_rgb
 from avatarkit.avatar.avatar import body_args
 from avatarkit.avatar.run import load_run
@@ -80,7 +81,7 @@ def test_gauhuman_protocol_fills_outside_the_box_and_records_missing_lpips(run_d
     frame = run.data.frames("test")[0]
     with torch.no_grad():
         verts = run.avatar.body(**body_args(run.data.body_params(frame.timestep), torch.float32)).vertices[0]
-    box = metrics.box_mask(verts.double().numpy(), frame.K, frame.w2c, frame.width, frame.height, 0.05)
+    box = box_mask(verts.double().numpy(), frame.K, frame.w2c, frame.width, frame.height, 0.05)
     name = results["splits"]["test"]["per_image"][0]["image"]
     pred, _ = read_rgb(run_dir / "predictions-gauhuman" / "test" / "color" / f"{name}.png", (1.0, 1.0, 1.0))
     gt, _ = read_rgb(run_dir / "predictions-gauhuman" / "test" / "gt-color" / f"{name}.png", (1.0, 1.0, 1.0))

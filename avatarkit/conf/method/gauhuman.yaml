@@ -25,3 +25,4 @@ loss:
   l1: 1.0
   ssim: 0.01
   mask: 0.1
+  body_box_margin: 0.05    # train.py: L1 and mask L2 inside bound_mask (the SMPL box ± 0.05 m, dataset_readers.py), SSIM on its boundingRect
