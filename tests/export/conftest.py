@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from builders import METHOD_FAST
 from tiny_avatars import train_tiny
 
 
@@ -20,3 +21,19 @@ def tiny_gart(tmp_path_factory):
     # prune then leaves a near-empty avatar; the export tests need a visible one.
     return train_tiny(tmp_path_factory.mktemp("tiny_gart") / "run", method="gart", steps=4,
                       extra=("schedule.opacity_reset_at=[]",))
+
+
+@pytest.fixture(scope="session")
+def tiny_body(request, tmp_path_factory):
+    """A tiny trained run of a body method by name (gart is ``tiny_gart``), each trained once."""
+    runs = {}
+
+    def get(method: str):
+        if method == "gart":
+            return request.getfixturevalue("tiny_gart")
+        if method not in runs:
+            runs[method] = train_tiny(tmp_path_factory.mktemp(f"tiny_{method}") / "run", method=method,
+                                      extra=tuple(METHOD_FAST.get(method, [])))  # fmt: skip
+        return runs[method]
+
+    return get
