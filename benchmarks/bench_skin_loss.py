@@ -7,11 +7,15 @@ format=gltf`` writes (canonical Gaussians, the deformer's own weights top-4 reno
 through glTF's linear blend skinning (:func:`avatarkit.export.skin.skinned`). Printed per
 method, as means over those images: the PSNR of the skinned export against the full
 model's render (what the skin loses), and of each against the ground truth.
-``--runs DIR...`` measures runs already trained instead.
+``--runs DIR...`` measures runs already trained instead. ``--player N`` also plays the
+web player (``format=web``, three.js + Spark) in headless Chromium at the first N test
+timesteps, each through its first test camera, and compares its screenshots with
+avatarkit's render of the same skin (the acceptance test's measure, on trained avatars);
+it needs npm, Chromium and Playwright, as ``tests/export/test_web_player.py`` does.
 
     python benchmarks/bench_skin_loss.py [--methods gart hugs gauhuman gaussianavatars] \\
         [--steps 3000] [--set hugs=deformer.init_count=20000] [--out outputs/bench_skin_loss]
-    python benchmarks/bench_skin_loss.py --runs outputs/gart/synth_body/<timestamp>
+    python benchmarks/bench_skin_loss.py --runs outputs/gart/synth_body/<timestamp> [--player 5]
 """
 
 from __future__ import annotations
@@ -65,6 +69,41 @@ def measure(run_dir: Path) -> dict[str, float | str | int]:
             "full_vs_truth": float(np.mean(full_gt)), "left_out": "; ".join(skin.notes)}  # fmt: skip
 
 
+def player_psnr(run_dir: Path, count: int, folder: Path) -> list[float]:
+    """PSNRs of the web player's screenshots against avatarkit's render of the same skin at the
+    first ``count`` test timesteps (each through its first test camera, at the dataset's size)."""
+    tests = Path(__file__).resolve().parents[1] / "tests"
+    sys.path[:0] = [str(tests), str(tests / "export"), str(tests / "viewer")]
+    from browser import browser_page, screenshot
+    from npm_packages import node_modules
+    from test_web_player import serving
+
+    from avatarkit.export.gltf import avatar_glb
+    from avatarkit.export.web import gltf_camera, player_settings, write_web
+
+    source = open_source(str(run_dir))
+    poses, _ = sequence(source, "test", None)
+    poses = poses[:count]
+    glb = avatar_glb(source, poses, 25.0)
+    frames = source.frames("test")
+    write_web(folder, glb.data, "avatar.glb", "bench", player_settings(source, glb, frames[0], 25.0), node_modules())
+    bg = torch.tensor(source.background, dtype=torch.float32)
+    scores = []
+    with serving(folder) as url, browser_page(max(900, frames[0].width + 50), max(700, frames[0].height + 100)) as page:
+        page.goto(url + "/index.html")
+        page.evaluate("async () => (await window.player).frameCount")
+        for k, pose in enumerate(poses):
+            cam = next(f for f in frames if f.timestep == pose.timestep)
+            c = gltf_camera(cam, glb.world)
+            page.evaluate("async ([k, K, w2c]) => { const p = await window.player; p.setCamera(K, w2c); "
+                          "p.setFrame(k); await p.settle(1500); }", [k, c["K"], c["w2c"]])  # fmt: skip
+            shot = screenshot(page, page.locator("canvas").first.bounding_box()).astype(np.float64) / 255
+            with torch.no_grad():
+                ref = source.avatar.render(skinned(glb.skin, glb.motion[k]), cam, bg).rgb.cpu().numpy()
+            scores.append(psnr(shot, ref))
+    return scores
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=["gart", "hugs", "gauhuman", "gaussianavatars"])
@@ -72,6 +111,7 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="METHOD=OVERRIDE, repeatable")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_skin_loss"))
     parser.add_argument("--runs", nargs="+", type=Path, help="measure these trained runs instead")
+    parser.add_argument("--player", type=int, default=0, help="also play N test timesteps in the web player")
     args = parser.parse_args()
     extra: dict[str, list[str]] = {}
     for item in args.set:
@@ -86,6 +126,10 @@ def main() -> None:
               f"{r['skin_vs_truth']:.2f} | {r['full_vs_truth']:.2f} | {r['left_out'] or '—'} |")  # fmt: skip
     for method, overrides in extra.items():
         print(f"\n{method}: {' '.join(overrides)}")
+    for r in runs if args.player else ():
+        scores = player_psnr(r, args.player, args.out / f"player-{r.name}")
+        print(f"\n{r}: web player vs avatarkit's render of the skin, dB: {' '.join(f'{v:.2f}' for v in scores)} "
+              f"(min {min(scores):.2f})")
 
 
 if __name__ == "__main__":
