@@ -100,7 +100,12 @@ def usage() -> str:
 
 
 def one_line(exc: BaseException) -> str:
-    """An exception's message on one line, without Hydra's search-path listing."""
+    """An exception's message on one line, without Hydra's search-path listing; a filesystem
+    error that names its file says the cause in words."""
+    if isinstance(exc, OSError) and exc.errno is not None and exc.filename:
+        from avatarkit.outputs import os_error_message
+
+        return os_error_message(exc, exc.filename)
     text = str(exc).split("\nConfig search path")[0]
     text = " ".join(part.strip() for part in text.replace("\t", " ").splitlines() if part.strip())
     override = getattr(exc, "override", None)  # Hydra's parse errors name only the character

@@ -87,5 +87,5 @@ def test_bad_json_entries_name_the_frame(subject):
     with pytest.raises(AvatarkitError, match=r"transforms_val\.json frames\[0\]: key 'transform_matrix' missing"):
         _validate(subject)
     path.write_text("{")
-    with pytest.raises(AvatarkitError, match=r"transforms_val\.json: not valid json"):
+    with pytest.raises(AvatarkitError, match=r"transforms_val\.json: not valid JSON"):
         _validate(subject)

@@ -264,6 +264,12 @@ def test_render_out_is_new_empty_or_renders_own(run: Path, tmp_path: Path, capsy
     kept = tree(out)["keep.txt"]
     assert command(capsys, tmp_path, *args, f"out={out}")[0] == 0  # its own frames are replaced
     assert tree(out)["keep.txt"] == kept
+    (out / "exr").mkdir()
+    (out / "exr" / "00000.exr").write_bytes(b"the user's depth map where a frame goes")
+    before = tree(tmp_path)
+    refused(command(capsys, tmp_path, *args, "exr=true", f"out={out}"), str(out / "exr" / "00000.exr"),
+            "not written by avatarkit render")  # fmt: skip
+    assert tree(tmp_path) == before  # refused before rendering: no frame replaced
     (tmp_path / "link").symlink_to(out)
     refused(command(capsys, tmp_path, *args, f"out={tmp_path / 'link'}"), "symbolic link")
 
@@ -433,6 +439,17 @@ def test_disk_full_names_the_file(tmp_path: Path):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # what write() raises on a full disk
     assert str(info.value) == f"disk full while writing {target}"
     assert os.listdir(tmp_path / "out") == []  # no temporary left
+
+
+@pytest.mark.parametrize("code, words", [(errno.ENOSPC, "disk full while writing {p}"),
+                                         (errno.EDQUOT, "disk quota exceeded while writing {p}"),
+                                         (errno.EROFS, "{p}: on a read-only file system"),
+                                         (errno.EACCES, "{p}: permission denied")])  # fmt: skip
+def test_write_errors_are_said_in_words_on_the_command_line(tmp_path: Path, code: int, words: str):
+    from avatarkit.cli import one_line
+
+    target = tmp_path / "render" / "00000.png"
+    assert one_line(OSError(code, os.strerror(code), str(target))).startswith(words.format(p=target))
 
 
 CHILD = """
