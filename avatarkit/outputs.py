@@ -52,9 +52,10 @@ class Manifest:
         path = folder / MANIFEST
         if not os.path.lexists(path):
             return cls()
-        if not stat.S_ISREG(os.lstat(path).st_mode) or path.stat().st_size > MAX_MANIFEST_BYTES:
-            raise AvatarkitError(f"{path}: is {kind_of(path)} of {path.stat().st_size} bytes, not a manifest "
-                                 "avatarkit wrote; move it away")  # fmt: skip
+        info = os.lstat(path)
+        if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_MANIFEST_BYTES:
+            raise AvatarkitError(f"{path}: is {kind_of(path)} of {info.st_size} bytes, not a manifest avatarkit "
+                                 "wrote; move it away")  # fmt: skip
         manifest = cls()
         for line in path.read_text(errors="replace").splitlines():
             try:
@@ -244,9 +245,10 @@ def check_folder(folder: Path, purpose: str, setting: str) -> Manifest:
     if purpose in manifest.folders:
         return manifest
     if any(True for _ in folder.iterdir()):
-        whose = f"avatarkit {' and '.join(sorted(manifest.folders))}" if manifest.folders else "no avatarkit command"
-        raise AvatarkitError(f"{setting}={folder}: exists and is not empty, and its files were written by {whose}, "
-                             f"not by avatarkit {purpose}; give a new or empty folder (nothing was written)")  # fmt: skip
+        record = (f"its {MANIFEST} records avatarkit {' and '.join(sorted(manifest.folders))}" if manifest.folders
+                  else f"it has no {MANIFEST} of avatarkit's")  # fmt: skip
+        raise AvatarkitError(f"{setting}={folder}: exists and is not empty, and is not a folder avatarkit {purpose} "
+                             f"wrote ({record}); give a new or empty folder (nothing was written)")  # fmt: skip
     return manifest
 
 

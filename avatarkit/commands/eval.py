@@ -103,28 +103,29 @@ def is_current(run_dir: Path, protocol: Protocol, splits: list[str], max_frames:
 
 
 def aggregate(cfg: dict[str, Any], protocol: Protocol) -> None:
-    """Evaluates the runs below ``cfg['runs']`` that need it, then writes or prints the tables."""
+    """Evaluates the runs below ``cfg['runs']`` that need it, then writes or prints the tables.
+
+    The table folder is claimed before any run is evaluated (new, empty or eval's own).
+    """
     run_dirs = tables.find_runs(cfg["runs"])
     if not run_dirs:
         raise AvatarkitError(f"runs={cfg['runs']}: no run folder (with config.yaml) below the matched paths")
-    table = outputs.claim(Path(cfg["table"]), "eval table", "table") if cfg.get("table") else None  # before any work
-    usable = []
-    for run_dir in run_dirs:
-        try:
-            current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
-            if not (cfg["reuse"] and current):
-                print(f"evaluating {run_dir} (protocol {protocol.name})")
-                evaluate_run(cfg, protocol, run_dir)
-            usable.append(run_dir)
-        except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
-            print(f"skipped {run_dir}: {exc}")
-    results = tables.load_results(usable)
-    if table is not None:
-        try:
-            files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
-        finally:
-            outputs.release(table)
-        print(files["md"].read_text())
-        print("tables: " + ", ".join(str(p) for p in files.values()))
-    else:
-        print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))
+    claim = outputs.owning(Path(cfg["table"]), "eval table", "table") if cfg.get("table") else nullcontext()
+    with claim:
+        usable = []
+        for run_dir in run_dirs:
+            try:
+                current = is_current(run_dir, protocol, cfg["splits"], cfg["max_frames"], cfg["image_scale"])
+                if not (cfg["reuse"] and current):
+                    print(f"evaluating {run_dir} (protocol {protocol.name})")
+                    evaluate_run(cfg, protocol, run_dir)
+                usable.append(run_dir)
+            except AvatarkitError as exc:  # a crashed job of a sweep must not hide the others
+                print(f"skipped {run_dir}: {exc}")
+        results = tables.load_results(usable)
+        if not cfg.get("table"):
+            print(tables.markdown(tables.aggregate(results, cfg.get("metrics"))))
+            return
+        files = tables.write_tables(results, Path(cfg["table"]), cfg.get("metrics"))
+    print(files["md"].read_text())
+    print("tables: " + ", ".join(str(p) for p in files.values()))

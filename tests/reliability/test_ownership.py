@@ -317,10 +317,15 @@ def test_concurrent_evals_of_one_run_are_refused(own_run: Path):
 
 def test_a_table_into_a_users_folder_is_refused_before_evaluating(own_run: Path, tmp_path: Path, capsys):
     mine = user_folder(tmp_path / "tables")
-    before = tree(tmp_path)
+    before, mine_before = tree(tmp_path), tree(mine)
     refused(command(capsys, tmp_path, "eval", f"runs={own_run}", f"table={mine}", "max_frames=1", "splits=[val]"),
             f"table={mine}")  # fmt: skip
     assert tree(tmp_path) == before  # nothing evaluated either
+    for _ in range(2):  # a new folder, then eval's own
+        code, line = command(capsys, tmp_path, "eval", f"runs={own_run}", f"table={tmp_path / 'new'}", "max_frames=1",
+                             "splits=[val]")  # fmt: skip
+        assert code == 0, line
+    assert (tmp_path / "new" / "table.md").is_file() and tree(mine) == mine_before
 
 
 # ---------------------------------------------------------------------------------------
