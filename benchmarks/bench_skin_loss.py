@@ -96,7 +96,7 @@ def player_psnr(run_dir: Path, count: int, folder: Path) -> list[float]:
             cam = next(f for f in frames if f.timestep == pose.timestep)
             c = gltf_camera(cam, glb.world)
             page.evaluate("async ([k, K, w2c]) => { const p = await window.player; p.setCamera(K, w2c); "
-                          "p.setFrame(k); await p.settle(1500); }", [k, c["K"], c["w2c"]])  # fmt: skip
+                          "p.setFrame(k); await p.settle(); }", [k, c["K"], c["w2c"]])  # fmt: skip
             shot = screenshot(page, page.locator("canvas").first.bounding_box()).astype(np.float64) / 255
             with torch.no_grad():
                 ref = source.avatar.render(skinned(glb.skin, glb.motion[k]), cam, bg).rgb.cpu().numpy()

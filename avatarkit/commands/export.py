@@ -1,4 +1,5 @@
-"""``avatarkit export run=DIR|FILE``: world-space splats of a pose, the posed mesh, the avatar file."""
+"""``avatarkit export run=DIR|FILE``: world-space splats of a pose, the posed mesh, the avatar file,
+a skinned and animated glTF, a web player."""
 
 from __future__ import annotations
 
@@ -14,12 +15,17 @@ from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import MESH_FORMATS, write_mesh
 from avatarkit.export.bake import bake
 from avatarkit.export.ply import write_ply
-from avatarkit.avatar.poses import select_pose
+from avatarkit.avatar.poses import select_pose, sequence
 from avatarkit.avatar.source import open_source, save_avatar
 from avatarkit.devices import resolve_device
 from avatarkit.export.splat import write_splat
+from avatarkit.atomic import write_bytes
+from avatarkit.export.gltf import avatar_glb
+from avatarkit.export.web import player_settings, write_web
 
-FORMATS = ("ply", "splat", "mesh", "avatar")
+FORMATS = ("ply", "splat", "mesh", "avatar", "gltf", "web")
+#: Formats that hold one posed frame; gltf and web hold the canonical avatar and a motion.
+POSED = ("ply", "splat", "mesh")
 
 
 def plain_name(value: Any, fallback: str) -> str:
@@ -43,7 +49,8 @@ def formats_of(value) -> list[str]:
 
 def out_path(fmt: str, cfg: DictConfig, default_dir: Path, stem: str, avatar_name: str, several: bool) -> Path:
     """Where one format goes: ``out`` itself, ``out``'s stem with the format's suffix, or a default."""
-    suffix = {"ply": ".ply", "splat": ".splat", "mesh": f"_mesh.{cfg.mesh_format}", "avatar": ".avatar"}[fmt]
+    suffix = {"ply": ".ply", "splat": ".splat", "mesh": f"_mesh.{cfg.mesh_format}", "avatar": ".avatar",
+              "gltf": ".glb", "web": "_web"}[fmt]  # fmt: skip
     if cfg.out and not several:
         return Path(cfg.out)
     if cfg.out:
@@ -55,7 +62,7 @@ def out_path(fmt: str, cfg: DictConfig, default_dir: Path, stem: str, avatar_nam
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="export")
 @reports_errors
 def main(cfg: DictConfig) -> None:
-    check_settings(cfg, integers=("pose_index", "timestep"), optional=("timestep",))
+    check_settings(cfg, integers=("pose_index", "timestep"), numbers=("fps",), optional=("timestep",))
     formats = formats_of(cfg.format)
     if cfg.mesh_format not in MESH_FORMATS:
         raise AvatarkitError(f"mesh_format must be one of {list(MESH_FORMATS)}, got {cfg.mesh_format!r}")
@@ -65,7 +72,7 @@ def main(cfg: DictConfig) -> None:
     name = f"{plain_name(source.cfg.get('method_name'), 'avatar')}_{plain_name(source.cfg.get('subject'), 'subject')}"
     default_dir = source.out_dir("export")
     several = len(formats) > 1
-    posed = [f for f in formats if f != "avatar"]
+    posed = [f for f in formats if f in POSED]
     if posed:
         pose, notes = select_pose(source, cfg.split, cfg.timestep, cfg.pose_file, int(cfg.pose_index), cfg.canonical)
         body_out, gs = source.posed(pose)
@@ -84,7 +91,40 @@ def main(cfg: DictConfig) -> None:
                 faces = source.avatar.body.faces.cpu().numpy()
                 write_mesh(out, body_out.vertices[0].cpu().numpy(), faces)
                 print(f"wrote the body mesh of {pose.label} ({len(faces)} faces) to {out}")
+    if "gltf" in formats or "web" in formats:
+        export_skinned(cfg, source, formats, default_dir, name, several)
     if "avatar" in formats:
         out = out_path("avatar", cfg, default_dir, "", name, several)
         save_avatar(out, source)
         print(f"wrote the avatar ({len(source.avatar.gaussians)} Gaussians, step {source.step}) to {out}")
+
+
+def export_skinned(cfg: DictConfig, source, formats: list[str], default_dir: Path, name: str, several: bool) -> None:
+    """``format=gltf`` (one .glb) and ``format=web`` (a player folder): the canonical avatar,
+    its skin and the motion of ``pose_file`` or of the split (none with ``canonical=true``)."""
+    if cfg.canonical:
+        poses, notes, label = [], [], "canonical"
+    else:
+        poses, notes = sequence(source, cfg.split, cfg.pose_file)
+        label = Path(cfg.pose_file).stem if cfg.pose_file else cfg.split
+    glb = avatar_glb(source, poses, float(cfg.fps))
+    for note in notes + glb.skin.notes:
+        print(f"note: {note}")
+    stem = f"{name}_{plain_name(label, 'motion')}"
+    n, joints = len(glb.skin.gaussians.means), len(glb.skin.joint_names)
+    if "gltf" in formats:
+        out = out_path("gltf", cfg, default_dir, stem, name, several)
+        write_bytes(out, glb.data)
+        print(f"wrote {n} Gaussians skinned to {joints} joints, {len(poses)} frames of motion, to {out}")
+    if "web" in formats:
+        out = out_path("web", cfg, default_dir, stem, name, several)
+        frames = source.frames(cfg.split) or source.frames("all")
+        if not frames:
+            raise AvatarkitError(f"format=web: {source.origin} has no cameras to start the player from")
+        settings = player_settings(source, glb, frames[0], float(cfg.fps))
+        modules = Path(cfg.web_modules) if cfg.web_modules else None
+        write_web(out, glb.data, f"{stem}.glb", stem, settings, modules)
+        where = f"a copy in {out}/modules" if modules else "the jsDelivr CDN"
+        print(f"wrote the web player ({len(poses)} frames, JavaScript from {where}) to {out}; serve it with "
+              f"'python -m http.server -d {out}' and open http://localhost:8000")  # fmt: skip
+

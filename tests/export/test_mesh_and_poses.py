@@ -79,6 +79,6 @@ def test_export_command_writes_every_format(tiny_run, tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     n = len(open_source(str(tiny_run)).avatar.gaussians)
     assert (tmp_path / "rest.splat").stat().st_size == 32 * n
-    bad = subprocess.run([sys.executable, "-m", "avatarkit", "export", f"run={tiny_run}", "format=gltf"],
+    bad = subprocess.run([sys.executable, "-m", "avatarkit", "export", f"run={tiny_run}", "format=usdz"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)  # fmt: skip
     assert bad.returncode == 2 and "format must be one of" in bad.stderr and "Traceback" not in bad.stderr

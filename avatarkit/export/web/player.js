@@ -218,10 +218,16 @@ export async function startPlayer(root, settings) {
     get playing() { return playing; },
     /** Puts the camera at an OpenCV pinhole (K [3][3], world→camera [4][4] in glTF's world). */
     setCamera(K, w2c) { aim(K, w2c); },
-    /** Resolves after Spark has re-sorted and drawn the current state (a few frames). */
-    async settle(ms = 600) {
-      const until = performance.now() + ms;
-      while (performance.now() < until) await new Promise((r) => requestAnimationFrame(r));
+    /** Resolves once Spark has sorted and drawn the current state: at least ``ms`` and then
+     * ``frames`` drawn frames in a row with no sort running or pending (30 s at most). */
+    async settle(ms = 300, frames = 3) {
+      const start = performance.now();
+      let quiet = 0;
+      while (performance.now() - start < 30000) {
+        await new Promise((r) => requestAnimationFrame(r));
+        quiet = spark.sorting || spark.sortDirty ? 0 : quiet + 1;
+        if (quiet >= frames && performance.now() - start >= ms) return;
+      }
     },
   };
 }
