@@ -166,7 +166,7 @@ class Claim:
                 raise AvatarkitError(f"{path}: is {kind_of(path)}, not a file avatarkit {self.purpose} wrote")
             return rel
         raise AvatarkitError(f"{path}: exists and was not written by avatarkit {self.purpose} (its folder's "
-                             f"{MANIFEST} does not list it); move it away or give another output (nothing was written)")  # fmt: skip
+                             f"{MANIFEST} does not list it) and is left as it is; move it away or give another output")  # fmt: skip
 
     def record(self, paths: Iterable[Path]) -> None:
         """Checks ``paths`` and lists the new ones in the manifest before they are written."""

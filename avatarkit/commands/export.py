@@ -10,7 +10,8 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, ListConfig
 
-from avatarkit.cli import check_settings, reports_errors
+from avatarkit import outputs
+from avatarkit.cli import check_settings, refuse_added_keys, reports_errors
 from avatarkit.errors import AvatarkitError
 from avatarkit.export.mesh import MESH_FORMATS, write_mesh
 from avatarkit.export.bake import bake
@@ -62,6 +63,7 @@ def out_path(fmt: str, cfg: DictConfig, default_dir: Path, stem: str, avatar_nam
 @hydra.main(version_base="1.3", config_path="pkg://avatarkit.conf", config_name="export")
 @reports_errors
 def main(cfg: DictConfig) -> None:
+    refuse_added_keys(cfg, "export")
     check_settings(cfg, integers=("pose_index", "timestep"), numbers=("fps",), optional=("timestep",))
     formats = formats_of(cfg.format)
     if cfg.mesh_format not in MESH_FORMATS:
@@ -72,6 +74,7 @@ def main(cfg: DictConfig) -> None:
     name = f"{plain_name(source.cfg.get('method_name'), 'avatar')}_{plain_name(source.cfg.get('subject'), 'subject')}"
     default_dir = source.out_dir("export")
     several = len(formats) > 1
+    claim_targets(cfg, formats, default_dir, name, several)  # a file export did not write is refused now
     posed = [f for f in formats if f in POSED]
     if posed:
         pose, notes = select_pose(source, cfg.split, cfg.timestep, cfg.pose_file, int(cfg.pose_index), cfg.canonical)
@@ -128,3 +131,14 @@ def export_skinned(cfg: DictConfig, source, formats: list[str], default_dir: Pat
         print(f"wrote the web player ({len(poses)} frames, JavaScript from {where}) to {out}; serve it with "
               f"'python -m http.server -d {out}' and open http://localhost:8000")  # fmt: skip
 
+
+def claim_targets(cfg: DictConfig, formats: list[str], default_dir: Path, avatar_name: str, several: bool) -> None:
+    """Claims every output file of this export before any work (:mod:`avatarkit.outputs`): a
+    file ``out=`` names must be new or one an export wrote; files into the default folder are
+    checked as they are written (the web player's folder is new or empty, as
+    :func:`avatarkit.atomic.new_folder` makes it). The command's end releases the claims."""
+    files = [out_path(f, cfg, default_dir, "", avatar_name, several) for f in formats if f != "web"] if cfg.out else []
+    if not cfg.out and "avatar" in formats:
+        files = [out_path("avatar", cfg, default_dir, "", avatar_name, several)]
+    for folder in dict.fromkeys([default_dir, *(f.parent for f in files)]):
+        outputs.claim(folder, "export", "out", [f for f in files if f.parent == folder], whole=False)

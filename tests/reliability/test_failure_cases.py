@@ -486,8 +486,9 @@ def test_method_name_from_a_file_is_a_name(avatar_state: dict, tmp_path: Path):
     before = tree(tmp_path)
     result = cli("export", f"run={path}", "format=avatar", cwd=folder)
     assert result.returncode == 0, result.stderr
-    added = sorted(set(tree(tmp_path)) - set(before))
+    added = sorted(set(tree(tmp_path)) - set(before) - {"avatars/.avatarkit-outputs"})  # export's manifest
     assert len(added) == 1 and Path(added[0]).parent == Path("avatars"), added
+    assert Path(added[0]).name in (folder / ".avatarkit-outputs").read_text()
     assert "/" not in Path(added[0]).name and not Path(added[0]).name.startswith("."), added
 
 

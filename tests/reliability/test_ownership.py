@@ -274,6 +274,18 @@ def test_render_out_is_new_empty_or_renders_own(run: Path, tmp_path: Path, capsy
     refused(command(capsys, tmp_path, *args, f"out={tmp_path / 'link'}"), "symbolic link")
 
 
+def test_export_out_never_replaces_a_users_file(run: Path, tmp_path: Path, capsys):
+    mine = tmp_path / "scan.ply"
+    mine.write_bytes(b"ply\nthe user's own scan\n")
+    before = tree(tmp_path)
+    refused(command(capsys, tmp_path, "export", f"run={run}", f"out={mine}"), str(mine), "not written by avatarkit export")
+    assert tree(tmp_path) == before
+    out = tmp_path / "avatar.ply"
+    assert command(capsys, tmp_path, "export", f"run={run}", f"out={out}")[0] == 0
+    assert command(capsys, tmp_path, "export", f"run={run}", f"out={out}")[0] == 0  # export's own file
+    assert tree(tmp_path)["scan.ply"] == before["scan.ply"]
+
+
 def _eval(run_dir: Path, **settings):
     from avatarkit.commands.eval import evaluate_run
     from avatarkit.eval.protocol import Protocol
@@ -526,6 +538,6 @@ def test_deep_and_duplicate_json_are_named(tmp_path: Path, text: str, named: str
     assert str(root / "transforms_val.json") in str(info.value) and named in str(info.value)
 
 
-@pytest.mark.parametrize("cmd", ["eval", "render"])
+@pytest.mark.parametrize("cmd", ["eval", "export", "render"])
 def test_unknown_added_keys_are_refused(run: Path, tmp_path: Path, capsys, cmd: str):
     refused(command(capsys, tmp_path, cmd, f"run={run}", "+max_frame=3"), "+max_frame=3", "no such setting")
