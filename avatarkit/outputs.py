@@ -272,6 +272,9 @@ def claim(folder: Path, purpose: str, setting: str, files: Iterable[Path] = (), 
     if whole:
         manifest = check_folder(folder, purpose, setting)
     else:
+        if os.path.islink(folder):
+            raise AvatarkitError(f"{setting}: {folder} is a symbolic link (to {os.path.realpath(folder)}); avatarkit "
+                                 f"{purpose} writes only into a real folder: give the folder itself")  # fmt: skip
         if os.path.lexists(folder) and not folder.is_dir():
             raise AvatarkitError(f"{setting}: {folder} is {kind_of(folder)}, not a folder; nothing was written")
         manifest = Manifest.read(folder) if folder.is_dir() else Manifest()

@@ -284,6 +284,10 @@ def test_export_out_never_replaces_a_users_file(run: Path, tmp_path: Path, capsy
     assert command(capsys, tmp_path, "export", f"run={run}", f"out={out}")[0] == 0
     assert command(capsys, tmp_path, "export", f"run={run}", f"out={out}")[0] == 0  # export's own file
     assert tree(tmp_path)["scan.ply"] == before["scan.ply"]
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "linked").symlink_to(tmp_path / "elsewhere")
+    refused(command(capsys, tmp_path, "export", f"run={run}", f"out={tmp_path / 'linked' / 'a.ply'}"), "symbolic link")
+    assert not any((tmp_path / "elsewhere").iterdir())
 
 
 def _eval(run_dir: Path, **settings):
