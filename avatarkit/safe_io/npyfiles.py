@@ -9,6 +9,7 @@ file cannot run code; anything else is refused with the file's name.
 from __future__ import annotations
 
 import math
+import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 
 from avatarkit.safe_io.pickles import SafeUnpickler, checked_stream
 from avatarkit.errors import AvatarkitError
+from avatarkit.safe_io.files import require_file
 
 
 class _DataUnpickler(SafeUnpickler):
@@ -74,6 +76,15 @@ def check_declared(where: str, shape: tuple[int, ...], dtype: np.dtype, availabl
                              f"{max_bytes} bytes this file may hold")  # fmt: skip
 
 
+def _regular(path: Path) -> Path:
+    """``path`` if it is a regular file; a FIFO, a device or a folder is named for what it is."""
+    if not path.is_file():
+        if os.path.lexists(path):
+            require_file(path, "numpy file")
+        raise AvatarkitError(f"{path}: file missing")
+    return path
+
+
 def load_npy(path: Path, expected: tuple[int | None, ...] | None = None, max_bytes: int = MAX_ARRAY_BYTES) -> Any:
     """The contents of a ``.npy`` file: an array, or the object a pickled 0-d array holds.
 
@@ -87,9 +98,7 @@ def load_npy(path: Path, expected: tuple[int | None, ...] | None = None, max_byt
     Returns:
         The array; for object arrays of one element (a pickled dict), that element.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise AvatarkitError(f"{path}: file missing")
+    path = _regular(Path(path))
     try:
         with open(path, "rb") as f:
             shape, fortran, dtype = _read_header(f)
@@ -144,9 +153,7 @@ def load_npz(path: Path, expected: dict[str, tuple[int | None, ...]] | None = No
         expected: shapes of keys the reader needs (None entries: any size); others any shape.
         max_bytes: the largest array accepted.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise AvatarkitError(f"{path}: file missing")
+    path = _regular(Path(path))
     for key, (shape, dtype) in npz_headers(path, max_bytes).items():
         if expected and key in expected:
             check_declared(f"{path} key '{key}'", shape, dtype, math.prod(shape) * dtype.itemsize, max_bytes, expected[key])

@@ -505,6 +505,7 @@ def test_a_file_size_limit_names_the_file_in_words(tmp_path: Path):
 @pytest.mark.parametrize("kind", ["fifo", "dev_zero", "folder"])
 def test_special_files_are_named_for_what_they_are(own_run: Path, kind: str):
     from avatarkit.avatar import avatar_file, checkpoint, run_config
+    from avatarkit.safe_io.npyfiles import load_npz
 
     def make(path: Path) -> None:
         path.unlink() if path.exists() else None
@@ -521,7 +522,8 @@ def test_special_files_are_named_for_what_they_are(own_run: Path, kind: str):
     make(ckpt)
     make(own_run / "config.yaml")
     make(own_run / "x.avatar")
-    for read, path in ((checkpoint.load, ckpt), (avatar_file.read, own_run / "x.avatar"),
+    make(own_run / "x.npz")
+    for read, path in ((checkpoint.load, ckpt), (avatar_file.read, own_run / "x.avatar"), (load_npz, own_run / "x.npz"),
                        (lambda p: run_config.read(p.parent), own_run / "config.yaml")):  # fmt: skip
         with pytest.raises(AvatarkitError) as info:
             read(path)
