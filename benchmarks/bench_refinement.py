@@ -4,8 +4,9 @@ For each chosen method and case, trains on the synthetic subject with the given 
 (``data.fit_noise`` / ``data.camera_noise``), then evaluates novel view (val: held-out
 cameras at the training timesteps, posed with the refined parameters where the run learned
 them) and novel pose (test) on every frame, and novel pose again on the first
-``--tto-frames`` test frames with and without eval's test-time pose fit (``protocol.tto``:
-GART's ZJU-MoCap settings, SGD 50 steps, lr 4e-3, ×0.5 every 20). Each finished run
+``--tto-frames`` test frames with and without eval's test-time pose fit (``protocol.tto``;
+on a body GART's ZJU-MoCap settings, SGD 50 steps, lr 4e-3, ×0.5 every 20; on a head Adam,
+see :func:`tto_overrides`). Each finished run
 appends its row to ``<out>/rows.jsonl``, so a stopped sweep keeps what it measured;
 ``--report`` prints the Markdown table of the rows gathered so far.
 
@@ -27,49 +28,59 @@ HEAD_METHODS = {"gaussianavatars"}
 REFINE = {"off": ["train.refine_poses.enabled=false"], "on": []}
 
 
-def fit(joint_deg: float) -> list[str]:
-    """Tracker-like noise: ``joint_deg`` per joint and axis, half that on the root, 1 cm per 2°."""
+def fit(joint_deg: float, head: bool) -> list[str]:
+    """Tracker-like noise: ``joint_deg`` per joint and axis, half that on the root, and per
+    degree 5 mm of translation on a body, 0.5 mm on a head (a head tracker's translation
+    error is far below a body's)."""
+    transl = joint_deg * (5e-4 if head else 5e-3)
     return [f"data.fit_noise.joint_deg={joint_deg}", f"data.fit_noise.root_deg={joint_deg / 2}",
-            f"data.fit_noise.transl_m={joint_deg / 200}"]  # fmt: skip
+            f"data.fit_noise.transl_m={transl:g}"]  # fmt: skip
 
 
-#: case -> (train overrides, what it is)
+#: case -> (train overrides given head or body, what it is)
 CASES = {
-    "clean": (REFINE["off"], "exact fits and cameras, no refinement"),
-    "clean_refined": (REFINE["on"], "exact fits and cameras, the method's own refinement"),
-    "fit1.5": (fit(1.5) + REFINE["off"], "fit noise 1.5° per joint, no refinement"),
-    "fit1.5_refined": (fit(1.5) + REFINE["on"], "fit noise 1.5° per joint, the method's refinement"),
-    "fit3": (fit(3.0) + REFINE["off"], "fit noise 3° per joint, no refinement"),
-    "fit3_refined": (fit(3.0) + REFINE["on"], "fit noise 3° per joint, the method's refinement"),
+    "clean": (lambda head: REFINE["off"], "exact fits and cameras, no refinement"),
+    "clean_refined": (lambda head: REFINE["on"], "exact fits and cameras, the method's own refinement"),
+    "fit1.5": (lambda head: fit(1.5, head) + REFINE["off"], "fit noise 1.5° per joint, no refinement"),
+    "fit1.5_refined": (lambda head: fit(1.5, head) + REFINE["on"], "fit noise 1.5° per joint, the method's refinement"),
+    "fit3": (lambda head: fit(3.0, head) + REFINE["off"], "fit noise 3° per joint, no refinement"),
+    "fit3_refined": (lambda head: fit(3.0, head) + REFINE["on"], "fit noise 3° per joint, the method's refinement"),
     # the camera cases leave the poses alone, so that they compare with "clean"
-    "pp05": (["data.camera_noise.principal_px=0.5"] + REFINE["off"], "principal point off by 0.5 px, no refinement"),
-    "pp05_refined": (["data.camera_noise.principal_px=0.5", "train.refine_cameras.enabled=true"] + REFINE["off"],
+    "pp05": (lambda head: ["data.camera_noise.principal_px=0.5"] + REFINE["off"],
+             "principal point off by 0.5 px, no refinement"),
+    "pp05_refined": (lambda head: ["data.camera_noise.principal_px=0.5", "train.refine_cameras.enabled=true"] + REFINE["off"],
                      "principal point off by 0.5 px, camera refinement"),
 }
 
 
 def tto_overrides(method: str) -> list[str]:
-    params = ("[global_orient,neck_pose,jaw_pose,transl,expression]" if method in HEAD_METHODS
-              else "[global_orient,body_pose,transl]")  # fmt: skip
-    return ["protocol.tto.enabled=true", "protocol.tto.splits=[test]", "protocol.tto.steps=50", "protocol.tto.lr=4e-3",
-            "protocol.tto.decay_every=20", f"protocol.tto.params={params}"]  # fmt: skip
+    """GART's ZJU-MoCap test-time fit on a body; on a head (no official one: GaussianAvatars
+    has none) Adam 1e-3 on FLAME's rotations and translation, since SGD at GART's rate
+    diverges on FLAME's parameters (36.7 → 21.2 dB measured on the exact fits)."""
+    common = ["protocol.tto.enabled=true", "protocol.tto.splits=[test]", "protocol.tto.steps=50", "protocol.tto.decay_every=20"]
+    if method in HEAD_METHODS:
+        return [*common, "protocol.tto.optimizer=adam", "protocol.tto.lr=1e-3",
+                "protocol.tto.params=[global_orient,neck_pose,jaw_pose,transl]"]  # fmt: skip
+    return [*common, "protocol.tto.lr=4e-3", "protocol.tto.params=[global_orient,body_pose,transl]"]
 
 
 def scores(results: Path) -> dict[str, float]:
     splits = json.loads(results.read_text())["splits"]
-    return {name: split["metrics"]["psnr"] for name, split in splits.items()}
+    return {name: split["psnr"] for name, split in splits.items()}
 
 
 def run_case(method: str, case: str, out: Path, tto_frames: int, seed: int, extra: list[str]) -> dict:
     run_dir = out / f"{method}-{case}-s{seed}"
-    overrides = [*CASES[case][0], *extra]
+    overrides = [*CASES[case][0](method in HEAD_METHODS), *extra]
     avatarkit = [sys.executable, "-m", "avatarkit"]
-    subprocess.run([*avatarkit, "train", f"method={method}", f"hydra.run.dir={run_dir}", "train.preview_every=0",
-                    f"seed={seed}", *overrides], check=True)  # fmt: skip
-    subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false"], check=True)
+    if not (run_dir / "results.json").is_file():  # a sweep run again keeps the runs it finished
+        subprocess.run([*avatarkit, "train", f"method={method}", f"hydra.run.dir={run_dir}", "train.preview_every=0",
+                        f"seed={seed}", *overrides], check=True)  # fmt: skip
+        subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false"], check=True)
     full = scores(run_dir / "results.json")
-    subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false", "splits=[test]",
-                    f"max_frames={tto_frames}", "protocol.name=tto_bench", *tto_overrides(method)], check=True)  # fmt: skip
+    if not (run_dir / "results-tto_bench.json").is_file():
+        subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false", "splits=[test]",
+                        f"max_frames={tto_frames}", "protocol.name=tto_bench", *tto_overrides(method)], check=True)  # fmt: skip
     tto = scores(run_dir / "results-tto_bench.json")
     return {"method": method, "case": case, "seed": seed, "novel_view": full["val"], "novel_pose": full["test"],
             "tto_frames": tto_frames, "novel_pose_subset": tto["test"], "novel_pose_tto": tto["test_tto"],

@@ -89,6 +89,29 @@ class CameraRefineSettings:
         check_range("train.refine_cameras.from_step", self.from_step, 0, integer=True)
 
 
+#: Per-frame body parameters by their smplx names, of every body a method may be swapped onto.
+FRAME_PARAMETERS = ("global_orient", "body_pose", "transl", "neck_pose", "jaw_pose", "leye_pose", "reye_pose",
+                    "expression", "left_hand_pose", "right_hand_pose")  # fmt: skip
+
+
+def refined_names(lr: dict[str, float], available: list[str]) -> list[str]:
+    """The parameters of ``train.refine_poses.lr`` that the subject's body takes, in order.
+
+    A method's rates name its own body's parameters (GaussianAvatars FLAME's jaw, GART SMPL's
+    body pose); swapped onto another body, those that body lacks are left out. A name that no
+    body takes is a typo and refused.
+
+    Args:
+        lr: the rates by parameter name.
+        available: the dataset's per-timestep parameter names.
+    """
+    unknown = sorted(set(lr) - set(FRAME_PARAMETERS) - set(available))
+    if unknown:
+        raise AvatarkitError(f"train.refine_poses.lr names {unknown}, which no body takes per frame; "
+                             f"this dataset's parameters are {sorted(available)}")  # fmt: skip
+    return [n for n in lr if n in available]
+
+
 def settings_of(cls: type, key: str, value: Any):
     """A settings dataclass from its config mapping, unknown keys named."""
     value = dict(value or {})
@@ -156,7 +179,6 @@ class PoseRefinement(nn.Module):
 
     def params(self, timestep: int, given: dict[str, Tensor]) -> dict[str, Tensor]:
         """``given`` with the learned parameters of ``timestep`` in place. {name: [1, k]}"""
-        row = self.rows[timestep]
         return {**given, **{n: self._given_form(n, v) for n, v in self.stored(timestep).items()}}
 
     def stored(self, timestep: int) -> dict[str, Tensor]:

@@ -142,7 +142,9 @@ class LBS(Deformer):
         # initialisation: one Gaussian per canonical vertex, after midpoint subdivisions
         subdivisions: int = 0  # midpoint subdivisions of the canonical mesh before placing one Gaussian per vertex
         init_count: int = 0  # > 0: subdivide to this many vertices instead (the largest faces last)
-        init_scale: str = "knn"  # knn (3-NN distance, isotropic) | area (disc + half thickness) | edge (½ max edge)
+        # knn (3-NN distance, isotropic) | area (disc + half thickness) | edge (½ max edge) |
+        # edge_pairs (HUGS: ½ the larger distance between the first two incident edges' endpoints)
+        init_scale: str = "knn"
         init_rotation: str = "identity"  # identity | normal (z = vertex normal)
         init_opacity: float = 0.1
         init_color: str | float = "random"  # random (uniform RGB) | a grey level in [0, 1]
@@ -191,7 +193,7 @@ class LBS(Deformer):
 
     def __init__(self, cfg: Any, body: BodyModel):
         super().__init__(cfg, body)
-        choices = {"shape_output": ("covariance", "quaternion"), "init_scale": ("knn", "area", "edge"),
+        choices = {"shape_output": ("covariance", "quaternion"), "init_scale": ("knn", "area", "edge", "edge_pairs"),
                    "init_rotation": ("identity", "normal")}  # fmt: skip
         for key, allowed in choices.items():
             if getattr(cfg, key) not in allowed:
@@ -263,6 +265,8 @@ class LBS(Deformer):
         elif cfg.init_scale == "area":
             r = np.sqrt(areas / np.pi)
             s = np.stack([r, r, 0.5 * r], 1)
+        elif cfg.init_scale == "edge_pairs":
+            s = (0.5 * first_edge_pair_distance(v, f))[:, None].repeat(3, 1)
         else:
             edges = np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1)  # [F, 3]
             longest = np.zeros(n)
@@ -410,3 +414,26 @@ class PoseResidual(LBS):
         code = pose_features(posed.joint_transforms[0], self.body.parents).to(means.dtype)
         d_mean, d_rot, d_scale, d_opacity = self.residual(gaussians["means"], code)
         return self.output(gaussians, means + d_mean, frames @ d_rot, scales * d_scale.exp(), logits + d_opacity)
+
+
+def first_edge_pair_distance(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """HUGS's initial size of each vertex (``hugs_trimlp.py::initialize``): of the mesh's unique
+    edges in trimesh's order (each sorted, then lexicographic), the first two incident to the
+    vertex, e0 and e1; the larger of |v[e0[0]] − v[e1[0]]| and |v[e0[1]] − v[e1[1]]| (HUGS indexes
+    ``edges[selected][0]`` and ``[1]``: two edges, not one edge's two ends).
+
+    Args:
+        v: vertices. [V, 3]
+        f: triangles. [F, 3]
+
+    Returns:
+        The distance per vertex. [V]
+    """
+    edges = np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)  # [E, 2] lexicographic
+    ends = edges.reshape(-1)  # edge i's ends at 2i and 2i + 1
+    order = np.argsort(ends, kind="stable")  # by vertex, then by edge index
+    first = np.searchsorted(ends[order], np.arange(len(v)))
+    if np.any(np.bincount(ends, minlength=len(v)) < 2):
+        raise AvatarkitError("deformer.init_scale=edge_pairs needs every vertex on at least two edges")
+    e0, e1 = edges[order[first] // 2], edges[order[first + 1] // 2]  # [V, 2] each
+    return np.linalg.norm(v[e0] - v[e1], axis=-1).max(1)

@@ -21,6 +21,7 @@ import yaml
 from tqdm import tqdm
 
 from avatarkit import atomic, memory
+from avatarkit.outputs import os_error_message
 from avatarkit.devices import out_of_memory_names, peak_memory_mb, resolve_device, to_device, to_host
 from avatarkit.checks import check_range
 from avatarkit.body_models import named_body_config
@@ -31,7 +32,7 @@ from avatarkit.densifiers import DENSIFIERS, StepContext
 from avatarkit.avatar import checkpoint
 from avatarkit.avatar.run_config import config_hash
 from avatarkit.avatar.refinement import (CameraRefineSettings, CameraRefinement, PoseRefineSettings,
-                                         PoseRefinement, refinement_state, settings_of)
+                                         PoseRefinement, refined_names, refinement_state, settings_of)
 from avatarkit.avatar.body_box import box_mask
 from avatarkit.avatar.avatar import (Avatar, body_args, build_components, camera_extent, raster_settings, scaled_camera,
                                      training_shape)
@@ -55,6 +56,10 @@ class TrainSettings:
     on_nonfinite: str = "stop"  # NaN/Inf in loss, gradient or parameter: "stop" | "rollback"
     rollback_lr_factor: float = 0.5  # "rollback": learning rates are multiplied by this
     random_background: bool = False  # GART/HUGS: a random background colour every step (needs masks)
+    # 3DGS-derived loops (GaussianAvatars, GauHuman, HUGS) densify between backward and the
+    # optimiser step, so the rebuilt Gaussian tensors (no gradient yet) skip that step's update
+    densify_before_step: bool = False
+    frame_order: str = "uniform"  # uniform: one frame drawn with replacement per step (GART) | epochs: shuffled passes
     device_images_mb: float = 2048.0  # off the CPU: training images kept on the device up to this size
     # per-timestep body parameters and per-camera calibration learned with the avatar (avatar/refinement.py)
     refine_poses: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(PoseRefineSettings()))
@@ -69,6 +74,8 @@ class TrainSettings:
         check_range("train.preview_every", self.preview_every, 0, integer=True)
         # the loop saves when step % checkpoint_every == 0
         check_range("train.checkpoint_every", self.checkpoint_every, 1, integer=True)
+        if self.frame_order not in ("uniform", "epochs"):
+            raise AvatarkitError(f"train.frame_order must be 'uniform' or 'epochs', got {self.frame_order!r}")
         if self.on_nonfinite not in ("stop", "rollback"):
             raise AvatarkitError(f"train.on_nonfinite must be 'stop' or 'rollback', got {self.on_nonfinite!r}")
         check_range("train.rollback_lr_factor", self.rollback_lr_factor, 0, 1, open_low=True, open_high=True)
@@ -111,6 +118,16 @@ def _open_log(path: Path) -> TextIO:
     return log
 
 
+def append_line(log: TextIO, path: Path, line: str) -> None:
+    """Appends one whole line to the open log at ``path`` and flushes it; a filesystem error
+    (a full disk) becomes one line naming the file and the cause."""
+    try:
+        log.write(line + "\n")
+        log.flush()
+    except OSError as exc:
+        raise AvatarkitError(os_error_message(exc, path)) from exc
+
+
 class Trainer:
     """Trains one avatar from a resolved run config (plain dicts, as the CLI hands it over).
 
@@ -136,6 +153,7 @@ class Trainer:
         # The frame sampler and the random backgrounds draw on the CPU on every device, so a
         # run samples the same frames wherever it trains, and its state is device-free.
         self.rng = torch.Generator().manual_seed(cfg["seed"])
+        self.epoch: list[int] = []  # frame_order=epochs: the frames left in this pass, drawn from the end
 
         self.data, body, deformer = build_components(cfg)
         # config.yaml, checkpoints and avatar files name the body model that ran, not 'auto'
@@ -192,8 +210,8 @@ class Trainer:
         poses = settings_of(PoseRefineSettings, "train.refine_poses", self.settings.refine_poses)
         cameras = settings_of(CameraRefineSettings, "train.refine_cameras", self.settings.refine_cameras)
         scale = self.schedule.iterations / paper_iterations
-        self.poses = (PoseRefinement(self.body_params, list(poses.lr), poses.joint, poses.rotation).to(self.device)
-                      if poses.enabled else None)  # fmt: skip
+        names = refined_names(poses.lr, list(self.body_params[min(self.body_params)])) if poses.enabled else []
+        self.poses = PoseRefinement(self.body_params, names, poses.joint, poses.rotation).to(self.device) if names else None
         self.cameras = CameraRefinement([f.camera for f in self.frames]).to(self.device) if cameras.enabled else None
         groups = [*(self.poses.groups(poses.lr) if self.poses else []), *(self.cameras.groups(cameras.lr) if self.cameras else [])]
         for group in groups:
@@ -307,7 +325,7 @@ class Trainer:
 
     def _step(self) -> dict[str, float]:
         timer = self.stage_timer
-        index = int(torch.randint(len(self.frames), (1,), generator=self.rng))  # cpu: the sampler's generator
+        index = self._next_frame()
         frame = self.frames[index]
         gt, fg = self.images.get(index)  # [H, W, 3], [H, W, 1] or None
         background = self.background
@@ -336,6 +354,16 @@ class Trainer:
         with timer.stage("finite_checks"):
             self._check_finite("loss", {"total": loss.detach()})
             self._check_finite("gradient", {g["name"]: g["params"][0].grad for g in self._groups()})
+        densify = lambda step: self.densifier.step_post_backward(  # noqa: E731
+            StepContext(step=step, gaussians=g, means2d=out.meta.means2d, radii=out.meta.radii,
+                        world_scales_of=gs.axis_scales,
+                        width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
+                        schedule=self.schedule.densify, deformer=self.avatar.deformer,
+                        error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
+        )
+        if self.settings.densify_before_step:
+            with timer.stage("densifier"):
+                densify(self.step + 1)  # the step being taken, counted
         with timer.stage("optimiser"):
             self.optimizer.step()
             self._capture_step()
@@ -344,18 +372,21 @@ class Trainer:
         with timer.stage("optimiser"):
             self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
-        with timer.stage("densifier"):
-            self.densifier.step_post_backward(
-                StepContext(step=self.step, gaussians=g, means2d=out.meta.means2d, radii=out.meta.radii,
-                            world_scales_of=gs.axis_scales,
-                            width=out.rgb.shape[1], height=out.rgb.shape[0], extent=self.extent,
-                            schedule=self.schedule.densify, deformer=self.avatar.deformer,
-                            error=(out.rgb.detach() - gt).abs().mean(-1))  # fmt: skip
-            )
+        if not self.settings.densify_before_step:
+            with timer.stage("densifier"):
+                densify(self.step)
         with torch.no_grad():
             stats = {"loss": float(loss), "psnr": float(psnr(out.rgb.clamp(0, 1), gt)), "n": len(g)}
         stats |= {k: float(v.detach()) for k, v in terms.items()}
         return stats
+
+    def _next_frame(self) -> int:
+        """The index of the next training frame, drawn with the CPU generator."""
+        if self.settings.frame_order == "uniform":
+            return int(torch.randint(len(self.frames), (1,), generator=self.rng))  # cpu: the sampler's generator
+        if not self.epoch:  # a new pass in a new order (3DGS's viewpoint stack, a shuffled DataLoader)
+            self.epoch = torch.randperm(len(self.frames), generator=self.rng).tolist()  # cpu: the sampler's generator
+        return self.epoch.pop()
 
     def _groups(self) -> list[dict[str, Any]]:
         """Every parameter group: the avatar's and the learned capture's."""
@@ -445,8 +476,7 @@ class Trainer:
                     if device_peak is not None:
                         last["peak_device_memory_mb"] = device_peak
                     window.clear()
-                    log.write(json.dumps(last) + "\n")
-                    log.flush()
+                    append_line(log, self.run_dir / "metrics.jsonl", json.dumps(last))
                     bar.set_postfix(loss=f"{last['loss']:.4f}", psnr=f"{last['psnr']:.2f}", n=len(self.avatar.gaussians))
                 if self.settings.preview_every and self.step % self.settings.preview_every == 0:
                     self.preview()
@@ -470,7 +500,8 @@ class Trainer:
 
     def state(self) -> dict[str, Any]:
         """Everything a resume needs, as CPU tensors: a checkpoint opens on any device."""
-        rng = {"torch": torch.get_rng_state(), "sampler": self.rng.get_state()}
+        rng = {"torch": torch.get_rng_state(), "sampler": self.rng.get_state(),
+               "epoch": torch.tensor(self.epoch, dtype=torch.long)}  # cpu: checkpoint data  fmt: skip
         if self.device.type == "cuda":  # the device's own stream (densifiers draw there)
             rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return to_host({
@@ -506,6 +537,7 @@ class Trainer:
         self._load_refinement(state)
         torch.set_rng_state(state["rng"]["torch"])
         self.rng.set_state(state["rng"]["sampler"])
+        self.epoch = [int(i) for i in state["rng"].get("epoch", [])]
         if self.device.type == "cuda" and "cuda" in state["rng"]:
             torch.cuda.set_rng_state(state["rng"]["cuda"], self.device)
         self.step, self.elapsed, self.lr_scale = state["step"], state["elapsed_s"], state["lr_scale"]

@@ -423,3 +423,21 @@ def test_gart_adds_the_global_translation_once(body):
         moved = deformer(gs, body(**pose, transl=transl)).means
         still = deformer(gs, body(**pose)).means
     torch.testing.assert_close(moved - still, transl.expand_as(moved), rtol=0, atol=1e-5)
+
+
+def test_hugs_initial_scale_is_its_loop_over_trimesh_edges():
+    """hugs_trimlp.py::initialize, written out: for each vertex, the edges of trimesh's
+    edges_unique that touch it; ``edges[selected][0]`` and ``[1]`` are the first two of them."""
+    from avatarkit.deformers.lbs import first_edge_pair_distance
+
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(0)
+    v = np.asarray(mesh.vertices) * rng.uniform(0.8, 1.2, (len(mesh.vertices), 1))
+    f = np.asarray(mesh.faces)
+    edges = trimesh.Trimesh(vertices=v, faces=f, process=False).edges_unique
+    expected = np.zeros(len(v))
+    for i in range(len(v)):
+        selected = edges[np.any(edges == i, axis=-1)]
+        expected[i] = np.linalg.norm(v[selected[0]] - v[selected[1]], axis=-1).max()
+    np.testing.assert_allclose(first_edge_pair_distance(v, f), expected, rtol=1e-12)
+    assert compose_group("deformer", "hugs")["init_scale"] == "edge_pairs"

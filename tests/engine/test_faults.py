@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import random
 import signal
@@ -14,7 +15,7 @@ import pytest
 import torch
 
 from avatarkit.avatar import checkpoint
-from avatarkit.engine.trainer import NonFiniteError, Trainer
+from avatarkit.engine.trainer import NonFiniteError, Trainer, append_line
 from avatarkit.errors import AvatarkitError
 from builders import FAST, compose_run
 
@@ -117,3 +118,12 @@ def test_a_checkpoint_that_runs_code_is_refused(tmp_path):
     with pytest.raises(AvatarkitError, match="not a loadable avatarkit checkpoint"):
         checkpoint.load(path)
     assert not marker.exists()
+
+
+def test_a_full_disk_while_logging_names_the_metrics_file(tmp_path):
+    class FullDisk:
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(AvatarkitError, match=f"disk full while writing {tmp_path / 'metrics.jsonl'}"):
+        append_line(FullDisk(), tmp_path / "metrics.jsonl", "{}")

@@ -12,7 +12,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from avatarkit.avatar import checkpoint
-from avatarkit.avatar.refinement import CameraRefinement, PoseRefinement
+from avatarkit.avatar.refinement import CameraRefinement, PoseRefinement, refined_names
 from avatarkit.avatar.run import load_run
 from avatarkit.data.base import Frame
 from avatarkit.data.perturbation import CameraNoise, FitNoise, build_dataset, perturb_camera, perturb_params
@@ -180,6 +180,16 @@ def test_pose_refinement_starts_at_the_given_parameters(rotation, joint):
         PoseRefinement(given, ["jaw_pose"])
 
 
+def test_a_method_swapped_onto_another_body_refines_what_that_body_has():
+    head = ["betas", "expression", "global_orient", "jaw_pose", "leye_pose", "neck_pose", "reye_pose", "transl"]
+    gart = {"global_orient": 1e-4, "body_pose": 1e-4, "transl": 1e-4}
+    assert refined_names(gart, head) == ["global_orient", "transl"]  # GART on a FLAME head
+    assert refined_names(OFFICIAL["gaussianavatars"][0], ["betas", "global_orient", "body_pose", "transl"]) == [
+        "global_orient", "transl"]  # GaussianAvatars on an SMPL body  fmt: skip
+    with pytest.raises(AvatarkitError, match=r"names \['bodypose'\], which no body takes"):
+        refined_names({"bodypose": 1e-4}, head)
+
+
 #: The official refinement settings, written out from each code (docs/methods.md):
 #: GART solver.py _get_pose_optimizer + profiles/people/people_2m.yaml, HUGS hugs_trimlp.py
 #: setup_optimizer (its transl left out by the betas check) + cfg_files hugs_human.yaml,
@@ -251,3 +261,21 @@ def test_refinement_resumes_and_reaches_eval(tmp_path):
     for f in run.data.frames("train"):
         np.testing.assert_allclose(corrected[f.camera].K, whole.cameras.corrected(f).K, atol=1e-6)
         assert not np.array_equal(corrected[f.camera].K, f.K)
+
+
+def test_refinement_beats_the_same_run_without_it_on_noisy_fits(tmp_path):
+    """GauHuman (no per-frame parameters of its own) on tracker-like fits of the small body
+    (tests/engine/test_learning.py's case), with and without learned root, body pose and
+    translation at rates made for 200 steps."""
+    from builders import fast
+    from learning_checks import novel_view_psnr
+
+    noisy = ["method=gauhuman", *fast("gauhuman"), "train.image_scale=0.5", "train.iterations=200",
+             "train.checkpoint_every=200", "data.fit_noise.joint_deg=5", "data.fit_noise.root_deg=3",
+             "data.fit_noise.transl_m=0.02"]  # fmt: skip
+    rates = "{global_orient: 3e-3, body_pose: 3e-3, transl: 1e-3}"
+    scores = {}
+    for name, extra in (("given", []), ("refined", ["train.refine_poses.enabled=true", f"+train.refine_poses.lr={rates}"])):
+        Trainer(compose_run([*noisy, *extra]), tmp_path / name).fit()
+        scores[name] = novel_view_psnr(tmp_path / name)
+    assert scores["refined"] > scores["given"] + 0.5, scores

@@ -122,10 +122,10 @@ def test_viewer_camera_follows_opencv_axes():
 
 def test_smpl_bodies_get_their_main_joints():
     from avatarkit.body_models import BODY_MODELS
-    from avatarkit.data.base import DATASETS
+    from avatarkit.data.perturbation import build_dataset
     from builders import FAST, compose_run
 
-    data = DATASETS.build(compose_run(["method=gart", *FAST])["data"])
+    data = build_dataset(compose_run(["method=gart", *FAST])["data"])
     body = BODY_MODELS.build({"name": "smpl", "model_path": str(data.body_model_path)})
     controls = joint_controls(body)
     labels = [c.label for c in controls]

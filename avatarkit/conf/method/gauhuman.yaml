@@ -17,7 +17,10 @@ schedule:
 
 data:
   background: [0.0, 0.0, 0.0]
-# train.sh_degree 3: the default
+
+train:                     # sh_degree 3: the default
+  densify_before_step: true  # train.py (3DGS's loop): densify_and_prune between backward and optimizer.step
+  frame_order: epochs        # 3DGS's viewpoint stack: pop a random camera until the stack is empty
 
 # lr.extra: weight_source.offsets and refiner 5e-5, the deformer's own rates (LBS.learning_rates)
 

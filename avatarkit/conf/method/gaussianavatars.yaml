@@ -16,6 +16,8 @@ schedule:
   floors: {densify_every: 100, opacity_reset_every: 1000, sh_up_every: 100}
 
 train:
+  densify_before_step: true # train.py: densify_and_prune and reset_opacity between backward and optimizer.step
+  frame_order: epochs       # DataLoader(shuffle=True) over the training cameras
   refine_poses:             # flame_gaussian_model.py training_setup: every timestep's FLAME parameters,
     enabled: true           # one [T, k] tensor each, in the one Adam (eps 1e-15) from the first step
     lr: {global_orient: 1.0e-5, neck_pose: 1.0e-5, jaw_pose: 1.0e-5, leye_pose: 1.0e-5, reye_pose: 1.0e-5,

@@ -20,6 +20,8 @@ schedule:
 train:
   sh_degree: 0
   random_background: true
+  densify_before_step: true  # gs_trainer.py: human_densification between backward and optimizer.step
+  frame_order: epochs        # RandomIndexIterator: a shuffled pass over the frames
   refine_poses:            # hugs_trimlp.py create_body_pose / setup_optimizer: every training frame's
     enabled: true          # global_orient and body_pose, one 6-d tensor each, lr smpl_pose, constant, every step,
     lr: {global_orient: 1.0e-4, body_pose: 1.0e-4}  # in the one Adam (eps 1e-15); transl is never added
