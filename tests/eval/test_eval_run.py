@@ -86,6 +86,7 @@ def test_gauhuman_protocol_fills_outside_the_box_and_records_missing_lpips(run_d
     pred, _ = read_rgb(run_dir / "predictions-gauhuman" / "test" / "color" / f"{name}.png", (1.0, 1.0, 1.0))
     gt, _ = read_rgb(run_dir / "predictions-gauhuman" / "test" / "gt-color" / f"{name}.png", (1.0, 1.0, 1.0))
     assert 0 < (~box).sum() and (pred[~box] == 0).all()  # black outside the projected box
+    assert (pred[box] > 0).any()  # and the render inside it
     assert gt[0, 0].tolist() == [0.0, 0.0, 0.0]  # the ground truth recomposited onto black
 
 
