@@ -263,8 +263,11 @@ class Trainer:
         if not ckpts:
             raise NonFiniteError(f"{fault}; no checkpoint to roll back to yet") from fault
         self.load_state(checkpoint.load(ckpts[-1]))
+        for group in self._groups():  # the faulty step's gradients (learned poses, networks) go with it
+            for p in group["params"]:
+                p.grad = None
         self.lr_scale *= self.settings.rollback_lr_factor
-        for group in self.optimizer.param_groups:
+        for group in self._groups():
             group["lr"] *= self.settings.rollback_lr_factor
         tqdm.write(f"{fault}; rolled back to step {self.step}, learning rates × {self.lr_scale:g}", file=sys.stderr)
 
