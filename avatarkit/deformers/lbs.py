@@ -432,8 +432,13 @@ def first_edge_pair_distance(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     edges = np.unique(np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)  # [E, 2] lexicographic
     ends = edges.reshape(-1)  # edge i's ends at 2i and 2i + 1
     order = np.argsort(ends, kind="stable")  # by vertex, then by edge index
-    first = np.searchsorted(ends[order], np.arange(len(v)))
-    if np.any(np.bincount(ends, minlength=len(v)) < 2):
-        raise AvatarkitError("deformer.init_scale=edge_pairs needs every vertex on at least two edges")
+    count = np.bincount(ends, minlength=len(v))
+    first = np.minimum(np.searchsorted(ends[order], np.arange(len(v))), len(ends) - 2)
     e0, e1 = edges[order[first] // 2], edges[order[first + 1] // 2]  # [V, 2] each
-    return np.linalg.norm(v[e0] - v[e1], axis=-1).max(1)
+    out = np.linalg.norm(v[e0] - v[e1], axis=-1).max(1)
+    # Meshes other than HUGS's closed SMPL (a learned cage) may leave a vertex on fewer than
+    # two edges, where HUGS's indexing has no second edge: its one edge's length, else the median.
+    single = count == 1
+    out[single] = np.linalg.norm(np.diff(v[edges[order[first[single]] // 2]], axis=1)[:, 0], axis=-1)
+    out[count == 0] = np.median(out[count > 0])
+    return out
