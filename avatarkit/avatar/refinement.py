@@ -196,7 +196,7 @@ class PoseRefinement(nn.Module):
             for n, v in self.stored(t).items():
                 v = v.detach().cpu().double()
                 if n in self.six_d:
-                    v = torch.as_tensor(Rotation.from_matrix(rot6d_to_rotmat(v.reshape(-1, 6)).numpy()).as_rotvec())  # cpu: host table
+                    v = torch.as_tensor(Rotation.from_matrix(rot6d_to_rotmat(v.reshape(-1, 6)).numpy()).as_rotvec(), device="cpu")  # cpu: host table
                 row[n] = v.reshape(-1).numpy()
             out[t] = row
         return out
@@ -228,7 +228,7 @@ class CameraRefinement(nn.Module):
         self.cameras = sorted(set(cameras))
         self.rows = {c: i for i, c in enumerate(self.cameras)}
         C = len(self.cameras)
-        self.parts = nn.ParameterDict({k: nn.Parameter(torch.zeros(C, w)) for k, w in CAMERA_PARTS.items()})  # cpu: moved with the avatar
+        self.parts = nn.ParameterDict({k: nn.Parameter(torch.zeros(C, w, device="cpu")) for k, w in CAMERA_PARTS.items()})  # cpu: moved with the avatar
 
     def groups(self, lr: dict[str, float]) -> list[dict[str, Any]]:
         return [{"params": [self.parts[k]], "lr": lr.get(k, 0.0), "name": f"cameras.{k}"} for k in CAMERA_PARTS]
@@ -268,7 +268,7 @@ class CameraRefinement(nn.Module):
         K[0, 0] *= np.exp(p["focal"][0])
         K[1, 1] *= np.exp(p["focal"][0])
         dT = np.eye(4)
-        dT[:3, :3] = axis_angle_to_rotmat(torch.as_tensor(p["rotation"])).numpy()  # cpu: numpy frames
+        dT[:3, :3] = axis_angle_to_rotmat(torch.as_tensor(p["rotation"], device="cpu")).numpy()  # cpu: numpy frames
         dT[:3, 3] = p["translation"]
         w2c = dT @ frame.w2c.astype(np.float64)
         return dataclasses.replace(frame, K=K.astype(frame.K.dtype), w2c=w2c.astype(frame.w2c.dtype))
@@ -280,12 +280,12 @@ def refinement_state(poses: PoseRefinement | None, cameras: CameraRefinement | N
     if poses is not None:
         table = poses.table()
         # values: the dataset's form, what loading a run applies; stored: the learned tensors, for a resume
-        state["poses"] = {"timesteps": torch.tensor(poses.timesteps, dtype=torch.long),  # cpu: checkpoint data
-                          "values": {n: torch.as_tensor(np.stack([table[t][n] for t in poses.timesteps]))  # cpu: checkpoint data
+        state["poses"] = {"timesteps": torch.tensor(poses.timesteps, dtype=torch.long, device="cpu"),  # cpu: checkpoint data
+                          "values": {n: torch.as_tensor(np.stack([table[t][n] for t in poses.timesteps]), device="cpu")  # cpu: checkpoint data
                                      for n in poses.names},
                           "stored": {k: v.detach().cpu() for k, v in poses.values.items()}}  # fmt: skip
     if cameras is not None:
-        state["cameras"] = {"index": torch.tensor(cameras.cameras, dtype=torch.long),  # cpu: checkpoint data
+        state["cameras"] = {"index": torch.tensor(cameras.cameras, dtype=torch.long, device="cpu"),  # cpu: checkpoint data
                             **{k: v.detach().cpu() for k, v in cameras.parts.items()}}  # fmt: skip
     return state
 

@@ -386,9 +386,9 @@ class Trainer:
     def _next_frame(self) -> int:
         """The index of the next training frame, drawn with the CPU generator."""
         if self.settings.frame_order == "uniform":
-            return int(torch.randint(len(self.frames), (1,), generator=self.rng))  # cpu: the sampler's generator
+            return int(torch.randint(len(self.frames), (1,), generator=self.rng, device="cpu"))  # cpu: the sampler's generator
         if not self.epoch:  # a new pass in a new order (3DGS's viewpoint stack, a shuffled DataLoader)
-            self.epoch = torch.randperm(len(self.frames), generator=self.rng).tolist()  # cpu: the sampler's generator
+            self.epoch = torch.randperm(len(self.frames), generator=self.rng, device="cpu").tolist()  # cpu: the sampler's generator
         return self.epoch.pop()
 
     def _groups(self) -> list[dict[str, Any]]:
@@ -422,7 +422,7 @@ class Trainer:
         cfg = self.loss_cfg
         K, w2c, W, H = scaled_camera(frame, self.settings.image_scale)
         vertices = body_out.vertices[0].detach().double().cpu().numpy()  # the box is not differentiated
-        box = torch.from_numpy(box_mask(vertices, K, w2c, W, H, cfg.body_box_margin)).to(rgb.device)  # [H, W]
+        box = torch.as_tensor(box_mask(vertices, K, w2c, W, H, cfg.body_box_margin), device=rgb.device)  # [H, W]
         if not bool(box.any()):
             raise AvatarkitError(f"{frame.image_path}: the posed body's box projects outside the image "
                                  "(loss.body_box_margin needs the body in view)")  # fmt: skip
@@ -504,7 +504,7 @@ class Trainer:
     def state(self) -> dict[str, Any]:
         """Everything a resume needs, as CPU tensors: a checkpoint opens on any device."""
         rng = {"torch": torch.get_rng_state(), "sampler": self.rng.get_state(),
-               "epoch": torch.tensor(self.epoch, dtype=torch.long)}  # cpu: checkpoint data  fmt: skip
+               "epoch": torch.tensor(self.epoch, dtype=torch.long, device="cpu")}  # cpu: checkpoint data  fmt: skip
         if self.device.type == "cuda":  # the device's own stream (densifiers draw there)
             rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return to_host({

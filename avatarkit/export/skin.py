@@ -154,9 +154,9 @@ def skinned(skin: Skin, globals_: np.ndarray) -> CovarianceGaussians:
         Posed Gaussians, float32, on the CPU. [N, ·]
     """
     g = skin.gaussians
-    S = torch.as_tensor(skin_matrices(globals_, skin.bind))  # [J, 4, 4]; cpu: export arrays
-    w = torch.as_tensor(skin.float_weights)  # [N, 4]; cpu: export arrays
-    j = torch.as_tensor(skin.joints.astype(np.int64))  # [N, 4]; cpu: export arrays
+    S = torch.as_tensor(skin_matrices(globals_, skin.bind), device="cpu")  # [J, 4, 4]; cpu: export arrays
+    w = torch.as_tensor(skin.float_weights, device="cpu")  # [N, 4]; cpu: export arrays
+    j = torch.as_tensor(skin.joints.astype(np.int64), device="cpu")  # [N, 4]; cpu: export arrays
     M = (w[..., None, None] * S[j][..., :3, :]).sum(1)  # [N, 3, 4]
     x = g.means.double()
     means = (M[..., :3] @ x[..., None])[..., 0] + M[..., 3]  # [N, 3]
