@@ -212,7 +212,7 @@ class Claim:
                 break
 
 
-def _missing(path: Path) -> list[Path]:
+def missing_folders(path: Path) -> list[Path]:
     """``path`` and its ancestors that do not exist, innermost first."""
     missing = []
     for p in (path, *path.parents):
@@ -278,7 +278,7 @@ def claim(folder: Path, purpose: str, setting: str, files: Iterable[Path] = (), 
         if os.path.lexists(folder) and not folder.is_dir():
             raise AvatarkitError(f"{setting}: {folder} is {kind_of(folder)}, not a folder; nothing was written")
         manifest = Manifest.read(folder) if folder.is_dir() else Manifest()
-    made = _missing(folder)
+    made = missing_folders(folder)
     resolved = Path(os.path.realpath(folder))
     owned = {name for name, by in manifest.files.items() if by == purpose}
     c = Claim(resolved, folder, purpose, whole, owned, made=made)

@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 from avatarkit.avatar.run import find_run
 from avatarkit.cli import CommandFailed
 from avatarkit.errors import AvatarkitError
+from avatarkit.outputs import missing_folders
 
 #: What Hydra writes into a run folder before the task runs (and this command after).
 SETUP_FILES = (".hydra", "train.log", "config.yaml")
@@ -43,16 +44,6 @@ _PLANS: dict[Path, _Plan] = {}
 
 def _absolute(path: Path) -> Path:
     return Path(os.path.abspath(path))  # as Hydra spells runtime.output_dir
-
-
-def _missing_ancestors(path: Path) -> list[Path]:
-    """``path`` and its parents that do not exist yet, innermost first."""
-    missing = []
-    for p in (path, *path.parents):
-        if os.path.lexists(p):
-            break
-        missing.append(p)
-    return missing
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -93,7 +84,7 @@ def check_new(path: Path, resume: Any, outputs: str = "outputs", output_subdir: 
         raise AvatarkitError(f"hydra.output_subdir={output_subdir}: leads outside the run folder {path}; Hydra's "
                              "files stay inside it (a relative name such as .hydra), or null for none")  # fmt: skip
     before = {n for n in SETUP_FILES if os.path.lexists(path / n)}
-    _PLANS[path] = _Plan(_missing_ancestors(path), before)
+    _PLANS[path] = _Plan(missing_folders(path), before)
     return own
 
 
