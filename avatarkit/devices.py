@@ -202,3 +202,25 @@ def out_of_memory_names(what: str, settings: str) -> Iterator[None]:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else "out of memory"
         detail = ". ".join(first.split(". ")[:3]).rstrip(".")
         raise AvatarkitError(f"{what} ran out of device memory ({detail}); lower {settings}") from None
+
+
+@contextlib.contextmanager
+def deterministic_on_cpu(device: torch.device) -> Iterator[None]:
+    """Runs the block with PyTorch's deterministic algorithms where ``device`` is the CPU.
+
+    Above 32k rows the CPU backward of advanced indexing (``x[index]``, every per-Gaussian
+    gather of face frames or skinning weights) adds with atomics across threads, so two
+    runs from the same state differ in the last bit and a resumed run leaves the
+    uninterrupted one. The deterministic path sorts the indices instead and costs no more
+    on the CPU. On a GPU the rasterizers' backward adds with atomics anyway, so the setting
+    is left as the user has it.
+    """
+    if device.type != "cpu" or torch.are_deterministic_algorithms_enabled():
+        yield
+        return
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(False, warn_only=warn_only)

@@ -218,3 +218,34 @@ def test_running_out_of_device_memory_in_training_names_the_settings_to_lower(tm
     message = str(caught.value)
     assert "\n" not in message and "Tried to allocate 2.00 GiB" in message
     assert "densifier.max_gaussians" in message and "train.image_scale" in message and "train.device_images_mb" in message
+
+
+def _gather_grads(repeats: int) -> list[torch.Tensor]:
+    """The gradient of a 200k-row gather of face frames, ``repeats`` times from the same state."""
+    gen = torch.Generator().manual_seed(0)
+    frames = torch.randn(2000, 3, 3, generator=gen, requires_grad=True)
+    index = torch.randint(2000, (200_000,), generator=gen)
+    upstream = torch.randn(200_000, 3, 3, generator=gen)
+    grads = []
+    for _ in range(repeats):
+        frames.grad = None
+        (frames[index] * upstream).sum().backward()
+        grads.append(frames.grad.clone())
+    return grads
+
+
+def test_training_steps_on_the_cpu_sum_gathers_in_one_order():
+    """Advanced indexing's CPU backward adds with atomics across threads: the step's block
+    must take the sorted path, or a resumed run drifts from the uninterrupted one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads, 4))  # the race needs threads; on one core they interleave
+    try:
+        with devices.deterministic_on_cpu(torch.device("cpu")):
+            assert torch.are_deterministic_algorithms_enabled()
+            first, *rest = _gather_grads(8)
+        assert all(torch.equal(first, g) for g in rest)
+    finally:
+        torch.set_num_threads(threads)
+    assert not torch.are_deterministic_algorithms_enabled()  # the user's setting is back
+    with devices.deterministic_on_cpu(torch.device("meta")):  # other devices: left as the user has it
+        assert not torch.are_deterministic_algorithms_enabled()

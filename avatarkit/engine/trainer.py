@@ -22,7 +22,8 @@ from tqdm import tqdm
 
 from avatarkit import atomic, memory
 from avatarkit.outputs import os_error_message
-from avatarkit.devices import out_of_memory_names, peak_memory_mb, resolve_device, to_device, to_host
+from avatarkit.devices import (deterministic_on_cpu, out_of_memory_names, peak_memory_mb, resolve_device, to_device,
+                               to_host)
 from avatarkit.checks import check_range
 from avatarkit.body_models import named_body_config
 from avatarkit.data.base import Frame
@@ -322,7 +323,7 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         """One optimisation step; with the stage timer on, its stats add ``stage_ms/<stage>``."""
-        with self.stage_timer.step():
+        with self.stage_timer.step(), deterministic_on_cpu(self.device):
             stats = self._step()
         return stats | self.stage_timer.stats()
 
