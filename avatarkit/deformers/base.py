@@ -59,6 +59,15 @@ class Deformer(nn.Module, ABC):
             ``sh_rest`` [N, (d+1)²-1, 3]; attrs are the deformer's own (may be empty).
         """
 
+    def fit(self, gaussians: GaussianSet) -> None:
+        """Fits what the deformer learns before training (HUGS's heads), once, after the run's
+        checks and on its device; most deformers have nothing to fit.
+
+        Args:
+            gaussians: :meth:`initial`'s set, which the fit may edit in place.
+        """
+        del gaussians
+
     @abstractmethod
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         """World-space Gaussians of one frame.
@@ -85,6 +94,13 @@ class Deformer(nn.Module, ABC):
         """
         del gaussians, posed, visible
         return {}
+
+    def attributes(self, gaussians: GaussianSet) -> dict[str, Tensor]:
+        """Every per-Gaussian tensor the densifiers and exports read, detached, in the space
+        the Gaussians are stored in and in :meth:`initial`'s conventions (log-scales, opacity
+        logits): the set's own tensors, or, for a deformer that decodes attributes from a
+        field (HUGS's triplane), the decoded ones beside the stored. [N, ...] each"""
+        return gaussians.tensors()
 
     def canonical_vertices(self) -> Tensor | None:
         """The body mesh in the space of ``gaussians["means"]``, or None (face-local). [V, 3]"""

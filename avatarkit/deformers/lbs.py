@@ -303,9 +303,13 @@ class LBS(Deformer):
         last = getattr(self, "_last_weights", None)
         if last is not None and last[0] is x and last[1] == versions:
             return last[2]
-        W = self.weight_source(x)
+        W = self._weights(x)
         self._last_weights = (x, versions, W)
         return W
+
+    def _weights(self, x: Tensor) -> Tensor:
+        """The weight source at ``x``, uncached. [N, J(+K)]"""
+        return self.weight_source(x)
 
     def transforms(self, posed) -> Tensor:
         """Canonical → posed transforms of every joint (and latent bone) of a frame. [J(+K), 4, 4]"""
@@ -324,24 +328,35 @@ class LBS(Deformer):
             means [N, 3], posed frames R·R(q) [N, 3, 3], activated scales [N, 3], opacities [N].
         """
         x = gaussians["means"]
+        R, t = self.blend(x, posed)
+        frames = R @ quat_to_rotmat(F.normalize(gaussians["quats"], dim=-1))
+        return (R @ x[..., None])[..., 0] + t, frames, gaussians["scales"].exp(), gaussians["opacities"].squeeze(-1)
+
+    def blend(self, x: Tensor, posed) -> tuple[Tensor, Tensor]:
+        """The blended transform x ↦ R·x + t of each canonical point, weights read at ``x``.
+
+        Returns:
+            R [N, 3, 3], t [N, 3].
+        """
         T = self.transforms(posed)  # [J, 4, 4]
         W = self.weights(x).to(T.dtype)  # [N, J]
         M = (W @ T[:, :3, :].reshape(T.shape[0], 12)).view(-1, 3, 4)  # [N, 3, 4]
         R, t = M[..., :3], M[..., 3]
-        means = (R @ x[..., None])[..., 0] + t
         if not self.weight_source.normalised:
             # GART's weights need not sum to one, and it adds the global translation once after
             # blending; the body's transforms carry it, so Σw·transl is replaced by transl.
-            transl = posed.joints[0, 0] - self.rest_root.to(means.dtype)  # the root turns about itself
-            means = means - (W.sum(-1, keepdim=True) - 1) * transl
-        frames = R @ quat_to_rotmat(F.normalize(gaussians["quats"], dim=-1))
-        return means, frames, gaussians["scales"].exp(), gaussians["opacities"].squeeze(-1)
+            transl = posed.joints[0, 0] - self.rest_root.to(t.dtype)  # the root turns about itself
+            t = t - (W.sum(-1, keepdim=True) - 1) * transl
+        return R, t
 
-    def output(self, gaussians: GaussianSet, means: Tensor, frames: Tensor, scales: Tensor, opacity_logits: Tensor) -> Gaussians:
-        """Activated world-space Gaussians in the configured shape form."""
-        sh = torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1)
-        common = dict(means=means, opacities=torch.sigmoid(opacity_logits), sh=sh,
-                      sh_frames=frames if self.cfg.sh_in_frame else None)  # fmt: skip
+    def output(self, means: Tensor, frames: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor) -> Gaussians:
+        """Activated world-space Gaussians in the configured shape form.
+
+        Args:
+            means: [N, 3]; frames: posed rotations [N, 3, 3]; scales: [N, 3]; opacities: [N];
+            sh: [N, K, 3].
+        """
+        common = dict(means=means, opacities=opacities, sh=sh, sh_frames=frames if self.cfg.sh_in_frame else None)
         if self.cfg.shape_output == "covariance":
             covars = frames @ torch.diag_embed(scales**2) @ frames.transpose(1, 2)
             return CovarianceGaussians(covars=covars, **common)
@@ -349,7 +364,14 @@ class LBS(Deformer):
 
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         means, frames, scales, logits = self.skin(gaussians, posed)
-        return self.output(gaussians, means, frames, scales, logits)
+        return self.output(means, frames, scales, torch.sigmoid(logits), stored_sh(gaussians))
+
+    def canonical(self, gaussians: GaussianSet) -> QuatScaleGaussians:
+        """The canonical Gaussians, activated: what a skin binds (export). [N, ·]"""
+        quats = F.normalize(gaussians["quats"], dim=-1)
+        return QuatScaleGaussians(means=gaussians["means"], quats=quats, scales=gaussians["scales"].exp(),
+                                  opacities=torch.sigmoid(gaussians["opacities"])[:, 0], sh=stored_sh(gaussians),
+                                  sh_frames=quat_to_rotmat(quats) if self.cfg.sh_in_frame else None)  # fmt: skip
 
     # -- losses ----------------------------------------------------------------------------
 
@@ -413,7 +435,13 @@ class PoseResidual(LBS):
         means, frames, scales, logits = self.skin(gaussians, posed)
         code = pose_features(posed.joint_transforms[0], self.body.parents).to(means.dtype)
         d_mean, d_rot, d_scale, d_opacity = self.residual(gaussians["means"], code)
-        return self.output(gaussians, means + d_mean, frames @ d_rot, scales * d_scale.exp(), logits + d_opacity)
+        return self.output(means + d_mean, frames @ d_rot, scales * d_scale.exp(), torch.sigmoid(logits + d_opacity),
+                           stored_sh(gaussians))
+
+
+def stored_sh(gaussians: GaussianSet) -> Tensor:
+    """The set's SH coefficients, DC first. [N, K, 3]"""
+    return torch.cat([gaussians["sh_dc"], gaussians["sh_rest"]], dim=1)
 
 
 def first_edge_pair_distance(v: np.ndarray, f: np.ndarray) -> np.ndarray:

@@ -403,7 +403,11 @@ class TriplaneWeights(WeightSource):
         return f[..., 0].permute(2, 0, 1).reshape(x.shape[0], -1)  # [N, 3C]
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.softmax(self.decoder(self.features(x)) / self.temperature, -1).to(x.dtype)
+        return self.from_features(self.features(x)).to(x.dtype)
+
+    def from_features(self, f: Tensor) -> Tensor:
+        """Weights from triplane features. [N, 3C] → [N, J]"""
+        return torch.softmax(self.decoder(f) / self.temperature, -1)
 
     def prefit(self, vertices: Tensor, weights: Tensor, steps: int) -> None:
         if steps <= 0:

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext
+from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext, require_stored
 from avatarkit.densifiers.ops import split_children, within_budget
 from avatarkit.gaussians import inverse_sigmoid
 
@@ -108,11 +108,14 @@ class ADC(Densifier):
         g = ctx.gaussians
         n0 = len(g)
         remove = torch.zeros(n0, dtype=torch.bool, device=g["means"].device)  # [N]
+        opacities = ctx.attributes["opacities"]  # [N, 1] logits
         if grow:
-            remove = self._grow(ctx)
+            remove, added = self._grow(ctx)
+            opacities = torch.cat([opacities, added], 0)
         grown = len(g) - n0
         if prune:
-            remove |= self._prune_mask(ctx, torch.cat([self.max_radii, self.max_radii.new_zeros(grown)]))
+            radii = torch.cat([self.max_radii, self.max_radii.new_zeros(grown)])
+            remove |= self._prune_mask(ctx, radii, opacities)
             extra = self._extra_prune(ctx)
             if extra is not None:
                 remove |= extra
@@ -123,9 +126,14 @@ class ADC(Densifier):
         else:
             self.grad_sum, self.count, self.max_radii = self.grad_sum[keep], self.count[keep], self.max_radii[keep]
 
-    def _grow(self, ctx: StepContext) -> Tensor:
-        """Appends clones, split children and merged Gaussians; returns the originals that
-        leave (split parents, merged pairs), padded to the grown set. [N'] bool"""
+    def _grow(self, ctx: StepContext) -> tuple[Tensor, Tensor]:
+        """Appends clones, split children and merged Gaussians.
+
+        Returns:
+            The originals that leave (split parents, merged pairs), padded to the grown set
+            [N'] bool, and the newcomers' opacity logits (copies of their parents', as HUGS
+            keeps its decoded ``opacity_tmp``) [N' - N, 1].
+        """
         g = ctx.gaussians
         grads = self.grad_sum / self.count.clamp_min(1)  # [N]
         big = ctx.world_scales.detach().amax(-1) > self.cfg.percent_dense * self._extent(ctx)  # [N]
@@ -134,13 +142,14 @@ class ADC(Densifier):
             room = max(self.cfg.max_gaussians - len(g), 0)
             clone, split = within_budget(priority, clone, split, room, self.cfg.split_children - 1)
         n0 = len(g)
-        parents = g.tensors()
+        parents = ctx.attributes
         merged, merged_away = self._merges(ctx, parents, grads, big, clone | split)
-        g.extend(self._clones(parents, clone))
-        g.extend(self._split_children(parents, split))
-        if merged is not None:
-            g.extend(merged)
-        return torch.cat([split | merged_away, split.new_zeros(len(g) - n0)])
+        added = [self._clones(parents, clone), self._split_children(parents, split), *([merged] if merged else [])]
+        stored = (*g.params, *g.attrs)
+        for new in added:
+            g.extend({k: new[k] for k in stored})
+        opacities = torch.cat([new["opacities"] for new in added], 0)
+        return torch.cat([split | merged_away, split.new_zeros(len(g) - n0)]), opacities
 
     def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Which Gaussians clone and which split (disjoint), and who goes first under a cap.
@@ -187,9 +196,16 @@ class ADC(Densifier):
         del ctx
         return None
 
-    def _prune_mask(self, ctx: StepContext, max_radii: Tensor) -> Tensor:
+    def _prune_mask(self, ctx: StepContext, max_radii: Tensor, opacities: Tensor) -> Tensor:
+        """Gaussians of the grown set to remove: faint, and (late enough) too big.
+
+        Args:
+            ctx: this step's context.
+            max_radii: largest screen radius of each, 0 for newcomers. [N']
+            opacities: opacity logit of each. [N', 1]
+        """
         g = ctx.gaussians
-        prune = torch.sigmoid(g["opacities"].detach()).squeeze(-1) < self.cfg.prune_opacity  # [N]
+        prune = torch.sigmoid(opacities).squeeze(-1) < self.cfg.prune_opacity  # [N']
         if ctx.step > ctx.schedule.prune_big_after:
             if self.cfg.max_screen_size:
                 prune |= max_radii > self.cfg.max_screen_size
@@ -204,6 +220,8 @@ class ADC(Densifier):
     def check(self, gaussians) -> None:
         # The veto is what needs more than parameters (binding_aware: faces); try it on no removal.
         self.protect(gaussians, torch.zeros(len(gaussians), dtype=torch.bool, device=gaussians["means"].device))
+        if self.cfg.reset_opacity > 0:
+            require_stored(gaussians, ("opacities",), "densifier.reset_opacity > 0 caps stored opacities")
 
     def protect(self, gaussians, drop: Tensor) -> Tensor:
         """Final removal mask; subclasses veto removals that would break their invariants."""

@@ -30,7 +30,7 @@ class Anisotropic(ADC):
 
     def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         clone, split, priority = super()._select(ctx, grads, big)
-        log_scales = ctx.gaussians["scales"].detach()  # [N, 3]
+        log_scales = ctx.attributes["scales"]  # [N, 3], decoded where the deformer decodes them
         median = log_scales.median(-1).values  # [N]; exp is monotonic, so the median commutes
         # A tolerance of 1e-6 in log space, so that exactly 2x counts despite rounding.
         elongated = log_scales.amax(-1) - median >= math.log(self.cfg.anisotropy) - 1e-6  # [N]

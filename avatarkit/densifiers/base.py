@@ -10,6 +10,7 @@ from typing import Any, Callable
 from torch import Tensor
 
 from avatarkit.deformers.base import Deformer
+from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
 from avatarkit.registry import Registry
 
@@ -84,6 +85,13 @@ class StepContext:
         which ADC-style densifiers need on densification steps only. [N, 3]"""
         return self.world_scales_of()
 
+    @cached_property
+    def attributes(self) -> dict[str, Tensor]:
+        """Every per-Gaussian tensor of the set as this step found it, detached: the stored ones
+        and, where the deformer decodes attributes (HUGS's triplane), the decoded quaternions,
+        log-scales, opacity logits and SH beside them (:meth:`Deformer.attributes`). [N, ...]"""
+        return self.gaussians.tensors() if self.deformer is None else self.deformer.attributes(self.gaussians)
+
     @property
     def canonical_vertices(self) -> Tensor | None:
         """The body mesh in the space of ``gaussians["means"]``; None for face-local Gaussians
@@ -129,6 +137,18 @@ class Densifier(ABC):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         del state
+
+
+def require_stored(gaussians: GaussianSet, names: tuple[str, ...], what: str) -> None:
+    """Refuses a set that does not store ``names`` as parameters (its deformer decodes them).
+
+    Args:
+        what: the rule that edits them, for the message ("densifier 'mcmc' relocates ...").
+    """
+    missing = [n for n in names if n not in gaussians.params]
+    if missing:
+        raise AvatarkitError(f"{what}, but the deformer decodes {missing} instead of storing them (HUGS's "
+                             "triplane); use densifier=hugs, or deformer=hugs_per_gaussian")  # fmt: skip
 
 
 DENSIFIERS: Registry[Densifier] = Registry("densifier", Densifier)

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from avatarkit.densifiers.adc import ADC
-from avatarkit.densifiers.base import DENSIFIERS, StepContext
+from avatarkit.densifiers.base import DENSIFIERS, StepContext, require_stored
 from avatarkit.densifiers.ops import gaussian_kl, nearest_distance, nearest_other, sample_in
 
 
@@ -45,9 +45,14 @@ class KLDensifier(ADC):
 
     def _select(self, ctx: StepContext, grads: Tensor, big: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         clone, split, priority = super()._select(ctx, grads, big)
-        self._kl, self._partner = self._neighbour_kl(ctx.gaussians.tensors())
+        self._kl, self._partner = self._neighbour_kl(ctx.attributes)
         apart = self._kl > self.cfg.kl_split  # [N]
         return clone & apart, split & apart, priority
+
+    def check(self, gaussians) -> None:
+        super().check(gaussians)
+        require_stored(gaussians, ("quats", "scales", "opacities"), "densifier 'kl' merges stored rotations, "
+                       "scales and opacities")  # fmt: skip
 
     def _neighbour_kl(self, t: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """KL of each Gaussian to its nearest neighbour (inf without one), and that neighbour. [N]"""

@@ -40,7 +40,7 @@ import torch
 from torch import Tensor
 
 from avatarkit.checks import check_range
-from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext
+from avatarkit.densifiers.base import DENSIFIERS, Densifier, StepContext, require_stored
 from avatarkit.densifiers.ops import binomials, covariances, overwrite_rows, relocated
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import GaussianSet
@@ -67,6 +67,10 @@ class MCMC(Densifier):
         super().__init__(cfg)
         _check(cfg)
         self.binoms = binomials(cfg.n_max)  # [n_max, n_max]
+
+    def check(self, gaussians: GaussianSet) -> None:
+        require_stored(gaussians, ("quats", "scales", "opacities"), "densifier 'mcmc' relocates and perturbs stored "
+                       "rotations, scales and opacities")  # fmt: skip
 
     def step_post_backward(self, ctx: StepContext) -> None:
         g, s, step = ctx.gaussians, ctx.schedule, ctx.step

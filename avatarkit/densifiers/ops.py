@@ -30,7 +30,8 @@ def sample_in(gaussians: dict[str, Tensor]) -> Tensor:
 
 def split_children(parents: dict[str, Tensor], mask: Tensor, n: int, shrink: float) -> dict[str, Tensor]:
     """The ``n`` children of every masked parent: positions drawn from the parent, scale
-    ÷ (shrink · n / 2) (÷1.6 for 3DGS's two children), every other tensor copied.
+    ÷ (shrink · n / 2) (÷1.6 for 3DGS's two children), every other tensor copied. A
+    ``scale_multiplier`` (of decoded scales) is divided likewise.
 
     Args:
         parents: per-Gaussian tensors by name. [N, ...]
@@ -44,6 +45,8 @@ def split_children(parents: dict[str, Tensor], mask: Tensor, n: int, shrink: flo
     kids = {k: v[mask].repeat(n, *[1] * (v.dim() - 1)) for k, v in parents.items()}
     kids["means"] = sample_in(kids)
     kids["scales"] = kids["scales"] - math.log(shrink * n / 2)
+    if "scale_multiplier" in kids:  # decoded scales (HUGS): the stored multiplier shrinks instead, ÷ 0.8·n
+        kids["scale_multiplier"] = kids["scale_multiplier"] / (shrink * n / 2)
     return kids
 
 

@@ -184,6 +184,9 @@ class Trainer:
         self.images = TrainingImages(self.data, self.frames, self.settings.image_scale, self.device,
                                      self.settings.device_images_mb)  # fmt: skip
         self.densifier.check(self.avatar.gaussians)
+        if self.loss_cfg.scale_local and "scales" not in self.avatar.gaussians.params:
+            raise AvatarkitError("loss.scale_local regularises stored log-scales; the deformer decodes them (HUGS's "
+                                 "triplane): set it to 0")  # fmt: skip
         self.lr_curves = self._lr_curves(paper_schedule.lr_groups())
         self.optimizer = self._make_optimizer()
         self.body_params = {t: to_device(body_args(self.data.body_params(t), torch.float32), self.device)
@@ -196,6 +199,7 @@ class Trainer:
             with torch.no_grad():
                 self.body_out = {t: body(**p) for t, p in self.body_params.items()}
         self.step = 0
+        self.fitted = False  # the deformer's fit before training (Deformer.fit), done at the first step
         self.elapsed = 0.0  # training seconds before this process, for resumed runs
         self.lr_scale = 1.0  # lowered by each rollback after a numerical fault
         self.stage_timer = StageTimer.from_env()  # off unless AVATARKIT_STAGE_TIMER=1
@@ -323,9 +327,19 @@ class Trainer:
 
     def train_step(self) -> dict[str, float]:
         """One optimisation step; with the stage timer on, its stats add ``stage_ms/<stage>``."""
+        self._fit_deformer()
         with self.stage_timer.step(), deterministic_on_cpu(self.device):
             stats = self._step()
         return stats | self.stage_timer.stats()
+
+    def _fit_deformer(self) -> None:
+        """The deformer's fit before training (:meth:`Deformer.fit`), once per run: at the first
+        step or save, not in ``__init__``, so that a resumed run or one started from an avatar
+        file, which load a fitted state, skip it."""
+        if not self.fitted:
+            with deterministic_on_cpu(self.device):
+                self.avatar.deformer.fit(self.avatar.gaussians)
+            self.fitted = True
 
     def _step(self) -> dict[str, float]:
         timer = self.stage_timer
@@ -349,7 +363,8 @@ class Trainer:
             terms = self._image_terms(out.rgb, out.alpha, gt, fg, frame, body_out)
             g = self.avatar.gaussians
             visible = (out.meta.radii > 0).all(-1).any(0)  # [N]
-            terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
+            if self.loss_cfg.xyz_local or self.loss_cfg.scale_local:  # GaussianAvatars', on stored face-local values
+                terms |= local_regularisers(self.loss_cfg, g["means"], g["scales"], visible)
             terms |= self.avatar.deformer.regularisers(g, body_out, visible)
             terms |= self.densifier.regularisers(g)
             loss = sum(terms.values())
@@ -535,6 +550,7 @@ class Trainer:
             raise AvatarkitError(f"{self.run_dir}: the checkpoint was written with another config; cannot resume")
         self.avatar.gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"]).to(self.device)
         self.avatar.deformer.load_state_dict(state["deformer"])
+        self.fitted = True  # every checkpoint is saved fitted (save)
         self.optimizer = self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])  # moves the moments to their parameters' device
         self.densifier.load_state_dict(to_device(state["densifier"], self.device))
@@ -569,9 +585,11 @@ class Trainer:
         self.avatar.gaussians = GaussianSet(gaussians["params"], gaussians["attrs"]).to(self.device)
         self.densifier.check(self.avatar.gaussians)
         self.avatar.deformer.load_state_dict(deformer_state)
+        self.fitted = True
         self.optimizer = self._make_optimizer()
 
     def save(self) -> Path:
+        self._fit_deformer()  # a checkpoint holds the avatar as training starts from it, at step 0 too
         path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
         checkpoint.save(path, self.state())
         return path

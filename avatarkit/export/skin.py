@@ -15,9 +15,10 @@ skin cannot carry, is in docs/export.md ("glTF").
 
 Per deformer (``BINDINGS``):
 
-- ``lbs`` and ``pose_residual`` (GART, HUGS, GauHuman): the weight source's weights at the
-  canonical means, over the body's joints (GART's latent bones dropped); the bind pose is
-  the deformer's canonical pose (Da, star, big or rest).
+- ``lbs``, ``pose_residual`` and ``trimlp`` (GART, HUGS, GauHuman): the weight source's
+  weights at the stored canonical positions, over the body's joints (GART's latent bones
+  dropped), under the canonical Gaussians (HUGS's decoded ones); the bind pose is the
+  deformer's canonical pose (Da, star, big or rest).
 - ``triangle_binding`` (GaussianAvatars): the LBS weights of the bound triangle's vertices,
   blended at the Gaussian's point on the face (the centroid for the ``offset``
   parameterisation, its barycentric coordinates otherwise); the bind pose is the rest
@@ -31,7 +32,6 @@ from typing import Callable
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from avatarkit.avatar.poses import canonical_pose
 from avatarkit.avatar.source import AvatarSource, Pose
@@ -185,11 +185,7 @@ def lbs_binding(source: AvatarSource) -> Binding:
     g, J = avatar.gaussians, avatar.body.num_joints
     with torch.no_grad():
         W = d.weights(g["means"])  # [N, J(+K)]
-        quats = F.normalize(g["quats"], dim=-1)
-        frames = quat_to_rotmat(quats) if d.cfg.sh_in_frame else None
-        gs = QuatScaleGaussians(means=g["means"], quats=quats, scales=g["scales"].exp(),
-                                opacities=torch.sigmoid(g["opacities"])[:, 0],
-                                sh=torch.cat([g["sh_dc"], g["sh_rest"]], dim=1), sh_frames=frames)  # fmt: skip
+        gs = d.canonical(g)
     notes = []
     if W.shape[1] > J:
         notes.append(f"{W.shape[1] - J} latent bones (pose-driven, GART) are not in the skin; their weight is "
@@ -228,6 +224,7 @@ def triangle_binding(source: AvatarSource) -> Binding:
 BINDINGS: dict[str, Callable[[AvatarSource], Binding]] = {
     "lbs": lbs_binding,
     "pose_residual": lbs_binding,
+    "trimlp": lbs_binding,
     "triangle_binding": triangle_binding,
 }
 

@@ -328,8 +328,9 @@ def test_hugs_weight_loss_uses_the_target(body):
     term = deformer.regularisers(gs, None, torch.ones(len(gs), dtype=torch.bool))["lbs"]
     verts, W = deformer.canon_vertices.double(), body.lbs_weights.detach().double()
     with torch.no_grad():
-        pred = deformer.weight_source(gs["means"]).double()
-    expected = 1000.0 * F.mse_loss(pred, hugs_topk(W, gs["means"].detach().double(), verts))
+        pred = deformer.weight_source(gs["means"]).double()  # read at _xyz
+        at = deformer.canonical(gs).means.double()  # the target at gs_xyz = _xyz + xyz_offsets
+    expected = 1000.0 * F.mse_loss(pred, hugs_topk(W, at, verts))
     torch.testing.assert_close(term.detach().double(), expected, rtol=1e-5, atol=1e-9)
 
 
@@ -403,9 +404,10 @@ def test_initial_colours_are_the_official_ones(body):
              "hugs": ["init_count=0", "weights.resolution=8", "weights.channels=2", "weights.prefit_steps=0"],
              "gauhuman": []}  # fmt: skip
     for name, sh in official.items():
-        params, _ = prepared(body, preset(name, *small[name])).initial(None, sh_degree=0)
-        torch.testing.assert_close(params["sh_dc"].double(), torch.full_like(params["sh_dc"].double(), sh),
-                                   rtol=0, atol=1e-6, msg=name)  # fmt: skip
+        deformer = prepared(body, preset(name, *small[name]))
+        params, _ = deformer.initial(None, sh_degree=0)
+        dc = deformer._targets["sh"][:, :1] if name == "hugs" else params["sh_dc"]  # HUGS: the heads' fit target
+        torch.testing.assert_close(dc.double(), torch.full_like(dc.double(), sh), rtol=0, atol=1e-6, msg=name)
     tb = DEFORMERS.build(preset("triangle_binding"), body=body)
     params, _ = tb.initial(body(betas=torch.zeros(1, 10)), sh_degree=0)
     assert 0 <= params["sh_dc"].min() and params["sh_dc"].max() < 1 / 255 and params["sh_dc"].std() > 0

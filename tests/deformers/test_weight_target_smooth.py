@@ -114,6 +114,9 @@ def test_hugs_deformer_weight_loss_targets_the_official_blend_on_a_smooth_body(t
     g = torch.Generator().manual_seed(1)
     params["means"] = params["means"] + 0.01 * torch.randn(params["means"].shape, generator=g)  # off the vertices
     gs = GaussianSet(params, attrs)
+    with torch.no_grad():  # the heads decode a small constant offset: the target is read there
+        deformer.geometry.offset.weight.zero_()
+        deformer.geometry.offset.bias.copy_(torch.tensor([3e-3, -2e-3, 1e-3]))
     targets = []
     topk = sw.topk_weights
 
@@ -126,7 +129,9 @@ def test_hugs_deformer_weight_loss_targets_the_official_blend_on_a_smooth_body(t
     assert len(targets) == 1
     verts = deformer.canon_vertices.double().numpy()  # the subject's body in HUGS's star pose
     weights = body.lbs_weights.float().double().numpy()  # the deformer blends float32 weights
-    x = gs["means"].detach().double().numpy()
+    # HUGS reads the target at the decoded position x + offset (its gs_xyz), the weights at x
+    x = deformer.canonical(gs).means.detach().double().numpy()
+    np.testing.assert_allclose(x - gs["means"].detach().double().numpy(), [[3e-3, -2e-3, 1e-3]] * len(x), atol=1e-6)
     sample = np.arange(0, len(x), 7)  # a few hundred Gaussians keep the brute force fast
     counts, distinct = gate_counts(verts, weights, x[sample])
     assert (counts >= 2).mean() > 0.5 and distinct.mean() > 0.8  # the mesh repeats a few vertices

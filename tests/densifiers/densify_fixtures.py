@@ -73,6 +73,7 @@ def body(vertices=None, regions=None, anchor="vertex"):
         body=SimpleNamespace(vertex_regions=regions),
         canonical_vertices=lambda: vertices,
         anchors=lambda gs: gs[anchor],
+        attributes=lambda gs: gs.tensors(),
     )
 
 

@@ -42,7 +42,7 @@ def stand_in_deformer(gs, seed=0):
     vertices = gs["means"].detach() + 0.01 * torch.randn(N, 3, generator=g)  # [V=N, 3]
     regions = torch.randint(0, 8, (N,), generator=g)  # [V]
     return SimpleNamespace(body=SimpleNamespace(vertex_regions=regions), canonical_vertices=lambda: vertices,
-                           anchors=lambda s: s["binding"])  # fmt: skip
+                           anchors=lambda s: s["binding"], attributes=lambda s: s.tensors())  # fmt: skip
 
 
 def context(gs, step, seed=0, deformer=None):

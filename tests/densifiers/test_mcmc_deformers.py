@@ -19,7 +19,9 @@ CASES = {
     "triangle_binding": ("gaussianavatars", []),
     "lbs-nearest": ("gauhuman", []),
     "lbs-voxel": ("gart", []),
-    "lbs-triplane": ("hugs", []),
+    # HUGS's stored variant: its triplane one decodes what MCMC edits, and is refused
+    "lbs-triplane": ("gauhuman", ["deformer=hugs_per_gaussian", "deformer.init_count=0",
+                                  "deformer.weights.resolution=32", "deformer.weights.prefit_steps=10"]),
     "pose_residual": ("gauhuman", ["deformer=pose_residual"]),
     "tet_cage": ("gauhuman", ["deformer=tet_cage"]),
 }

@@ -15,7 +15,8 @@ from avatarkit.engine.trainer import Trainer
 from builders import FAST, compose_run, fast, group_options, method_names
 from device_harness import host_backed_device, on_device
 
-SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.weights.prefit_steps=10"],
+SMALL = {"hugs_per_gaussian": ["deformer.init_count=0", "deformer.weights.resolution=32",
+                               "deformer.weights.prefit_steps=10"],
          "gart": ["deformer.weights.resolution=16", "deformer.weights.smoothing=2"]}  # fmt: skip
 #: Every step densifies, prunes and resets opacities, so the densifiers' edits run on the device too.
 EVERY_STEP = ["schedule.paper_iterations=2", "schedule.densify_from=0", "schedule.densify_until=100",
@@ -25,6 +26,8 @@ EVERY_STEP = ["schedule.paper_iterations=2", "schedule.densify_from=0", "schedul
 #: with a method it composes with (the four methods' tests cover the rest).
 OWN = {"gaussianavatars": ("triangle_binding", "binding_aware"), "gart": ("gart", "gart"),
        "hugs": ("hugs", "hugs"), "gauhuman": ("gauhuman", "gauhuman")}  # fmt: skip
+#: Presets that are a method's own under another name: ``trimlp`` is ``deformer=hugs``.
+SAME_AS_OWN = {"trimlp"}
 
 
 def swap_cases() -> list[tuple[str, str, str]]:
@@ -32,7 +35,7 @@ def swap_cases() -> list[tuple[str, str, str]]:
     cases = []
     for index, group in enumerate(("deformer", "densifier")):
         own = {parts[index] for parts in OWN.values()}
-        cases += [("gauhuman", group, preset) for preset in group_options(group) if preset not in own]
+        cases += [("gauhuman", group, preset) for preset in group_options(group) if preset not in own | SAME_AS_OWN]
     return cases
 
 

@@ -11,7 +11,10 @@ from avatarkit.errors import AvatarkitError
 from builders import FAST, compose_run, fast, group_options, method_names
 
 PRESETS = {group: group_options(group) for group in ("deformer", "densifier")}
-SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.weights.prefit_steps=10"],
+SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.prefit_steps=10"],
+         "hugs_per_gaussian": ["deformer.init_count=0", "deformer.weights.resolution=32",
+                               "deformer.weights.prefit_steps=10"],
+         "trimlp": ["deformer.weights.resolution=32", "deformer.prefit_steps=10"],
          "gart": ["deformer.weights.resolution=16", "deformer.weights.smoothing=2"]}  # fmt: skip
 
 #: (method, group, preset) → what the error must say.
@@ -20,6 +23,10 @@ INCOMPATIBLE = {
     # gaussianavatars' binding_aware densifier with free Gaussians: refused at start-up
     **{("gaussianavatars", "deformer", d): "deformer=triangle_binding"
        for d in PRESETS["deformer"] if d != "triangle_binding"},
+    # HUGS's triplane decodes what these densifiers edit in place (opacity resets, merges, MCMC moves)
+    **{("hugs", "densifier", d): "decodes .* instead of storing" for d in ("adc", "gart", "gauhuman", "kl", "mcmc",
+                                                                          "region_error")},
+    **{(m, "deformer", d): "decodes .* instead of storing" for m in ("gart", "gauhuman") for d in ("hugs", "trimlp")},
 }
 
 CASES = [(m, g, p) for m in method_names() for g, presets in PRESETS.items() for p in presets]

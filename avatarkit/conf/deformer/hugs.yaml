@@ -1,6 +1,8 @@
-# HUGS's deformer (Kocabas et al., CVPR 2024); conf/method/hugs.yaml composes it.
+# HUGS's deformer (Kocabas et al., CVPR 2024); conf/method/hugs.yaml composes it. Its
+# "trimlp": only positions are stored, every other attribute is decoded from the triplane
+# (avatarkit/deformers/trimlp.py); deformer=hugs_per_gaussian stores them per Gaussian.
 defaults:
-  - lbs
+  - trimlp
   - override weights: triplane
   - _self_
 
@@ -11,3 +13,4 @@ init_scale: edge_pairs        # hugs_trimlp.py initialize: the first two inciden
 init_rotation: normal
 init_color: 0.6410474     # HUGS stores 0.5 as the SH DC coefficient: colour 0.5 + 0.5·SH_C0
 lbs_loss: 1000.0          # lbs_knn 6 and the triplane's 256 × 32 planes: the defaults
+# prefit_steps 7000: optimize_init's, the default
