@@ -33,7 +33,7 @@ def hugs_deformer(count: int, device: torch.device):
     with initialize_config_module("avatarkit.conf", version_base="1.3"):
         cfg = OmegaConf.to_container(compose(overrides=["+deformer=hugs", f"deformer.init_count={count}"]))["deformer"]
     d = DEFORMERS.build(cfg, body=body)
-    d.prepare({"betas": torch.zeros(1, 10)})
+    d.prepare({"betas": torch.zeros(1, 10, device="cpu")})
     params, _ = d.initial(None, 0)
     return d.to(device), params["means"].to(device)
 

@@ -223,9 +223,9 @@ def test_running_out_of_device_memory_in_training_names_the_settings_to_lower(tm
 def _gather_grads(repeats: int) -> list[torch.Tensor]:
     """The gradient of a 200k-row gather of face frames, ``repeats`` times from the same state."""
     gen = torch.Generator().manual_seed(0)
-    frames = torch.randn(2000, 3, 3, generator=gen, requires_grad=True)
-    index = torch.randint(2000, (200_000,), generator=gen)
-    upstream = torch.randn(200_000, 3, 3, generator=gen)
+    frames = torch.randn(2000, 3, 3, generator=gen, requires_grad=True, device="cpu")
+    index = torch.randint(2000, (200_000,), generator=gen, device="cpu")
+    upstream = torch.randn(200_000, 3, 3, generator=gen, device="cpu")
     grads = []
     for _ in range(repeats):
         frames.grad = None

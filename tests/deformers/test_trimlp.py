@@ -37,7 +37,7 @@ def trimlp(body, *small: str, sh_degree: int = 1):
     """The HUGS deformer preset, prepared, and its initial set."""
     cfg = compose_group("deformer", "hugs", [f"deformer.{s}" for s in (*SMALL, *small)])
     d = DEFORMERS.build(cfg, body=body)
-    d.prepare({"betas": torch.zeros(1, 10)})
+    d.prepare({"betas": torch.zeros(1, 10, device="cpu")})
     params, attrs = d.initial(None, sh_degree=sh_degree)
     return d, GaussianSet(params, attrs)
 
@@ -46,7 +46,7 @@ def test_the_heads_have_the_official_sizes_and_rates(body):
     cfg = compose_group("deformer", "hugs", ["deformer.init_count=0"])
     assert cfg["name"] == "trimlp" and cfg["prefit_steps"] == 7000 and cfg["shape_output"] == "quaternion"
     d = DEFORMERS.build(cfg, body=body)
-    d.prepare({"betas": torch.zeros(1, 10)})
+    d.prepare({"betas": torch.zeros(1, 10, device="cpu")})
     assert d.weight_source.planes.shape == (3, 32, 256, 256)  # TriPlane(32, 256): three randn planes
     linear = lambda m: [(x.in_features, x.out_features) for x in m.modules() if isinstance(x, torch.nn.Linear)]  # noqa: E731
     assert linear(d.geometry.trunk) == [(96, 128), (128, 128)]  # GeometryDecoder: 3·32 → 128 → 128, GELU
@@ -60,7 +60,7 @@ def test_the_heads_have_the_official_sizes_and_rates(body):
     assert d.prefit_rates["weight_source.decoder"] == 5e-4  # optimize_init: deformation 5e-4, the rest 1e-3
     params, attrs = d.initial(None, sh_degree=0)
     assert set(params) == {"means"} and set(attrs) == {"scale_multiplier"}  # _xyz and scaling_multiplier only
-    assert torch.equal(attrs["scale_multiplier"], torch.ones(len(params["means"]), 1))
+    assert torch.equal(attrs["scale_multiplier"], torch.ones(len(params["means"]), 1, device="cpu"))
 
 
 def plane_features(planes, u):
@@ -95,12 +95,13 @@ def test_forward_skins_the_decoded_gaussians_as_hugs(body):
     d, gs = trimlp(body, sh_degree=1)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        gs.attrs["scale_multiplier"] = 0.5 + torch.rand(len(gs), 1, generator=gen)
+        gs.attrs["scale_multiplier"] = 0.5 + torch.rand(len(gs), 1, generator=gen, device="cpu")
         for p in d.parameters():
-            p.add_(0.05 * torch.randn(p.shape, generator=gen))
-    pose = 0.3 * torch.randn(1, 69, generator=gen)
-    posed = body(betas=torch.zeros(1, 10), body_pose=pose, global_orient=0.2 * torch.randn(1, 3, generator=gen),
-                 transl=torch.tensor([[0.1, -0.2, 0.3]]))  # fmt: skip
+            p.add_(0.05 * torch.randn(p.shape, generator=gen, device="cpu"))
+    pose = 0.3 * torch.randn(1, 69, generator=gen, device="cpu")
+    posed = body(betas=torch.zeros(1, 10, device="cpu"), body_pose=pose,
+                 global_orient=0.2 * torch.randn(1, 3, generator=gen, device="cpu"),
+                 transl=torch.tensor([[0.1, -0.2, 0.3]], device="cpu"))  # fmt: skip
     with torch.no_grad():
         out = d(gs, posed)
         x = gs["means"]
@@ -131,16 +132,16 @@ def test_splits_sample_the_decoded_shape_and_divide_the_multiplier(body):
     d, gs = trimlp(body)
     with torch.no_grad():  # elongated decoded scales (GELU(1) : GELU(0.2) ≈ 7 ≥ HUGS's 2), opaque
         d.geometry.scale.weight.zero_()
-        d.geometry.scale.bias.copy_(torch.tensor([1.0, 0.2, 0.2]))
+        d.geometry.scale.bias.copy_(torch.tensor([1.0, 0.2, 0.2], device="cpu"))
         d.appearance.opacity.bias.fill_(5.0)
     gs.make_optimizer({"means": 1e-3})
     n = len(gs)
-    hot = torch.zeros(n, dtype=torch.bool)
+    hot = torch.zeros(n, dtype=torch.bool, device="cpu")
     hot[::3] = True
-    m2d = torch.zeros(1, n, 2, requires_grad=True)
+    m2d = torch.zeros(1, n, 2, requires_grad=True, device="cpu")
     m2d.grad = hot[None, :, None].float().expand(1, n, 2).clone()
-    radii = torch.ones(1, n, 2, dtype=torch.int32)
-    world = torch.full((n, 3), 0.5)  # above percent_dense × 1 m: split, not clone
+    radii = torch.ones(1, n, 2, dtype=torch.int32, device="cpu")
+    world = torch.full((n, 3), 0.5, device="cpu")  # above percent_dense × 1 m: split, not clone
     schedule = Schedule(densify_from=1, densify_until=100, densify_every=1, opacity_reset_every=0, prune_big_after=10)
     ctx = StepContext(step=2, gaussians=gs, means2d=m2d, radii=radii, world_scales_of=lambda: world, width=64,
                       height=64, extent=1.0, schedule=schedule, deformer=d)  # fmt: skip
@@ -168,11 +169,11 @@ def test_pruning_reads_the_decoded_opacity(body):
         d.appearance.opacity.bias.fill_(-8.0)  # σ(−8) < 0.005
     n = len(gs)
     gs.make_optimizer({"means": 1e-3})
-    m2d = torch.zeros(1, n, 2, requires_grad=True)
-    m2d.grad = torch.zeros(1, n, 2)
+    m2d = torch.zeros(1, n, 2, requires_grad=True, device="cpu")
+    m2d.grad = torch.zeros(1, n, 2, device="cpu")
     schedule = Schedule(densify_from=1, densify_until=100, densify_every=1, opacity_reset_every=0, prune_big_after=10)
-    ctx = StepContext(step=2, gaussians=gs, means2d=m2d, radii=torch.ones(1, n, 2, dtype=torch.int32),
-                      world_scales_of=lambda: torch.full((n, 3), 1e-3), width=64, height=64, extent=1.0,
+    ctx = StepContext(step=2, gaussians=gs, means2d=m2d, radii=torch.ones(1, n, 2, dtype=torch.int32, device="cpu"),
+                      world_scales_of=lambda: torch.full((n, 3), 1e-3, device="cpu"), width=64, height=64, extent=1.0,
                       schedule=schedule, deformer=d)  # fmt: skip
     DENSIFIERS.build(compose_group("densifier", "hugs")).step_post_backward(ctx)
     assert len(gs) == 0  # opacity_tmp < min_opacity: all of them

@@ -116,7 +116,7 @@ def test_hugs_deformer_weight_loss_targets_the_official_blend_on_a_smooth_body(t
     gs = GaussianSet(params, attrs)
     with torch.no_grad():  # the heads decode a small constant offset: the target is read there
         deformer.geometry.offset.weight.zero_()
-        deformer.geometry.offset.bias.copy_(torch.tensor([3e-3, -2e-3, 1e-3]))
+        deformer.geometry.offset.bias.copy_(torch.tensor([3e-3, -2e-3, 1e-3], device="cpu"))
     targets = []
     topk = sw.topk_weights
 

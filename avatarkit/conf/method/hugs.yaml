@@ -32,8 +32,8 @@ lr:
   means: 3.2e-4            # position_init 1.6e-4 × smpl_spatial 2.0, no scene extent
   means_final: 3.2e-6      # position_final × smpl_spatial
   means_scale_by_extent: false
-  # lr.extra: weight_source.planes 1e-3, weight_source.decoder 1e-4, the deformer's own
-  # rates (LBS.learning_rates)
+  # lr.extra: weight_source.planes, geometry and appearance 1e-3, weight_source.decoder 1e-4,
+  # the deformer's own rates (Trimlp.learning_rates)
 
 loss:                      # L1 0.8, D-SSIM 0.2: the defaults
   mask_normalised: true    # hugs/losses: l1_loss(pred, gt, mask) = Σ|pred − gt| / Σmask; D-SSIM × Σmask / (H·W)
