@@ -18,7 +18,7 @@ FAST = ["debug=tiny", "data.variant=procedural", "data.resolution=64", "data.n_f
 #: Per-method shrinking of the parts whose paper sizes dominate a tiny run's time.
 METHOD_FAST = {
     "gart": ["deformer.weights.resolution=16", "deformer.weights.smoothing=2"],
-    "hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.prefit_steps=10"],
+    "hugs": ["deformer.init_count=0", "deformer.weights.resolution=32"],
 }
 
 

@@ -59,14 +59,17 @@ class Deformer(nn.Module, ABC):
             ``sh_rest`` [N, (d+1)²-1, 3]; attrs are the deformer's own (may be empty).
         """
 
-    def fit(self, gaussians: GaussianSet) -> None:
+    def fit(self, gaussians: GaussianSet, scale: float) -> None:
         """Fits what the deformer learns before training (HUGS's heads), once, after the run's
         checks and on its device; most deformers have nothing to fit.
 
         Args:
             gaussians: :meth:`initial`'s set, which the fit may edit in place.
+            scale: the run's length over the official one (``schedule.paper_iterations``): a
+                fit stated in the official code's steps takes that many times as many, as
+                every other step count of a shortened run does.
         """
-        del gaussians
+        del gaussians, scale
 
     @abstractmethod
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:

@@ -94,7 +94,7 @@ class Trimlp(LBS):
         #: The heads read the triplane source's planes; no other source has them.
         weights: str = field(default="triplane", metadata={"group": "weights"})
         shape_output: str = "quaternion"  # the decoded rotation and scale, as HUGS renders them
-        prefit_steps: int = 7000  # gs_trainer.py: optimize_init(human_gs, num_steps=7000)
+        prefit_steps: int = 7000  # gs_trainer.py: optimize_init(human_gs, num_steps=7000); paper steps, scaled
 
     #: Adam rates of the fit before training (init_opt.py: 1e-3, the deformation head 5e-4).
     prefit_rates = {"weight_source.planes": 1e-3, "geometry": 1e-3, "appearance": 1e-3, "weight_source.decoder": 5e-4}
@@ -198,11 +198,13 @@ class Trimlp(LBS):
         }
         return {"means": x}, {"scale_multiplier": torch.ones(len(x), 1, device=x.device)}
 
-    def fit(self, gaussians: GaussianSet) -> None:
-        """Fits the heads (and the positions) to :meth:`initial`'s targets, on their device."""
+    def fit(self, gaussians: GaussianSet, scale: float) -> None:
+        """Fits the heads (and the positions) to :meth:`initial`'s targets, on their device, for
+        ``prefit_steps`` × ``scale`` steps (at least one)."""
         targets = {k: v.to(gaussians["means"].device) for k, v in self._targets.items()}
         del self._targets
-        fitted = self.prefit(gaussians["means"].detach().clone(), targets, self.cfg.prefit_steps)
+        steps = max(1, round(self.cfg.prefit_steps * scale)) if self.cfg.prefit_steps else 0
+        fitted = self.prefit(gaussians["means"].detach().clone(), targets, steps)
         with torch.no_grad():
             gaussians.params["means"].copy_(fitted)
 

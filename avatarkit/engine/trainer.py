@@ -150,6 +150,7 @@ class Trainer:
         self.loss_cfg = LossConfig(**cfg["loss"])
         paper_schedule = PaperSchedule(**cfg["schedule"])
         self.schedule = paper_schedule.scaled(self.settings.iterations)
+        self.paper_iterations = paper_schedule.paper_iterations
         torch.manual_seed(cfg["seed"])
         # The frame sampler and the random backgrounds draw on the CPU on every device, so a
         # run samples the same frames wherever it trains, and its state is device-free.
@@ -338,7 +339,7 @@ class Trainer:
         file, which load a fitted state, skip it."""
         if not self.fitted:
             with deterministic_on_cpu(self.device):
-                self.avatar.deformer.fit(self.avatar.gaussians)
+                self.avatar.deformer.fit(self.avatar.gaussians, self.schedule.iterations / self.paper_iterations)
             self.fitted = True
 
     def _step(self) -> dict[str, float]:

@@ -195,8 +195,8 @@ def test_the_fit_before_training_reaches_the_initial_values(body):
                     "weights": (d.weights(gs["means"]) - targets["weights"]).abs().mean()}  # fmt: skip
 
     before = errors()
-    d.cfg = type(d.cfg)(**{**vars(d.cfg), "prefit_steps": 400})
-    d.fit(gs)
+    d.cfg = type(d.cfg)(**{**vars(d.cfg), "prefit_steps": 800})
+    d.fit(gs, 0.5)  # 400 steps: a run half the official length
     after = errors()
     for name in before:
         assert after[name] < 0.3 * before[name], (name, float(before[name]), float(after[name]))
@@ -207,7 +207,7 @@ def test_the_fit_before_training_reaches_the_initial_values(body):
 
 def test_a_resumed_run_keeps_the_fitted_heads_and_their_sh_degree(tmp_path):
     cfg = compose_run(["method=hugs", *fast("hugs"), "train.iterations=3", "train.checkpoint_every=100",
-                       "deformer.prefit_steps=5", "train.sh_degree=1"])  # fmt: skip
+                       "schedule.paper_iterations=3", "deformer.prefit_steps=5", "train.sh_degree=1"])  # fmt: skip
     first = Trainer(cfg, tmp_path)
     first.save()  # at step 0: the heads are fitted first
     first.train_step()
@@ -237,3 +237,17 @@ def test_settings_that_need_stored_attributes_are_refused(override, message, tmp
     cfg = compose_run(["method=hugs", *fast("hugs"), override])
     with pytest.raises(AvatarkitError, match=message):
         Trainer(cfg, tmp_path)
+
+
+@pytest.mark.parametrize("iterations,paper,steps", [(30, None, 14), (30, 30, 7000)])
+def test_the_fit_takes_the_official_steps_scaled_to_the_run(iterations, paper, steps, tmp_path):
+    """optimize_init's 7,000 steps belong to a 15,000-step run; a shorter run shortens them as
+    it does every step count, and a run of the official length takes them all."""
+    cfg = compose_run(["method=hugs", *fast("hugs"), f"train.iterations={iterations}",
+                       *([f"schedule.paper_iterations={paper}"] if paper else [])])  # fmt: skip
+    trainer = Trainer(cfg, tmp_path)
+    taken = []
+    trainer.avatar.deformer.prefit = lambda x, targets, n: taken.append(n) or x
+    trainer.train_step()
+    trainer.train_step()
+    assert taken == [steps]  # once, at the first step

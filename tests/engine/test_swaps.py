@@ -11,10 +11,10 @@ from avatarkit.errors import AvatarkitError
 from builders import FAST, compose_run, fast, group_options, method_names
 
 PRESETS = {group: group_options(group) for group in ("deformer", "densifier")}
-SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32", "deformer.prefit_steps=10"],
+SMALL = {"hugs": ["deformer.init_count=0", "deformer.weights.resolution=32"],
          "hugs_per_gaussian": ["deformer.init_count=0", "deformer.weights.resolution=32",
                                "deformer.weights.prefit_steps=10"],
-         "trimlp": ["deformer.weights.resolution=32", "deformer.prefit_steps=10"],
+         "trimlp": ["deformer.weights.resolution=32"],
          "gart": ["deformer.weights.resolution=16", "deformer.weights.smoothing=2"]}  # fmt: skip
 
 #: (method, group, preset) → what the error must say.
