@@ -7,7 +7,6 @@ defaults:
   - _self_
 
 canonical_pose: star
-shape_output: quaternion
 init_count: 110210        # SMPL's 6,890 vertices subdivided twice (n_subdivision: 2), whatever the template
 init_scale: edge_pairs        # hugs_trimlp.py initialize: the first two incident edges (trimesh edges_unique order)
 init_rotation: normal
