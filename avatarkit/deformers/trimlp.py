@@ -108,7 +108,7 @@ class Trimlp(LBS):
                   if getattr(cfg, k)]  # fmt: skip
         if stored:
             raise AvatarkitError(f"deformer.{stored[0]} regularises stored attributes; deformer 'trimlp' decodes "
-                                 "them from its triplane (set it to 0 or use deformer=lbs)")  # fmt: skip
+                                 "them from its triplane (set it to 0 or use deformer=hugs_per_gaussian)")  # fmt: skip
         if cfg.shape_output != "quaternion":
             raise AvatarkitError("deformer 'trimlp' renders decoded rotations and scales: deformer.shape_output "
                                  f"must be 'quaternion', got {cfg.shape_output!r}")  # fmt: skip
@@ -116,7 +116,7 @@ class Trimlp(LBS):
             raise AvatarkitError(f"deformer.prefit_steps must be ≥ 0, got {cfg.prefit_steps}")
 
     def prepare(self, shape: dict[str, Tensor]) -> None:
-        # The heads are fitted together in initial(); the source's own fit would be undone.
+        # The heads are fitted together in fit(); the source's own fit would be undone.
         self.source_cfg = replace(self.source_cfg, prefit_steps=0)
         super().prepare(shape)
         features = 3 * self.source_cfg.channels

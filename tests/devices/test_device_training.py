@@ -61,9 +61,15 @@ def assert_on_device(trainer: Trainer) -> None:
         assert all(on_device(v) for k, v in state.items() if k != "step")
 
 
+#: EVERY_STEP makes the run its method's official length, so HUGS's heads would take their
+#: 7,000 fit steps: ten show that the fit runs on the device.
+OWN_SMALL = {"hugs": ["deformer.prefit_steps=10"]}
+
+
 @pytest.mark.parametrize("method", method_names())
 def test_a_method_trains_with_every_tensor_on_the_device(method, tmp_path, monkeypatch):
-    trainer = train_on_device([f"method={method}", *fast(method)], tmp_path, monkeypatch, steps=2)
+    overrides = [f"method={method}", *fast(method), *OWN_SMALL.get(method, [])]
+    trainer = train_on_device(overrides, tmp_path, monkeypatch, steps=2)
     assert_on_device(trainer)
 
 
