@@ -51,6 +51,8 @@ def load(path: Path) -> dict[str, Any]:
     if state.get("format", FORMAT) != FORMAT:
         raise AvatarkitError(f"{path}: checkpoint format {state['format']!r}, this avatarkit reads {FORMAT!r} "
                              "(written by another version of avatarkit?)")  # fmt: skip
+    if not isinstance(state.get("fitted", True), bool):
+        raise AvatarkitError(f"{path}: 'fitted' must be true or false, found {state['fitted']!r}")
     check_tensors(state, str(path), finite=False)
     if "gaussians" in state:
         sh_degree = state.get("sh_degree", 3)

@@ -58,6 +58,9 @@ def load_run(run_dir: Path, device: torch.device | None = None) -> LoadedRun:
     data, body, deformer = build_components(cfg)
     state = checkpoint.load(checkpoint.latest(run_dir))
     run_config.check_written_by(state, cfg, run_dir, state["loaded_from"]["file"])
+    if not state.get("fitted", True):
+        raise AvatarkitError(f"{state['loaded_from']['file']}: saved when a stop request ended the deformer's fit "
+                             f"before training; finish the run first: avatarkit train resume={run_dir}")  # fmt: skip
     gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"])
     deformer.prepare(training_shape(data, body))
     deformer.load_state_dict(state["deformer"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 from torch import Tensor, nn
@@ -59,7 +60,7 @@ class Deformer(nn.Module, ABC):
             ``sh_rest`` [N, (d+1)²-1, 3]; attrs are the deformer's own (may be empty).
         """
 
-    def fit(self, gaussians: GaussianSet, scale: float) -> None:
+    def fit(self, gaussians: GaussianSet, scale: float, stop: Callable[[], bool]) -> bool:
         """Fits what the deformer learns before training (HUGS's heads), once, after the run's
         checks and on its device; most deformers have nothing to fit.
 
@@ -68,8 +69,15 @@ class Deformer(nn.Module, ABC):
             scale: the run's length over the official one (``schedule.paper_iterations``): a
                 fit stated in the official code's steps takes that many times as many, as
                 every other step count of a shortened run does.
+            stop: asked between the fit's steps; once it answers True the fit ends early.
+
+        Returns:
+            True when fitted; False when ``stop`` ended it, the deformer and ``gaussians``
+            then left as they were before the call (a stopped run saves them unfitted, and
+            its resume fits from the start: the same result as an uninterrupted run).
         """
-        del gaussians, scale
+        del gaussians, scale, stop
+        return True
 
     @abstractmethod
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:

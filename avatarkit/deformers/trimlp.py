@@ -21,6 +21,7 @@ edge-pair scales, opacity 0.1, the initial colour and the body's weights.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -198,21 +199,27 @@ class Trimlp(LBS):
         }
         return {"means": x}, {"scale_multiplier": torch.ones(len(x), 1, device=x.device)}
 
-    def fit(self, gaussians: GaussianSet, scale: float) -> None:
+    def fit(self, gaussians: GaussianSet, scale: float, stop: Callable[[], bool]) -> bool:
         """Fits the heads (and the positions) to :meth:`initial`'s targets, on their device, for
-        ``prefit_steps`` × ``scale`` steps (at least one)."""
+        ``prefit_steps`` × ``scale`` steps (at least one); stopped, puts the heads back."""
         targets = {k: v.to(gaussians["means"].device) for k, v in self._targets.items()}
-        del self._targets
         steps = max(1, round(self.cfg.prefit_steps * scale)) if self.cfg.prefit_steps else 0
-        fitted = self.prefit(gaussians["means"].detach().clone(), targets, steps)
+        before = {k: v.detach().clone() for k, v in self.state_dict().items()}
+        fitted = self.prefit(gaussians["means"].detach().clone(), targets, steps, stop)
+        if fitted is None:
+            self.load_state_dict(before)
+            return False
+        del self._targets
         with torch.no_grad():
             gaussians.params["means"].copy_(fitted)
+        return True
 
-    def prefit(self, x: Tensor, targets: dict[str, Tensor], steps: int) -> Tensor:
+    def prefit(self, x: Tensor, targets: dict[str, Tensor], steps: int, stop: Callable[[], bool]) -> Tensor | None:
         """HUGS's ``optimize_init``: Adam on the sum of the heads' MSEs to the initial values,
         the positions moving too (through the planes) at the training rate of ``means``, the
         rate halved after 1000 steps without improvement; every 1000th step is skipped, as
-        HUGS's loop ``continue``s before its backward. Returns the fitted positions. [N, 3]"""
+        HUGS's loop ``continue``s before its backward. Returns the fitted positions [N, 3], or
+        None when ``stop()`` answered True before a step (the heads then partly trained)."""
         if steps <= 0:
             return x
         x = nn.Parameter(x)
@@ -223,6 +230,8 @@ class Trimlp(LBS):
         opt = torch.optim.Adam(groups, eps=1e-15)
         plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, patience=1000, factor=0.5)
         for i in tqdm(range(steps), desc="fit the triplane heads", dynamic_ncols=True, mininterval=5.0):
+            if stop():
+                return None
             if i % 1000 == 0:
                 continue
             f = self.weight_source.features(x)

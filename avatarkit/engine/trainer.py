@@ -11,6 +11,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -333,14 +334,15 @@ class Trainer:
             stats = self._step()
         return stats | self.stage_timer.stats()
 
-    def _fit_deformer(self) -> None:
+    def _fit_deformer(self, stop: Sequence[int] = ()) -> None:
         """The deformer's fit before training (:meth:`Deformer.fit`), once per run: at the first
         step or save, not in ``__init__``, so that a resumed run or one started from an avatar
-        file, which load a fitted state, skip it."""
+        file, which load a fitted state, skip it. A stop request (``stop`` not empty) ends it
+        early and leaves the run unfitted."""
         if not self.fitted:
             with deterministic_on_cpu(self.device):
-                self.avatar.deformer.fit(self.avatar.gaussians, self.schedule.iterations / self.paper_iterations)
-            self.fitted = True
+                scale = self.schedule.iterations / self.paper_iterations
+                self.fitted = self.avatar.deformer.fit(self.avatar.gaussians, scale, lambda: bool(stop))
 
     def _step(self) -> dict[str, float]:
         timer = self.stage_timer
@@ -469,11 +471,13 @@ class Trainer:
         with (out_of_memory_names("training", "densifier.max_gaussians, train.image_scale or train.device_images_mb"),
               _stop_requests() as stop, tqdm(total=total, initial=self.step, desc="train", dynamic_ncols=True) as bar):  # fmt: skip
             while self.step < total:
+                self._fit_deformer(stop)
                 if stop:
                     self.elapsed = time.perf_counter() - start
-                    self.save()
+                    self.save(fit=False)
                     log.close()
-                    bar.write(f"stopped by signal {stop[0]} at step {self.step}; resume with: "
+                    where = f"at step {self.step}" if self.fitted else "during the deformer's fit (a resume fits it again)"
+                    bar.write(f"stopped by signal {stop[0]} {where}; resume with: "
                               f"avatarkit train resume={self.run_dir}", file=sys.stderr)  # fmt: skip
                     raise SystemExit(128 + stop[0])
                 try:
@@ -533,6 +537,7 @@ class Trainer:
                 "attrs": self.avatar.gaussians.attrs,
             },
             "deformer": self.avatar.deformer.state_dict(),
+            "fitted": self.fitted,
             "optimizer": self.optimizer.state_dict(),
             "densifier": self.densifier.state_dict(),
             "refinement": refinement_state(self.poses, self.cameras),
@@ -551,7 +556,7 @@ class Trainer:
             raise AvatarkitError(f"{self.run_dir}: the checkpoint was written with another config; cannot resume")
         self.avatar.gaussians = GaussianSet(state["gaussians"]["params"], state["gaussians"]["attrs"]).to(self.device)
         self.avatar.deformer.load_state_dict(state["deformer"])
-        self.fitted = True  # every checkpoint is saved fitted (save)
+        self.fitted = state.get("fitted", True)  # False only where a stop request ended the fit (save)
         self.optimizer = self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])  # moves the moments to their parameters' device
         self.densifier.load_state_dict(to_device(state["densifier"], self.device))
@@ -589,8 +594,12 @@ class Trainer:
         self.fitted = True
         self.optimizer = self._make_optimizer()
 
-    def save(self) -> Path:
-        self._fit_deformer()  # a checkpoint holds the avatar as training starts from it, at step 0 too
+    def save(self, fit: bool = True) -> Path:
+        """Writes ``checkpoints/step-<step>.pt``. With ``fit`` the deformer is fitted first, so
+        that a checkpoint holds the avatar as training starts from it, at step 0 too; a stop
+        during the fit saves without (the checkpoint says ``fitted: False``)."""
+        if fit:
+            self._fit_deformer()
         path = self.run_dir / "checkpoints" / f"step-{self.step:07d}.pt"
         checkpoint.save(path, self.state())
         return path

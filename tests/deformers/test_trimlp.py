@@ -6,6 +6,8 @@ resume that keeps the fitted heads."""
 from __future__ import annotations
 
 import math
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ import torch
 from torch.nn import functional as F
 
 from avatarkit.avatar import checkpoint
+from avatarkit.avatar.run import load_run
 from avatarkit.body_models import build as build_body
 from avatarkit.body_models.files import write_smpl
 from avatarkit.deformers import DEFORMERS
@@ -196,7 +199,7 @@ def test_the_fit_before_training_reaches_the_initial_values(body):
 
     before = errors()
     d.cfg = type(d.cfg)(**{**vars(d.cfg), "prefit_steps": 800})
-    d.fit(gs, 0.5)  # 400 steps: a run half the official length
+    d.fit(gs, 0.5, lambda: False)  # 400 steps: a run half the official length
     after = errors()
     for name in before:
         assert after[name] < 0.3 * before[name], (name, float(before[name]), float(after[name]))
@@ -227,6 +230,44 @@ def test_a_resumed_run_keeps_the_fitted_heads_and_their_sh_degree(tmp_path):
                            step0["deformer"]["geometry.offset.weight"])  # step 0 holds the fitted heads  fmt: skip
 
 
+def test_a_stop_during_the_fit_saves_the_run_unfitted_and_its_resume_fits_it_again(tmp_path):
+    """SIGTERM while the heads are fitted ends the fit at its next step, saves step 0 with the
+    heads as they were before it, and exits 143; the resume fits from the start and ends where
+    an uninterrupted run does. Eval and export refuse the unfitted checkpoint."""
+    cfg = compose_run(["method=hugs", *fast("hugs"), "train.iterations=2", "train.checkpoint_every=100",
+                       "schedule.paper_iterations=2", "deformer.prefit_steps=6"])  # fmt: skip
+    whole = Trainer(cfg, tmp_path / "whole")
+    whole.fit()
+    run = tmp_path / "stopped"
+    stopped = Trainer(cfg, run)
+    deformer = stopped.avatar.deformer
+    unfitted = {k: v.detach().clone() for k, v in deformer.state_dict().items()}
+    features, calls = deformer.weight_source.features, []
+
+    def signalling(x):  # a pre-emption arriving in the fit's third step
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return features(x)
+
+    deformer.weight_source.features = signalling
+    with pytest.raises(SystemExit) as exit_:
+        stopped.fit()
+    assert exit_.value.code == 128 + signal.SIGTERM and len(calls) == 3
+    saved = checkpoint.load(checkpoint.latest(run))
+    assert saved["step"] == 0 and saved["fitted"] is False
+    for key, value in unfitted.items():
+        assert torch.equal(saved["deformer"][key], value), key
+    with pytest.raises(AvatarkitError, match="stop request ended the deformer's fit"):
+        load_run(run)
+    resumed = Trainer(cfg, run)
+    resumed.load_state(saved)
+    resumed.fit()
+    for key, value in whole.avatar.deformer.state_dict().items():
+        torch.testing.assert_close(resumed.avatar.deformer.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    torch.testing.assert_close(resumed.avatar.gaussians["means"], whole.avatar.gaussians["means"], rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("override,message", [
     ("deformer/weights=voxel", "deformer.weights must be 'triplane'"),
     ("deformer.knn_std_q=0.1", "deformer.knn_std_q regularises stored attributes"),
@@ -247,7 +288,7 @@ def test_the_fit_takes_the_official_steps_scaled_to_the_run(iterations, paper, s
                        *([f"schedule.paper_iterations={paper}"] if paper else [])])  # fmt: skip
     trainer = Trainer(cfg, tmp_path)
     taken = []
-    trainer.avatar.deformer.prefit = lambda x, targets, n: taken.append(n) or x
+    trainer.avatar.deformer.prefit = lambda x, targets, n, stop: taken.append(n) or x
     trainer.train_step()
     trainer.train_step()
     assert taken == [steps]  # once, at the first step

@@ -464,6 +464,7 @@ _CHECKPOINTS = {
     "code_top_level": lambda p, m: torch.save(_CheckpointPayload(m), p),
     "plain_pickle_payload": lambda p, m: p.write_bytes(pickle.dumps(_CheckpointPayload(m))),
     "not_a_dict": lambda p, m: torch.save([torch.zeros(2)], p),
+    "fitted_not_a_bool": lambda p, m: torch.save({"step": 0, "fitted": "no"}, p),
     "a_tensor": lambda p, m: torch.save(torch.zeros(3), p),
     "missing": lambda p, m: None,
     "directory": lambda p, m: p.mkdir(),
