@@ -12,6 +12,8 @@ refinement wins back (docs/data.md "Imperfect fits and cameras").
   composed with a rotation whose axis-angle components are drawn from N(0, ``joint_deg``²),
   the root (``global_orient``) likewise with ``root_deg``, the translation gets
   N(0, ``transl_m``²) per axis and FLAME's expression N(0, ``expression``²) per coefficient.
+  The shape (``betas``) gets N(0, ``betas``²) per coefficient, drawn once for the subject:
+  a tracker fits one shape to a person, so its error is the same in every frame.
 - ``camera_noise`` perturbs each camera that the train split uses, by exactly the given
   amounts in seeded directions: the principal point moves ``principal_px`` pixels, the focal
   length scales by 1 ± ``focal_rel``, the rotation turns ``rotation_deg`` about a random axis
@@ -47,16 +49,17 @@ class FitNoise:
     root_deg: float = 0.0  # per axis of global_orient
     transl_m: float = 0.0  # per axis of transl, metres
     expression: float = 0.0  # per expression coefficient
+    betas: float = 0.0  # per shape coefficient, one draw for the subject
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("joint_deg", "root_deg", "transl_m", "expression"):
+        for name in ("joint_deg", "root_deg", "transl_m", "expression", "betas"):
             check_range(f"data.fit_noise.{name}", getattr(self, name), 0, 90 if name.endswith("deg") else 10)
         check_range("data.fit_noise.seed", self.seed, 0, integer=True)
 
     @property
     def active(self) -> bool:
-        return any((self.joint_deg, self.root_deg, self.transl_m, self.expression))
+        return any((self.joint_deg, self.root_deg, self.transl_m, self.expression, self.betas))
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,9 @@ def perturb_params(params: dict[str, np.ndarray], noise: FitNoise, timestep: int
             out[key] = (value + rng.normal(0.0, noise.transl_m, value.shape)).astype(value.dtype)
         elif key in ("expression", "expr") and noise.expression > 0:
             out[key] = (value + rng.normal(0.0, noise.expression, value.shape)).astype(value.dtype)
+        elif key == "betas" and noise.betas > 0:  # a stream of its own, not the timestep's
+            subject = np.random.default_rng(np.random.SeedSequence(noise.seed, spawn_key=(1,)))
+            out[key] = (value + subject.normal(0.0, noise.betas, value.shape)).astype(value.dtype)
     return out
 
 

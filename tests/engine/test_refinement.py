@@ -46,6 +46,19 @@ def test_fit_noise_has_the_stated_spread_and_depends_only_on_the_timestep():
                               draws[5]["body_pose"])  # fmt: skip
 
 
+def test_shape_noise_is_one_draw_for_the_subject():
+    params = {"global_orient": np.zeros(3, np.float32), "body_pose": np.zeros(69, np.float32),
+              "betas": np.zeros(300, np.float32)}  # fmt: skip
+    noise = FitNoise(betas=0.5, seed=3)
+    draws = [perturb_params(params, noise, t) for t in range(5)]
+    assert all(np.array_equal(d["betas"], draws[0]["betas"]) for d in draws)  # the same in every frame
+    assert abs(draws[0]["betas"].std() - 0.5) < 0.06 and abs(draws[0]["betas"].mean()) < 0.08
+    assert all(not d["body_pose"].any() and not d["global_orient"].any() for d in draws)  # poses untouched
+    assert not np.array_equal(perturb_params(params, dataclasses.replace(noise, seed=4), 0)["betas"], draws[0]["betas"])
+    with pytest.raises(AvatarkitError, match="data.fit_noise.betas"):
+        FitNoise(betas=-1.0)
+
+
 def test_joint_noise_is_a_local_rotation_error_of_the_stated_size():
     pose = Rotation.random(23, random_state=1).as_rotvec().reshape(-1).astype(np.float64)
     noisy = perturb_params({"body_pose": pose}, FitNoise(joint_deg=2.0), 3)["body_pose"]
