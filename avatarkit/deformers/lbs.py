@@ -30,6 +30,7 @@ from torch.nn import functional as F
 
 from avatarkit import memory
 from avatarkit.body_models.base import BodyModel, BodyModelOutput
+from avatarkit.deformers.last_result import LastResult
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.base import DEFORMERS, Deformer
 from avatarkit.deformers.neighbour_std import neighbour_std
@@ -193,6 +194,7 @@ class LBS(Deformer):
 
     def __init__(self, cfg: Any, body: BodyModel):
         super().__init__(cfg, body)
+        self._last_weights: LastResult[Tensor] = LastResult()
         choices = {"shape_output": ("covariance", "quaternion"), "init_scale": ("knn", "area", "edge", "edge_pairs"),
                    "init_rotation": ("identity", "normal")}  # fmt: skip
         for key, allowed in choices.items():
@@ -299,13 +301,7 @@ class LBS(Deformer):
         parameters were updated in place (their versions) and in the same grad mode: HUGS's
         weight loss then reuses the forward's triplane decode.
         """
-        versions = (x._version, *(p._version for p in self.weight_source.parameters()), torch.is_grad_enabled())
-        last = getattr(self, "_last_weights", None)
-        if last is not None and last[0] is x and last[1] == versions:
-            return last[2]
-        W = self._weights(x)
-        self._last_weights = (x, versions, W)
-        return W
+        return self._last_weights.get((x, *self.weight_source.parameters()), lambda: self._weights(x))
 
     def _weights(self, x: Tensor) -> Tensor:
         """The weight source at ``x``, uncached. [N, J(+K)]"""

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from avatarkit.body_models.base import BodyModelOutput
 from avatarkit.deformers import skinning_weights as sw
 from avatarkit.deformers.base import DEFORMERS
+from avatarkit.deformers.last_result import LastResult
 from avatarkit.deformers.lbs import LBS
 from avatarkit.errors import AvatarkitError
 from avatarkit.gaussians import Gaussians, GaussianSet, QuatScaleGaussians, inverse_sigmoid
@@ -102,6 +103,8 @@ class Trimlp(LBS):
 
     def __init__(self, cfg: Config, body):
         super().__init__(cfg, body)
+        self._last_features: LastResult[Tensor] = LastResult()
+        self._last_decoded: LastResult[Decoded] = LastResult()
         if self.source_cls is not sw.TriplaneWeights:
             raise AvatarkitError(f"deformer 'trimlp' decodes its Gaussians from the triplane weight source; "
                                  f"deformer.weights must be 'triplane', got '{self.source_cls.__name__}'")  # fmt: skip
@@ -130,14 +133,7 @@ class Trimlp(LBS):
 
     def features(self, x: Tensor) -> Tensor:
         """Triplane features at canonical points, reused for the same ``x`` and planes. [N, 3C]"""
-        planes = self.weight_source.planes
-        key = (x._version, planes._version, torch.is_grad_enabled())
-        last = getattr(self, "_last_features", None)
-        if last is not None and last[0] is x and last[1] == key:
-            return last[2]
-        f = self.weight_source.features(x)
-        self._last_features = (x, key, f)
-        return f
+        return self._last_features.get((x, self.weight_source.planes), lambda: self.weight_source.features(x))
 
     def _weights(self, x: Tensor) -> Tensor:
         return self.weight_source.from_features(self.features(x)).to(x.dtype)
@@ -146,16 +142,14 @@ class Trimlp(LBS):
         """The heads at the set's positions (differentiable); the step's forward and its LBS
         term share one decode while nothing was updated in place."""
         x, multiplier = gaussians["means"], gaussians["scale_multiplier"]
-        key = (x._version, multiplier._version, *(p._version for p in self.parameters()), torch.is_grad_enabled())
-        last = getattr(self, "_last_decoded", None)
-        if last is not None and last[0] is x and last[1] is multiplier and last[2] == key:
-            return last[3]
-        f = self.features(x)
-        offset, rot6d, scale = self.geometry(f)
-        opacity, sh = self.appearance(f)
-        d = Decoded(x + offset, rot6d_to_rotmat(rot6d), scale * multiplier, opacity, sh[:, : int(self.sh_count)])
-        self._last_decoded = (x, multiplier, key, d)
-        return d
+
+        def heads() -> Decoded:
+            f = self.features(x)
+            offset, rot6d, scale = self.geometry(f)
+            opacity, sh = self.appearance(f)
+            return Decoded(x + offset, rot6d_to_rotmat(rot6d), scale * multiplier, opacity, sh[:, : int(self.sh_count)])
+
+        return self._last_decoded.get((x, multiplier, *self.parameters()), heads)
 
     def forward(self, gaussians: GaussianSet, posed: BodyModelOutput) -> Gaussians:
         d = self.decode(gaussians)
