@@ -4,11 +4,11 @@ For each chosen method and case, trains on the synthetic subject with the given 
 (``data.fit_noise`` / ``data.camera_noise``), then evaluates novel view (val: held-out
 cameras at the training timesteps, posed with the refined parameters where the run learned
 them) and novel pose (test) on every frame, and novel pose again on the first
-``--tto-frames`` test frames with and without eval's test-time pose fit (``protocol.tto``;
-on a body GART's ZJU-MoCap settings, SGD 50 steps, lr 4e-3, ×0.5 every 20; on a head Adam,
-see :func:`tto_overrides`). Each finished run
-appends its row to ``<out>/rows.jsonl``, so a stopped sweep keeps what it measured;
-``--report`` prints the Markdown table of the rows gathered so far.
+``--tto-frames`` test frames without and with eval's test-time pose fit (``protocol.tto``),
+twice: on a body GART's ZJU-MoCap settings (SGD 50 steps, lr 4e-3, ×0.5 every 20; on a head
+Adam), and Adam for 100 steps (see :func:`tto_overrides`). Each finished run appends its row
+to ``<out>/rows.jsonl``, so a stopped sweep keeps what it measured; ``--report`` prints the
+Markdown table of the rows gathered so far.
 
     python benchmarks/bench_refinement.py --methods gaussianavatars gart --cases clean fit3 fit3_refined
     python benchmarks/bench_refinement.py --methods gart --cases clean pp05 pp05_refined --set train.iterations=1000
@@ -53,15 +53,25 @@ CASES = {
 }
 
 
-def tto_overrides(method: str) -> list[str]:
-    """GART's ZJU-MoCap test-time fit on a body; on a head (no official one: GaussianAvatars
-    has none) Adam 1e-3 on FLAME's rotations and translation, since SGD at GART's rate
-    diverges on FLAME's parameters (36.7 → 21.2 dB measured on the exact fits)."""
-    common = ["protocol.tto.enabled=true", "protocol.tto.splits=[test]", "protocol.tto.steps=50", "protocol.tto.decay_every=20"]
+#: the test-time fits each run is scored with: name -> (results file stem, what it is)
+TTO_FITS = {"tto_bench": "GART's ZJU-MoCap settings (a head: Adam 50 steps)", "tto_adam": "Adam, 100 steps, 1e-3"}
+
+
+def tto_overrides(method: str, fit: str = "tto_bench") -> list[str]:
+    """``tto_bench``: GART's ZJU-MoCap test-time fit on a body; on a head (no official one:
+    GaussianAvatars has none) Adam 1e-3 on FLAME's rotations and translation, since SGD at
+    GART's rate diverges on FLAME's parameters (36.7 → 21.2 dB measured on the exact fits).
+    ``tto_adam``: avatarkit's own, Adam at 1e-3 for 100 steps, halved every 50, on the same
+    parameters: the fit the SGD's small steps leave unfinished."""
+    params = "[global_orient,neck_pose,jaw_pose,transl]" if method in HEAD_METHODS else "[global_orient,body_pose,transl]"
+    common = ["protocol.tto.enabled=true", "protocol.tto.splits=[test]", f"protocol.tto.params={params}"]
+    if fit == "tto_adam":
+        return [*common, "protocol.tto.optimizer=adam", "protocol.tto.lr=1e-3", "protocol.tto.steps=100",
+                "protocol.tto.decay_every=50"]  # fmt: skip
+    common += ["protocol.tto.steps=50", "protocol.tto.decay_every=20"]
     if method in HEAD_METHODS:
-        return [*common, "protocol.tto.optimizer=adam", "protocol.tto.lr=1e-3",
-                "protocol.tto.params=[global_orient,neck_pose,jaw_pose,transl]"]  # fmt: skip
-    return [*common, "protocol.tto.lr=4e-3", "protocol.tto.params=[global_orient,body_pose,transl]"]
+        return [*common, "protocol.tto.optimizer=adam", "protocol.tto.lr=1e-3"]
+    return [*common, "protocol.tto.lr=4e-3"]
 
 
 def scores(results: Path) -> dict[str, float]:
@@ -78,23 +88,29 @@ def run_case(method: str, case: str, out: Path, tto_frames: int, seed: int, extr
                         f"seed={seed}", *overrides], check=True)  # fmt: skip
         subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false"], check=True)
     full = scores(run_dir / "results.json")
-    if not (run_dir / "results-tto_bench.json").is_file():
-        subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false", "splits=[test]",
-                        f"max_frames={tto_frames}", "protocol.name=tto_bench", *tto_overrides(method)], check=True)  # fmt: skip
-    tto = scores(run_dir / "results-tto_bench.json")
+    tto = {}
+    for fit in TTO_FITS:  # a run scored before a fit was added gains it without training again
+        if not (run_dir / f"results-{fit}.json").is_file():
+            subprocess.run([*avatarkit, "eval", f"run={run_dir}", "write_images=false", "splits=[test]",
+                            f"max_frames={tto_frames}", f"protocol.name={fit}", *tto_overrides(method, fit)], check=True)  # fmt: skip
+        tto[fit] = scores(run_dir / f"results-{fit}.json")
     return {"method": method, "case": case, "seed": seed, "novel_view": full["val"], "novel_pose": full["test"],
-            "tto_frames": tto_frames, "novel_pose_subset": tto["test"], "novel_pose_tto": tto["test_tto"],
+            "tto_frames": tto_frames, "novel_pose_subset": tto["tto_bench"]["test"],
+            "novel_pose_tto": tto["tto_bench"]["test_tto"], "novel_pose_tto_adam": tto["tto_adam"]["test_tto"],
             "extra": extra, "run": str(run_dir)}  # fmt: skip
 
 
 def report(out: Path) -> str:
+    """The Markdown table of ``out``'s rows, the newest row of each run."""
     rows = [json.loads(line) for line in (out / "rows.jsonl").read_text().splitlines() if line.strip()]
-    lines = ["| method | case | novel view PSNR | novel pose PSNR | novel pose, first N test frames: given / test-time fit |",
-             "|---|---|---|---|---|"]  # fmt: skip
-    for r in rows:
+    newest = {row["run"]: row for row in rows}
+    lines = ["| method | case | novel view PSNR | novel pose PSNR | novel pose, first N test frames: given / "
+             "test-time fit / Adam fit |", "|---|---|---|---|---|"]  # fmt: skip
+    for r in newest.values():
         extra = f", {' '.join(r['extra'])}" if r.get("extra") else ""
+        adam = f"{r['novel_pose_tto_adam']:.2f}" if "novel_pose_tto_adam" in r else "–"
         lines.append(f"| `{r['method']}` | {r['case']} ({CASES[r['case']][1]}{extra}) | {r['novel_view']:.2f} | "
-                     f"{r['novel_pose']:.2f} | {r['novel_pose_subset']:.2f} / {r['novel_pose_tto']:.2f} "
+                     f"{r['novel_pose']:.2f} | {r['novel_pose_subset']:.2f} / {r['novel_pose_tto']:.2f} / {adam} "
                      f"(N = {r['tto_frames']}) |")  # fmt: skip
     return "\n".join(lines)
 
